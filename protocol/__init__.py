@@ -1,0 +1,1 @@
+"""Message schemas and key expressions shared by every skyherd process."""

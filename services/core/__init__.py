@@ -1,0 +1,1 @@
+"""Pure numpy controller core: no I/O, no clocks, no logging."""

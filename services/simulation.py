@@ -1,0 +1,181 @@
+"""Headless closed-loop simulation: scenario world + simulated detections + controller core.
+
+The loop runs at the controller rate (one camera frame per step) as fast as the CPU allows. The
+controller only ever sees detections (image points and marker headings) and the camera height;
+the ground truth is used to move the robots and to score the run.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from skyherd.sim.camera import CameraPose
+from skyherd.sim.detection import detect
+from skyherd.sim.kinematics import pairwise_min_distance, step_unicycle
+from skyherd.sim.scenario import Scenario, World
+
+from .core.avoidance import AvoidanceParams
+from .core.control import Gains
+from .core.formation import ControllerParams, FormationController, Hold
+from .core.homography import pairwise_homographies, rigid_alignment_rms
+
+# Pairwise homographies are recorded (for plots) only up to this many robots: N(N-1)/2 grows fast.
+PAIRWISE_RECORD_MAX: int = 20
+
+
+def controller_params(sc: Scenario, avoidance: bool | None = None) -> ControllerParams:
+    """The controller core's parameters from a scenario's [controller] and [avoidance] tables."""
+    c, a = sc.controller, sc.avoidance
+    gains = Gains(c.k_v, c.k_omega, c.v_max_mps, c.omega_max_rps, c.goal_deadband_m)
+    enabled = a.enabled if avoidance is None else avoidance
+    return ControllerParams(gains=gains, avoidance=AvoidanceParams(enabled, a.influence_m, a.eta, a.k_ca, a.safety_radius_m),
+                            heading=c.heading)
+
+
+@dataclass
+class Trace:
+    """Everything recorded per step (row k is time ``t[k]``, after the step's command)."""
+
+    t: list[float] = field(default_factory=list)
+    pose: list[np.ndarray] = field(default_factory=list)  # (N, 3) world
+    camera: list[tuple[float, float, float]] = field(default_factory=list)  # x, y, yaw
+    image: list[np.ndarray] = field(default_factory=list)  # (N, 2) detections, calibrated
+    goals: list[np.ndarray] = field(default_factory=list)  # (N, 2) p^d
+    v: list[np.ndarray] = field(default_factory=list)
+    omega: list[np.ndarray] = field(default_factory=list)
+    hd: list[np.ndarray] = field(default_factory=list)  # (4,) h11 h12 h13 h23 of H^d
+    pairwise: list[np.ndarray] = field(default_factory=list)  # (M, 4)
+    min_distance: list[float] = field(default_factory=list)
+    formation_error: list[float] = field(default_factory=list)
+    held: list[int] = field(default_factory=list)  # robots held (not ACTIVE/AT_GOAL/PROBING)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {k: np.asarray(getattr(self, k)) for k in self.__dataclass_fields__ if getattr(self, k)}
+
+
+@dataclass
+class SimResult:
+    scenario: str
+    robots: int
+    avoidance: bool
+    seed: int
+    sim_s: float
+    wall_s: float
+    formation_error_m: float
+    converged_s: float | None
+    tolerance_m: float
+    min_distance_m: float
+    safety_radius_m: float
+    collisions: int
+    path_length_m: list[float]
+    trace: Trace
+    world: World
+
+    def summary(self) -> dict:
+        """The JSON report (``skyherd simulate --json``)."""
+        return {
+            "scenario": self.scenario, "robots": self.robots, "avoidance": self.avoidance, "seed": self.seed,
+            "formation_error_m": self.formation_error_m, "converged_s": self.converged_s,
+            "tolerance_m": self.tolerance_m, "min_distance_m": self.min_distance_m,
+            "safety_radius_m": self.safety_radius_m, "collisions": self.collisions,
+            "path_length_m": self.path_length_m, "sim_s": self.sim_s, "wall_s": self.wall_s,
+            "speedup": self.sim_s / self.wall_s if self.wall_s > 0 else None,
+        }
+
+
+def converged_time(t: np.ndarray, error: np.ndarray, tol: float) -> float | None:
+    """First time after which the formation error stays at or below ``tol`` to the end of the
+    run; None if the last sample is above it."""
+    above = np.flatnonzero(~(error <= tol))
+    if above.size == 0:
+        return float(t[0])
+    last = above[-1]
+    return None if last == len(t) - 1 else float(t[last + 1])
+
+
+def count_collisions(pose_trace: np.ndarray, radius: float) -> int:
+    """Contacts between footprints (discs of ``radius``) over a run of poses (T, N, 3): each
+    pair counts once per time it starts to overlap."""
+    n = pose_trace.shape[1]
+    i, j = np.triu_indices(n, k=1)
+    limit = (2 * radius) ** 2
+    prev = np.zeros(i.size, dtype=bool)
+    onsets = 0
+    for chunk in np.array_split(pose_trace, max(1, pose_trace.shape[0] * i.size // 2_000_000)):
+        d = chunk[:, i, :2] - chunk[:, j, :2]
+        touching = np.einsum("tmk,tmk->tm", d, d) < limit
+        starts = touching & ~np.vstack([prev[None], touching[:-1]])
+        onsets += int(starts.sum())
+        prev = touching[-1]
+    return onsets
+
+
+def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = None,
+             progress: bool = False, record_pairwise: bool = True) -> SimResult:
+    """Run ``sc`` closed-loop for its duration; ``avoidance`` overrides the scenario's switch."""
+    world = World.from_scenario(sc, seed)
+    run_seed = sc.seed if seed is None else seed
+    rng = np.random.default_rng(run_seed + 1)
+    params = controller_params(sc, avoidance)
+    ctl = FormationController(world.target_image, world.target_height_m, params)
+    dt = 1.0 / sc.controller.rate_hz
+    steps = int(round(sc.duration_s / dt))
+    pose = world.initial_pose.copy()
+    n = world.n
+    record_pairwise = record_pairwise and n <= PAIRWISE_RECORD_MAX
+    tr = Trace()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=steps, unit="step", desc=f"simulate {sc.name}", leave=False, mininterval=0.25)
+    t0 = time.perf_counter()
+    for k in range(steps):
+        t = k * dt
+        cam: CameraPose = world.camera_pose(t)
+        points, heading = detect(pose, cam, world.intrinsics, world.noise, rng)
+        res = ctl.tick(points, cam.height, heading, dt)
+        tr.t.append(t)
+        tr.pose.append(pose)
+        tr.camera.append((cam.x, cam.y, cam.yaw))
+        tr.image.append(points)
+        tr.goals.append(res.goals)
+        tr.v.append(res.v)
+        tr.omega.append(res.omega)
+        hd = res.Hd if res.Hd is not None else np.full((3, 3), np.nan)
+        tr.hd.append(np.array([hd[0, 0], hd[0, 1], hd[0, 2], hd[1, 2]]))
+        if record_pairwise:
+            entries, _ = pairwise_homographies(points, ctl._target_at(cam.height))
+            tr.pairwise.append(entries)
+        tr.min_distance.append(pairwise_min_distance(pose[:, :2]))
+        tr.formation_error.append(rigid_alignment_rms(pose[:, :2], world.target_shape_m))
+        tr.held.append(int(np.count_nonzero(res.status >= Hold.NOT_DETECTED)))
+        pose = step_unicycle(pose, res.v, res.omega, dt)
+        if bar is not None:
+            bar.update(1)
+            if k % 30 == 0:
+                bar.set_postfix(error_m=f"{tr.formation_error[-1]:.3f}", refresh=False)
+    wall = time.perf_counter() - t0
+    if bar is not None:
+        bar.close()
+    # Final state after the last step.
+    tr.t.append(steps * dt)
+    tr.pose.append(pose)
+    tr.min_distance.append(pairwise_min_distance(pose[:, :2]))
+    tr.formation_error.append(rigid_alignment_rms(pose[:, :2], world.target_shape_m))
+
+    poses = np.asarray(tr.pose)
+    steps_xy = np.diff(poses[:, :, :2], axis=0)
+    path = np.hypot(steps_xy[..., 0], steps_xy[..., 1]).sum(axis=0)
+    err = np.asarray(tr.formation_error)
+    return SimResult(
+        scenario=sc.name, robots=n, avoidance=params.avoidance.enabled, seed=run_seed,
+        sim_s=steps * dt, wall_s=wall, formation_error_m=float(err[-1]),
+        converged_s=converged_time(np.asarray(tr.t), err, sc.metrics.tolerance_m),
+        tolerance_m=sc.metrics.tolerance_m, min_distance_m=float(np.min(tr.min_distance)),
+        safety_radius_m=sc.avoidance.safety_radius_m,
+        collisions=count_collisions(poses, sc.robots.footprint_radius_m),
+        path_length_m=[round(float(x), 3) for x in path], trace=tr, world=world)

@@ -1,0 +1,1 @@
+"""The simulated world: fleet kinematics, camera model, trajectories, detections, scenarios."""

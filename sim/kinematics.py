@@ -1,0 +1,56 @@
+"""Unicycle kinematics (eq. 8) of the ground robots, integrated exactly over a fixed step.
+
+World frame, metres and radians; heading ``phi`` in the paper's convention (counter-clockwise
+from +y, forward ``(-sin phi, cos phi)``)::
+
+    x' = -v sin(phi),   y' = v cos(phi),   phi' = omega
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+# Below this |omega dt| the arc is replaced by its second-order expansion (no 0/0).
+_STRAIGHT: float = 1e-6
+
+
+def step_unicycle(pose: np.ndarray, v: np.ndarray, omega: np.ndarray, dt: float) -> np.ndarray:
+    """Advance poses (N, 3) ``(x, y, phi)`` by constant ``(v, omega)`` for ``dt`` seconds.
+
+    Exact for constant inputs: the robot moves on a circular arc,
+    ``x1 = x + v/omega (cos phi1 - cos phi)``, ``y1 = y + v/omega (sin phi1 - sin phi)``.
+
+    >>> step_unicycle(np.array([[0.0, 0.0, 0.0]]), np.array([1.0]), np.array([0.0]), 2.0).round(6).tolist()
+    [[0.0, 2.0, 0.0]]
+    """
+    x, y, phi = pose[:, 0], pose[:, 1], pose[:, 2]
+    dphi = omega * dt
+    phi1 = phi + dphi
+    straight = np.abs(dphi) < _STRAIGHT
+    safe = np.where(straight, 1.0, omega)
+    arc_dx = v / safe * (np.cos(phi1) - np.cos(phi))
+    arc_dy = v / safe * (np.sin(phi1) - np.sin(phi))
+    mid = phi + 0.5 * dphi
+    lin_dx = -v * dt * np.sin(mid)
+    lin_dy = v * dt * np.cos(mid)
+    out = np.empty_like(pose)
+    out[:, 0] = x + np.where(straight, lin_dx, arc_dx)
+    out[:, 1] = y + np.where(straight, lin_dy, arc_dy)
+    out[:, 2] = (phi1 + np.pi) % (2.0 * np.pi) - np.pi
+    return out
+
+
+def pairwise_min_distance(xy: np.ndarray) -> float:
+    """Smallest centre-to-centre distance among N >= 2 robots (metres); inf for fewer."""
+    n = xy.shape[0]
+    if n < 2:
+        return float("inf")
+    if n <= 64:
+        d = xy[:, None, :] - xy[None, :, :]
+        dist2 = np.einsum("ijk,ijk->ij", d, d)
+        dist2[np.diag_indices(n)] = np.inf
+        return float(np.sqrt(dist2.min()))
+    from scipy.spatial import cKDTree
+
+    dist, _ = cKDTree(xy).query(xy, k=2)
+    return float(dist[:, 1].min())

@@ -1,0 +1,328 @@
+"""Scenario files: TOML, validated on load, with errors that name the file, the key and what
+was expected. The format is documented in the README ("Scenario files"); the built-in ones
+live in ``skyherd/sim/scenarios/*.toml``.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Literal
+
+import msgspec
+import numpy as np
+
+from .camera import CameraPose, Intrinsics, project
+from .detection import DetectionNoise
+from .trajectory import Trajectory
+
+Pos = Annotated[float, msgspec.Meta(gt=0)]
+NonNeg = Annotated[float, msgspec.Meta(ge=0)]
+Prob = Annotated[float, msgspec.Meta(ge=0, lt=1)]
+XY = tuple[float, float]
+
+
+class _Spec(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    pass
+
+
+class CameraSpec(_Spec):
+    height_m: Pos = 20.0
+    width_px: Annotated[int, msgspec.Meta(ge=16)] = 1280
+    height_px: Annotated[int, msgspec.Meta(ge=16)] = 720
+    fx: Pos = 900.0
+    fy: Pos = 900.0
+    cx: float | None = None
+    cy: float | None = None
+
+
+class TrajectorySpec(_Spec):
+    kind: Literal["static", "circle", "spiral", "waypoints"] = "static"
+    center: XY = (0.0, 0.0)
+    radius_m: NonNeg = 0.0
+    radius_end_m: NonNeg = 0.0
+    speed_mps: NonNeg = 0.0
+    phase_deg: float = 0.0
+    clockwise: bool = False
+    waypoints: list[XY] = []
+    loop: bool = True
+    yaw_deg: float = 0.0
+    yaw_rate_dps: float = 0.0
+    yaw_follows_path: bool = False
+
+
+class RandomPlacement(_Spec):
+    count: Annotated[int, msgspec.Meta(ge=1)]
+    center: XY = (0.0, 0.0)
+    size_m: tuple[Pos, Pos] = (10.0, 10.0)
+    min_separation_m: Pos = 1.0
+
+
+class RobotsSpec(_Spec):
+    poses: list[tuple[float, float, float]] | None = None  # x, y (m), heading (deg)
+    random: RandomPlacement | None = None
+    footprint_radius_m: Pos = 0.25
+
+
+class TargetCameraSpec(_Spec):
+    x: float = 0.0
+    y: float = 0.0
+    yaw_deg: float = 0.0
+    height_m: Pos = 20.0
+
+
+class TargetSpec(_Spec):
+    world_points: list[XY] | None = None
+    camera: TargetCameraSpec | None = None
+    image_points_px: list[XY] | None = None
+    height_m: Pos | None = None
+
+
+class ControllerSpec(_Spec):
+    k_v: Pos = 0.5
+    k_omega: Pos = 1.5
+    v_max_mps: Pos = 1.0
+    omega_max_rps: Pos = 3.0
+    goal_deadband_m: NonNeg = 0.02
+    heading: Literal["measured", "motion"] = "measured"
+    rate_hz: Annotated[float, msgspec.Meta(gt=0, le=1000)] = 30.0
+
+
+class AvoidanceSpec(_Spec):
+    enabled: bool = True
+    safety_radius_m: Pos = 0.8
+    influence_m: Pos = 2.0
+    eta: Pos = 1.0
+    k_ca: Pos = 4.0
+
+
+class NoiseSpec(_Spec):
+    pixel_std: NonNeg = 0.0
+    heading_std_deg: NonNeg = 0.0
+    dropout: Prob = 0.0
+    outlier: Prob = 0.0
+    swap: Annotated[float, msgspec.Meta(ge=0, le=1)] = 0.0
+    margin_px: NonNeg = 10.0
+
+
+class MetricsSpec(_Spec):
+    tolerance_m: Pos = 0.1
+
+
+class Scenario(_Spec, kw_only=True):
+    name: str
+    description: str = ""
+    duration_s: Pos = 40.0
+    seed: int = 0
+    camera: CameraSpec = msgspec.field(default_factory=CameraSpec)
+    trajectory: TrajectorySpec = msgspec.field(default_factory=TrajectorySpec)
+    robots: RobotsSpec
+    target: TargetSpec
+    controller: ControllerSpec = msgspec.field(default_factory=ControllerSpec)
+    avoidance: AvoidanceSpec = msgspec.field(default_factory=AvoidanceSpec)
+    noise: NoiseSpec = msgspec.field(default_factory=NoiseSpec)
+    metrics: MetricsSpec = msgspec.field(default_factory=MetricsSpec)
+
+
+class ScenarioError(ValueError):
+    """A scenario file that cannot be used; the message names the file and the key."""
+
+
+def builtin_names() -> list[str]:
+    """Names of the scenarios shipped with the package."""
+    root = resources.files("skyherd.sim.scenarios")
+    return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
+
+
+def load(name_or_path: str | Path) -> Scenario:
+    """Load a built-in scenario by name, or a TOML file by path; raise :class:`ScenarioError`."""
+    path = Path(name_or_path)
+    if path.suffix != ".toml" and not path.exists():
+        root = resources.files("skyherd.sim.scenarios")
+        candidate = root / f"{name_or_path}.toml"
+        if not candidate.is_file():
+            raise ScenarioError(f"no scenario {str(name_or_path)!r}: not a file, and the built-in ones are "
+                                f"{', '.join(builtin_names())}")
+        return parse(candidate.read_bytes(), f"{name_or_path}.toml (built-in)")
+    if not path.is_file():
+        raise ScenarioError(f"{path}: no such scenario file")
+    return parse(path.read_bytes(), str(path))
+
+
+def parse(data: bytes, source: str) -> Scenario:
+    """Decode and validate TOML bytes; ``source`` names the file in errors."""
+    try:
+        sc = msgspec.toml.decode(data, type=Scenario)
+    except msgspec.ValidationError as exc:
+        raise ScenarioError(f"{source}: {_explain(str(exc))}") from None
+    except msgspec.DecodeError as exc:
+        raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
+    _check(sc, source)
+    return sc
+
+
+def _explain(msg: str) -> str:
+    """msgspec's 'Expected `float` > 0.0 - at `$.camera.height_m`' -> 'key camera.height_m: ...'."""
+    m = re.match(r"(?P<what>.*) - at `\$\.?(?P<path>[^`]*)`$", msg)
+    if not m:
+        return msg
+    what, path = m["what"], m["path"]
+    unknown = re.match(r"Object contains unknown field `(?P<key>[^`]+)`", what)
+    if unknown:
+        key = f"{path}.{unknown['key']}" if path else unknown["key"]
+        allowed = _fields_at(path)
+        return f"unknown key `{key}`" + (f" (expected one of: {', '.join(allowed)})" if allowed else "")
+    missing = re.match(r"Object missing required field `(?P<key>[^`]+)`", what)
+    if missing:
+        key = f"{path}.{missing['key']}" if path else missing["key"]
+        return f"missing required key `{key}`"
+    return f"key `{path}`: {what.replace('Expected', 'expected')}"
+
+
+def _fields_at(path: str) -> list[str]:
+    """Field names of the table at a dotted path of :class:`Scenario` (for error messages)."""
+    t: type = Scenario
+    for part in filter(None, re.sub(r"\[\d+\]", "", path).split(".")):
+        hints = {f: a for f, a in zip(t.__struct_fields__, msgspec.structs.fields(t))}
+        field = hints.get(part)
+        if field is None:
+            return []
+        typ = field.type
+        for cand in getattr(typ, "__args__", (typ,)):
+            if isinstance(cand, type) and issubclass(cand, msgspec.Struct):
+                typ = cand
+                break
+        if not (isinstance(typ, type) and issubclass(typ, msgspec.Struct)):
+            return []
+        t = typ
+    return list(t.__struct_fields__)
+
+
+def _check(sc: Scenario, src: str) -> None:
+    """Cross-field rules a type cannot express."""
+
+    def fail(key: str, why: str) -> None:
+        raise ScenarioError(f"{src}: key `{key}`: {why}")
+
+    c = sc.controller
+    if not c.k_omega > c.k_v:
+        fail("controller.k_omega", f"must exceed controller.k_v ({c.k_v}) for convergence from every heading, got {c.k_omega}")
+    r = sc.robots
+    if (r.poses is None) == (r.random is None):
+        fail("robots", "give exactly one of `poses` (list of [x, y, heading_deg]) or `random` (a table)")
+    if r.poses is not None and len(r.poses) < 2:
+        fail("robots.poses", f"a formation needs at least 2 robots, got {len(r.poses)}")
+    n = len(r.poses) if r.poses is not None else r.random.count
+    t = sc.target
+    if t.world_points is not None:
+        if t.image_points_px is not None:
+            fail("target", "give either `world_points` (+ `camera`) or `image_points_px` (+ `height_m`), not both")
+        if t.camera is None:
+            fail("target.camera", "`world_points` need the pose they were photographed from: a [target.camera] table")
+        pts = t.world_points
+        key = "target.world_points"
+    elif t.image_points_px is not None:
+        if t.height_m is None:
+            fail("target.height_m", "`image_points_px` need the camera height the image was taken at")
+        pts = t.image_points_px
+        key = "target.image_points_px"
+    else:
+        fail("target", "give `world_points` (+ a [target.camera] table) or `image_points_px` (+ `height_m`)")
+    if len(pts) != n:
+        fail(key, f"has {len(pts)} points but there are {n} robots (one target point per robot, in id order)")
+    a = sc.avoidance
+    if not a.influence_m > a.safety_radius_m:
+        fail("avoidance.influence_m", f"must exceed avoidance.safety_radius_m ({a.safety_radius_m}), got {a.influence_m}")
+    tr = sc.trajectory
+    if tr.kind in ("circle", "spiral") and not tr.radius_m > 0:
+        fail("trajectory.radius_m", f"a {tr.kind} needs radius_m > 0")
+    if tr.kind == "spiral" and not tr.radius_end_m > 0:
+        fail("trajectory.radius_end_m", "a spiral needs radius_end_m > 0")
+    if tr.kind == "waypoints" and not tr.waypoints:
+        fail("trajectory.waypoints", "a waypoints trajectory needs at least one waypoint")
+    # Everything must start in view, or the formation cannot be seen at all.
+    try:
+        world = World.from_scenario(sc)
+    except ScenarioError as exc:
+        raise ScenarioError(f"{src}: {exc}") from None
+    pix = world.intrinsics.to_pixels(project(world.initial_pose[:, :2], world.camera_pose(0.0)))
+    out = ~world.intrinsics.in_view(pix)
+    if out.any():
+        fail("robots", f"robot(s) {np.flatnonzero(out).tolist()} start outside the camera's view at t = 0 "
+                       f"(camera at {world.camera_pose(0.0)}); move them or raise camera.height_m")
+    tgt_pix = world.intrinsics.to_pixels(world.target_image)
+    if not world.intrinsics.in_view(tgt_pix).all():
+        fail(key, "some target points fall outside the target image")
+
+
+@dataclass(frozen=True)
+class World:
+    """A scenario made concrete: arrays the simulator and the controller use."""
+
+    scenario: Scenario
+    intrinsics: Intrinsics
+    trajectory: Trajectory
+    initial_pose: np.ndarray  # (N, 3) x, y, phi (rad)
+    target_image: np.ndarray  # (N, 2) calibrated image points of the target
+    target_height_m: float
+    target_shape_m: np.ndarray  # (N, 2) the target formation in metres, plan frame (for errors)
+    noise: DetectionNoise
+
+    @property
+    def n(self) -> int:
+        return self.initial_pose.shape[0]
+
+    def camera_pose(self, t: float) -> CameraPose:
+        x, y, yaw = self.trajectory.pose(t)
+        return CameraPose(x, y, yaw, self.scenario.camera.height_m)
+
+    @classmethod
+    def from_scenario(cls, sc: Scenario, seed: int | None = None) -> "World":
+        cam = sc.camera
+        intr = Intrinsics(cam.width_px, cam.height_px, cam.fx, cam.fy,
+                          cam.width_px / 2 if cam.cx is None else cam.cx,
+                          cam.height_px / 2 if cam.cy is None else cam.cy)
+        tr = sc.trajectory
+        traj = Trajectory(kind=tr.kind, center=tuple(tr.center), radius_m=tr.radius_m, radius_end_m=tr.radius_end_m,
+                          duration_s=sc.duration_s, speed_mps=tr.speed_mps, phase_deg=tr.phase_deg,
+                          clockwise=tr.clockwise, waypoints=tuple(map(tuple, tr.waypoints)), loop=tr.loop,
+                          yaw0_deg=tr.yaw_deg, yaw_rate_dps=tr.yaw_rate_dps, yaw_follows_path=tr.yaw_follows_path)
+        rng = np.random.default_rng(sc.seed if seed is None else seed)
+        if sc.robots.poses is not None:
+            pose = np.array(sc.robots.poses, dtype=float)
+            pose[:, 2] = np.radians(pose[:, 2])
+        else:
+            pose = random_placement(sc.robots.random, rng)
+        t = sc.target
+        if t.world_points is not None:
+            tc = t.camera
+            tpose = CameraPose(tc.x, tc.y, np.radians(tc.yaw_deg), tc.height_m)
+            target = project(np.array(t.world_points, dtype=float), tpose)
+            height = tc.height_m
+        else:
+            target = intr.to_calibrated(np.array(t.image_points_px, dtype=float))
+            height = float(t.height_m)
+        shape = np.column_stack([target[:, 0], -target[:, 1]]) * height  # plan frame, metres
+        nz = sc.noise
+        noise = DetectionNoise(nz.pixel_std, nz.heading_std_deg, nz.dropout, nz.outlier, nz.swap, nz.margin_px)
+        return cls(sc, intr, traj, pose, target, height, shape, noise)
+
+
+def random_placement(spec: RandomPlacement, rng: np.random.Generator, tries: int = 200) -> np.ndarray:
+    """``count`` poses uniformly in a ``size_m`` box about ``center``, pairwise at least
+    ``min_separation_m`` apart (dart throwing), headings uniform. Raises ScenarioError when the
+    box cannot hold them."""
+    cx, cy = spec.center
+    w, h = spec.size_m
+    pts: list[np.ndarray] = []
+    for _ in range(spec.count * tries):
+        cand = np.array([cx + (rng.random() - 0.5) * w, cy + (rng.random() - 0.5) * h])
+        if all(np.hypot(*(cand - q)) >= spec.min_separation_m for q in pts):
+            pts.append(cand)
+            if len(pts) == spec.count:
+                heading = rng.uniform(-np.pi, np.pi, spec.count)
+                return np.column_stack([np.array(pts), heading])
+    raise ScenarioError(f"key `robots.random`: could not place {spec.count} robots {spec.min_separation_m} m apart "
+                        f"in a {w} x {h} m box; enlarge size_m or lower min_separation_m")
