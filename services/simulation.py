@@ -20,7 +20,7 @@ from skyherd.sim.scenario import Scenario, World
 from .core.avoidance import AvoidanceParams
 from .core.control import Gains
 from .core.formation import ControllerParams, FormationController, Hold
-from .core.homography import pairwise_homographies, rigid_alignment_rms
+from .core.homography import as_real, pairwise_homographies, rigid_alignment_rms
 
 # Pairwise homographies are recorded (for plots) only up to this many robots: N(N-1)/2 grows fast.
 PAIRWISE_RECORD_MAX: int = 20
@@ -145,10 +145,10 @@ def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = Non
         tr.goals.append(res.goals)
         tr.v.append(res.v)
         tr.omega.append(res.omega)
-        hd = res.Hd if res.Hd is not None else np.full((3, 3), np.nan)
-        tr.hd.append(np.array([hd[0, 0], hd[0, 1], hd[0, 2], hd[1, 2]]))
+        Ad, td = res.desired
+        tr.hd.append(np.array([Ad.real, -Ad.imag, td.real, td.imag]))
         if record_pairwise:
-            entries, _ = pairwise_homographies(points, ctl._target_at(cam.height))
+            entries, _ = pairwise_homographies(points, as_real(ctl.target_at(cam.height)))
             tr.pairwise.append(entries)
         tr.min_distance.append(pairwise_min_distance(pose[:, :2]))
         tr.formation_error.append(rigid_alignment_rms(pose[:, :2], world.target_shape_m))

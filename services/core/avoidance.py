@@ -1,27 +1,33 @@
-"""Image-based gyroscopic collision avoidance, eqs. (14)-(16), plan frame.
+"""Image-based gyroscopic collision avoidance, eqs. (14)-(16).
 
 Potential between robots i and j at image distance r (eq. 14)::
 
     f_ij(r) = 1/2 eta (1/r - 1/r0)^2   for r <= r0,   0 beyond.
 
-Its gradient at robot i is ``grad_i f_ij = -eta (1/r - 1/r0) (q_i - q_j) / r^3``. The steering
-term (15) projects the negative gradient on the robot's *left* normal
-``l_i = (-cos phi_i, -sin phi_i)`` (forward ``(-sin phi, cos phi)`` turned +90 degrees)::
+Its gradient at robot i is ``grad_i f_ij = -eta (1/r - 1/r0) (p_i - p_j) / r^3``. The steering
+term (15) projects the negative gradient on the robot's *left* normal ``l_i`` (its forward axis
+turned +90 degrees in the world)::
 
-    omega_ca_i = -k_ca <l_i, sum_j grad_i f_ij> = k_ca sum_j eta (1/r - 1/r0) <l_i, q_i - q_j> / r^3
+    omega_ca_i = -k_ca <l_i, sum_j grad_i f_ij> = k_ca sum_j eta (1/r - 1/r0) <l_i, p_i - p_j> / r^3
 
 so a robot turns left (omega > 0) when its neighbour is on its right, and vice versa; v is left
 unchanged, as gyroscopic forces do no work. Eq. (16) adds this to the law's omega.
+
+Frames: inputs are image-frame complex points and image headings h (forward ``u = e^{ih}``).
+Dot products are the same in image and plan frame (the mirror flips both vectors), but the
+world's left normal, seen in the mirrored image, is ``l = -i u`` (forward turned -90 degrees in
+image angles). With ``c = conj(u_i) (p_i - p_j)``: ``<l_i, p_i - p_j> = -Im c`` and the component
+of the neighbour ahead of i is ``<u_i, p_j - p_i> = -Re c``.
 
 Two additions, because steering alone cannot keep a safety distance (measured: ``square20``
 came to 0.37 m with the paper's term alone, see the README):
 
 * rule of the road: the projection vanishes for a neighbour dead ahead (two robots meeting
-  head-on would never turn), so a neighbour in front adds a bias ``keep_right`` times its
+  head-on would never turn), so a neighbour in front adds a bias of ``keep_right`` times its
   frontal component towards a right turn; head-on pairs then pass each other on the left.
 * brake: a robot slows linearly to a stop as a neighbour *in front of it* (the half-plane ahead)
-  comes from ``brake_m`` to ``safety_m + stop_margin_m``; it can still turn, and drives on once it has turned
-  away. This scales v only, never raises it, so it is a safety layer on top of the law.
+  comes from ``brake_m`` to ``safety_m + stop_margin_m``; it can still turn, and drives on once
+  it has turned away. This only ever lowers v: a safety layer on top of the law.
 
 Image units and metres
 ----------------------
@@ -34,9 +40,12 @@ meaning at any flying height: :meth:`AvoidanceParams.in_image_units`.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from scipy.spatial import cKDTree
+
+from .homography import as_real
 
 # Up to this many robots the all-pairs distance matrix is cheaper than building a k-d tree.
 BRUTE_FORCE_MAX: int = 48
@@ -77,59 +86,81 @@ class ImageAvoidance:
     keep_right: float = 0.3
 
 
-def neighbour_pairs(q: np.ndarray, r0: float) -> tuple[np.ndarray, np.ndarray]:
-    """Index pairs (i < j) of points closer than ``r0``: all-pairs for small N, else a k-d tree
-    (O(N log N + pairs)). Points must be finite."""
-    n = q.shape[0]
+@lru_cache(maxsize=64)
+def _diagonal_inf(n: int) -> np.ndarray:
+    """N x N zeros with an infinite diagonal (cached per N)."""
+    d = np.zeros((n, n))
+    np.fill_diagonal(d, np.inf)
+    return d
+
+
+def neighbour_pairs(z: np.ndarray, r0: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Directed neighbour pairs of complex points closer than ``r0``: ``(i, d, r)`` with one
+    entry per ordered pair (i, j), i != j: the robot ``i``, ``d = p_i - p_j`` and ``r = |d|``.
+
+    Up to ``BRUTE_FORCE_MAX`` points from the N x N difference array (a few large numpy calls
+    beat a tree there), beyond from a k-d tree, O(N log N + pairs). Points must be finite.
+    """
+    n = z.shape[0]
     if n <= BRUTE_FORCE_MAX:
-        i, j = np.triu_indices(n, k=1)
-        d = q[i] - q[j]
-        close = np.einsum("ij,ij->i", d, d) < r0 * r0
-        return i[close], j[close]
-    pairs = cKDTree(q).query_pairs(r0, output_type="ndarray")
-    return pairs[:, 0], pairs[:, 1]
+        diff = np.subtract.outer(z, z).ravel()
+        dist = np.abs(diff)
+        dist += _diagonal_inf(n).ravel()  # a robot is not its own neighbour
+        k = (dist < r0).nonzero()[0]
+        return k // n, diff[k], dist[k]
+    pairs = cKDTree(as_real(z)).query_pairs(r0, output_type="ndarray")
+    i, j = pairs[:, 0], pairs[:, 1]
+    d = z[i] - z[j]
+    r = np.abs(d)
+    return np.concatenate([i, j]), np.concatenate([d, -d]), np.concatenate([r, r])
 
 
-def gyroscopic_steering(q: np.ndarray, phi: np.ndarray, av: ImageAvoidance) -> tuple[np.ndarray, np.ndarray]:
+def gyroscopic_steering(z: np.ndarray, heading: np.ndarray, av: ImageAvoidance,
+                        u_conj: np.ndarray | None = None, headings_finite: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """``(omega_ca, v_scale)`` for every robot: eq. (15) plus the two additions of the module
-    doc. Shapes (N, 2), (N,) -> (N,), (N,); image units, plan frame.
+    doc. Complex image points (N,), image headings (N,) -> (N,), (N,); image units.
+    ``u_conj = exp(-i heading)`` may be passed when the caller has it already, and
+    ``headings_finite`` when it knows no heading is NaN (skips a check).
 
-    Robots with an unknown heading (NaN) still repel their neighbours but get no steering term
-    and no brake (they only probe at low speed).
+    Only the pairs within r0 are evaluated (:func:`neighbour_pairs`). Robots with an unknown
+    heading (NaN) still repel their neighbours but get no steering term and no brake (they only
+    probe at low speed).
 
-    >>> q = np.array([[0.0, 0.0], [0.5, 0.0]])          # robot 1 east of robot 0
-    >>> w, g = gyroscopic_steering(q, np.zeros(2), ImageAvoidance(1.0, 1.0, 1.0, 0.1, 0.5))
-    >>> bool(w[0] > 0), bool(w[1] < 0), g.tolist()      # both facing north: turn apart, no brake
+    >>> z = np.array([0.0, 0.5 + 0j])                       # robot 1 to the image right of 0
+    >>> h = np.full(2, -np.pi / 2)                          # both facing image-up
+    >>> w, g = gyroscopic_steering(z, h, ImageAvoidance(1.0, 1.0, 1.0, 0.1, 0.5))
+    >>> bool(w[0] > 0), bool(w[1] < 0), g.tolist()          # turn apart (world sense), no brake
     (True, True, [1.0, 1.0])
     """
-    n = q.shape[0]
-    omega = np.zeros(n)
-    scale = np.ones(n)
+    n = z.shape[0]
     if n < 2:
-        return omega, scale
-    i, j = neighbour_pairs(q, av.r0)
+        return np.zeros(n), np.ones(n)
+    i, d, r = neighbour_pairs(z, av.r0)  # d = p_i - p_j, seen from i
     if i.size == 0:
-        return omega, scale
-    d = q[i] - q[j]  # q_i - q_j
-    r = np.sqrt(np.einsum("ij,ij->i", d, d))
-    r = np.maximum(r, 1e-9 * av.r0)  # coincident robots: huge, finite push
-    coef = av.eta * (1.0 / r - 1.0 / av.r0) / (r * r * r)
-    # Left normal l = (-cos phi, -sin phi), forward f = (-sin phi, cos phi). The pair term acts
-    # on i with +d and on j with -d. ahead_i = <f_i, q_j - q_i> / r, > 0 when j is in front of i.
-    ci, si = np.cos(phi[i]), np.sin(phi[i])
-    cj, sj = np.cos(phi[j]), np.sin(phi[j])
-    ahead_i = (si * d[:, 0] - ci * d[:, 1]) / r
-    ahead_j = (-sj * d[:, 0] + cj * d[:, 1]) / r
-    lateral_i = -ci * d[:, 0] - si * d[:, 1]
-    lateral_j = cj * d[:, 0] + sj * d[:, 1]
-    term_i = coef * (lateral_i - av.keep_right * r * np.maximum(ahead_i, 0.0))
-    term_j = coef * (lateral_j - av.keep_right * r * np.maximum(ahead_j, 0.0))
-    omega += np.bincount(i, weights=term_i, minlength=n)
-    omega += np.bincount(j, weights=term_j, minlength=n)
-    omega *= av.k_ca
-    omega[np.isnan(omega)] = 0.0
-    # Brake for neighbours in the half-plane ahead.
-    g = np.clip((r - av.stop) / (av.brake - av.stop), 0.0, 1.0)
-    np.minimum.at(scale, i, np.where(ahead_i > 0.0, g, 1.0))
-    np.minimum.at(scale, j, np.where(ahead_j > 0.0, g, 1.0))
+        return np.zeros(n), np.ones(n)
+    if u_conj is None:
+        u_conj = np.exp(-1j * heading)
+    r_min = r.min()
+    if r_min < 1e-9 * av.r0:
+        np.maximum(r, 1e-9 * av.r0, out=r)  # coincident robots: huge, finite push
+    inv_r = 1.0 / r
+    coef = inv_r - 1.0 / av.r0
+    coef *= inv_r * inv_r * inv_r
+    c = u_conj[i] * d
+    front = np.maximum(-c.real, 0.0)  # how far the neighbour is ahead of i (0 if behind)
+    # -k_ca eta sum coef (<l, d> - keep_right front), with <l, d> = -Im c
+    push = front * av.keep_right
+    push += c.imag
+    push *= coef
+    omega = np.bincount(i, weights=push, minlength=n)
+    omega *= -(av.eta * av.k_ca)
+    if not headings_finite:
+        omega[~np.isfinite(omega)] = 0.0
+    scale = np.ones(n)
+    if r_min < av.brake:
+        g = r - av.stop
+        g *= 1.0 / (av.brake - av.stop)  # > 1 beyond brake_m: the 1 in scale wins
+        g[front <= 0.0] = 1.0  # only neighbours ahead brake
+        np.minimum.at(scale, i, g)
+        np.maximum(scale, 0.0, out=scale)  # closer than the stop distance: stand
     return omega, scale

@@ -1,9 +1,10 @@
 """The image-based control law of Sec. III-A/B (eqs. 8-13), in a sign convention that converges.
 
-Everything here is in the **plan** frame (see :mod:`.frames`): image points with ``y`` flipped,
-where angles and turning directions read as in the world. Lengths are image units; the camera
-height ``d`` (known from the drone's altimeter/autopilot) turns them into metres where a
-command needs them.
+Inputs are image-frame (see :mod:`.frames`): points as complex ``x + i y``, headings as image
+angles ``h`` (forward ``e^{ih}``). The paper's quantities (10)-(12) are defined in the plan
+frame, where angles read as in the world; :func:`polar_errors` returns them exactly so, and the
+law itself only needs two frame-free quantities derived below. Lengths are image units; the
+camera height ``d`` (known from the autopilot) turns them into metres where a command needs it.
 
 Why the printed signs diverge, and the convention used
 ------------------------------------------------------
@@ -11,17 +12,25 @@ With ``e = p - p^d``, ``rho = |e|``, ``psi = atan2(-e_x, e_y)`` (eq. 12) is the 
 goal to the robot, so ``alpha = phi - psi`` (eq. 10) is pi when the robot faces its goal. The
 kinematics (8) give ``rho' = v cos(alpha)`` and ``alpha' = omega - (v / rho) sin(alpha)``.
 Eq. (13) as printed, ``v = -kv rho``, ``omega = -kw (alpha - pi)``, steers alpha to pi (facing the
-goal) and then drives *backwards*: ``rho' = -kv rho cos(pi) = +kv rho`` and rho grows
+goal) and then drives *backwards*: ``rho' = -kv rho cos(pi) = +kv rho``, and rho grows
 exponentially. Two conventions are consistent:
 
-* forward (used here): ``v = +kv rho``, ``omega = -kw wrap(alpha - pi)`` -- face the goal, drive on;
-* reverse: ``v = -kv rho``, ``omega = -kw wrap(alpha)`` -- back into the goal.
+* forward (used here): ``v = +kv rho``, ``omega = -kw wrap(alpha - pi)``: face the goal, drive on;
+* reverse: ``v = -kv rho``, ``omega = -kw wrap(alpha)``: back into the goal.
 
-For the forward law, with ``beta = wrap(alpha - pi)``: ``beta' = -kw beta + kv sin(beta)``
-(rho in metres, ``v = kv rho``). Since ``|sin beta| <= |beta|``, beta -> 0 from *every* initial
+For the forward law put ``beta = wrap(alpha - pi)``, the angle from the robot's forward axis to
+its goal (counter-clockwise in the world). With rho in metres and ``v = kv rho``:
+``beta' = -kw beta + kv sin(beta)``. As ``|sin beta| <= |beta|``, beta -> 0 from *every* initial
 heading when ``kw > kv``, after which ``rho' = -kv rho cos(beta) -> -kv rho``: exponential
-convergence at rate kv. Hence the requirement ``k_omega > k_v`` in scenario files.
-Saturation of v keeps ``rho' <= 0`` once ``|beta| < pi/2`` and only slows the approach.
+convergence at rate kv. Hence scenario files require ``k_omega > k_v``. Saturating v keeps
+``rho' <= 0`` once ``|beta| < pi/2`` and only slows the approach.
+
+The mirror, once
+----------------
+Image angles turn the other way from plan/world angles: a plan angle is ``-h - pi/2`` for image
+angle h. So ``alpha_m = phi_m - psi_m = arg(e) - h`` and ``beta = arg(g conj(u))`` with
+``g = p^d - p`` and ``u = e^{ih}``, both image-frame: the image-frame difference already carries
+the mirror's sign flip.
 """
 
 from __future__ import annotations
@@ -46,56 +55,75 @@ class Gains:
     goal_deadband_m: float = 0.02
 
 
-def polar_errors(q: np.ndarray, q_goal: np.ndarray, phi: np.ndarray) -> tuple[np.ndarray, ...]:
-    """``(rho_m, psi_m, alpha_m)`` of eqs. (11), (12), (10), plan frame, shapes (N,2),(N,2),(N,).
+def polar_errors(p: np.ndarray, p_goal: np.ndarray, heading_img: np.ndarray) -> tuple[np.ndarray, ...]:
+    """``(rho_m, psi_m, alpha_m)`` of eqs. (11), (12), (10) in the plan frame (the paper's),
+    from image-frame complex points and image headings, shapes (N,) each.
 
-    ``rho_m = |q - q^d|``, ``psi_m = atan2(-(qx - qx^d), qy - qy^d)``, ``alpha_m = phi_m - psi_m``
-    (wrapped to [-pi, pi)). ``phi_m`` is the robot's plan-frame heading.
+    ``rho_m = |p - p^d|``, ``psi_m = atan2(-(qx - qx^d), qy - qy^d)`` with ``q`` the plan point,
+    ``alpha_m = phi_m - psi_m`` wrapped to [-pi, pi). Since a plan angle is ``-h - pi/2`` for
+    image angle ``h``: ``psi_m = -arg(e) - pi/2`` and ``alpha_m = arg(e) - h``.
 
-    >>> rho, psi, alpha = polar_errors(np.array([[0.0, 1.0]]), np.zeros((1, 2)), np.array([np.pi]))
-    >>> float(rho[0]), float(psi[0]), round(float(abs(alpha[0])), 6)   # north of goal, facing south
-    (1.0, -0.0, 3.141593)
+    >>> rho, psi, alpha = polar_errors(np.array([-1j]), np.zeros(1), np.array([np.pi / 2]))
+    >>> float(rho[0]), round(float(psi[0]), 6), round(float(abs(alpha[0])), 6)  # north of goal, facing it
+    (1.0, 0.0, 3.141593)
     """
-    ex = q[:, 0] - q_goal[:, 0]
-    ey = q[:, 1] - q_goal[:, 1]
-    rho = np.hypot(ex, ey)
-    psi = np.arctan2(-ex, ey)
-    return rho, psi, wrap_angle(phi - psi)
+    e = p - p_goal
+    arg_e = np.angle(e)
+    return np.abs(e), wrap_angle(-arg_e - np.pi / 2), wrap_angle(arg_e - heading_img)
 
 
-def control_law(rho: np.ndarray, alpha: np.ndarray, height_m: float, gains: Gains) -> tuple[np.ndarray, np.ndarray]:
-    """Eq. (13), forward convention: ``v = kv d rho_m``, ``omega = -kw wrap(alpha_m - pi)``.
+def goal_offset(p: np.ndarray, p_goal: np.ndarray, heading_img: np.ndarray,
+                u_conj: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``(rho_m, beta)``: distance to the goal (image units, eq. 11) and
+    ``beta = wrap(alpha_m - pi) = arg((p^d - p) e^{-ih})``, the world-sense angle from the
+    robot's forward axis to its goal; image-frame complex inputs. One complex product and one
+    arctan2 instead of eqs. (10)-(12)'s three angles. ``u_conj = exp(-i h)`` may be passed when
+    the caller has it already."""
+    g = p_goal - p
+    g *= np.exp(-1j * heading_img) if u_conj is None else u_conj  # |u| = 1: rho is unchanged
+    return np.abs(g), np.arctan2(g.imag, g.real)
+
+
+def control_law(rho: np.ndarray, beta: np.ndarray, height_m: float, gains: Gains,
+                parked: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. (13), forward convention: ``v = kv d rho_m``, ``omega = -kw beta`` with
+    ``beta = wrap(alpha_m - pi)`` (:func:`goal_offset`).
 
     ``rho_m`` is in image units, so ``d rho_m`` is the ground distance in metres and ``k_v``
-    keeps its meaning at any flying height. Returns unsaturated ``(v, omega)`` in m/s, rad/s;
-    inside the goal dead-band both are zero.
+    keeps its meaning at any flying height. Returns unsaturated ``(v, omega)`` in m/s and
+    rad/s. Inside the goal dead-band both are zero; robots flagged ``parked`` (stopped there last
+    tick) stay stopped until twice the dead-band. The hysteresis keeps a nonholonomic robot from
+    chattering when its goal twitches behind it (beta near pi demands a full turn).
     """
-    rho_metres = height_m * rho
-    v = gains.k_v * rho_metres
-    omega = -gains.k_omega * wrap_angle(alpha - np.pi)
-    at_goal = rho_metres < gains.goal_deadband_m
-    v[at_goal] = 0.0
-    omega[at_goal] = 0.0
+    v = (gains.k_v * height_m) * rho
+    omega = (-gains.k_omega) * beta
+    band = gains.goal_deadband_m / height_m
+    if rho.min() < 2.0 * band:
+        at_goal = rho < (band if parked is None else np.where(parked, 2.0 * band, band))
+        v[at_goal] = 0.0
+        omega[at_goal] = 0.0
     return v, omega
 
 
 def saturate(v: np.ndarray, omega: np.ndarray, gains: Gains) -> tuple[np.ndarray, np.ndarray]:
-    """Clip ``v`` to [-v_max, v_max] and ``omega`` to [-omega_max, omega_max] (in place)."""
-    np.clip(v, -gains.v_max, gains.v_max, out=v)
-    np.clip(omega, -gains.omega_max, gains.omega_max, out=omega)
+    """Clip ``v`` to [-v_max, v_max] and ``omega`` to [-omega_max, omega_max], in place."""
+    np.minimum(v, gains.v_max, out=v)
+    np.maximum(v, -gains.v_max, out=v)
+    np.minimum(omega, gains.omega_max, out=omega)
+    np.maximum(omega, -gains.omega_max, out=omega)
     return v, omega
 
 
-def heading_from_motion(q_prev: np.ndarray, q_now: np.ndarray, min_step: float) -> np.ndarray:
-    """``phi_m = atan2(-dqx, dqy)`` from the incremental image motion (Sec. III-A), plan frame.
+def heading_from_motion(p_prev: np.ndarray, p_now: np.ndarray, min_step: float) -> np.ndarray:
+    """Image heading ``arg(p_now - p_prev)`` from the incremental image motion (Sec. III-A's
+    ``phi_m = atan2(-dx, dy)``, which is the same direction in the plan frame).
 
-    Returns NaN where the robot moved less than ``min_step`` (image units) or either position is
-    missing: the heading is then unknown, and the controller probes (drives straight, slowly)
-    until it moves enough to be seen. The image motion includes the camera's own motion; pass
-    ``q_prev`` already mapped into the current image when that is known.
+    NaN where the robot moved less than ``min_step`` (image units) or a position is missing:
+    the heading is then unknown and the controller probes (drives straight, slowly) until the
+    robot has moved enough to show it. The image motion includes the camera's own; pass
+    ``p_prev`` already mapped into the current image when that motion is known.
     """
-    d = q_now - q_prev
-    phi = np.arctan2(-d[:, 0], d[:, 1])
-    moved = np.einsum("ij,ij->i", d, d) >= min_step * min_step  # False for NaN
-    phi[~moved] = np.nan
-    return phi
+    d = p_now - p_prev
+    h = np.angle(d)
+    h[~(np.abs(d) >= min_step)] = np.nan
+    return h

@@ -10,15 +10,15 @@ NaN row. Every robot the law cannot command gets v = omega = 0 and a :class:`Hol
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from enum import IntEnum
 
 import numpy as np
 
-from .avoidance import AvoidanceParams, gyroscopic_steering
-from .control import Gains, control_law, polar_errors, saturate
-from .frames import image_heading_to_plan, image_to_plan
-from .homography import desired_homography, fit_similarity, goal_points
+from .avoidance import AvoidanceParams, ImageAvoidance, gyroscopic_steering
+from .control import Gains, control_law, goal_offset, heading_from_motion
+from .homography import as_complex, as_real, desired_similarity_c, fit_similarity_c, goal_points_c, similarity_matrix
 
 
 class Hold(IntEnum):
@@ -65,17 +65,37 @@ class TickResult:
     v: np.ndarray  # (N,) m/s, saturated
     omega: np.ndarray  # (N,) rad/s, saturated, avoidance included
     status: np.ndarray  # (N,) int8 Hold codes
-    goals: np.ndarray  # (N, 2) p^d in the current image (NaN where undefined)
+    goals_c: np.ndarray  # (N,) complex p^d in the current image (NaN where undefined)
     omega_ca: np.ndarray  # (N,) avoidance share of omega (before saturation)
-    rho_m: np.ndarray  # (N,) ground distance to goal in metres (NaN where undefined)
-    H: np.ndarray | None  # fitted H_nonrigid, current -> target image
-    Hd: np.ndarray | None  # desired homography
+    rho_m: np.ndarray  # (N,) ground distance to the goal, metres (NaN where undefined)
+    similarity: tuple[complex, complex]  # fitted H_nonrigid as (A, t); NaN when undefined
+    desired: tuple[complex, complex]  # H^d as (A_d, t_d)
     scale: float  # s of eq. (7); NaN when H is undefined
     used: int  # robots in the fit
 
     @property
+    def H(self) -> np.ndarray | None:
+        """The fitted H_nonrigid (3x3, current -> target image), None when undefined."""
+        A, t = self.similarity
+        return None if A != A else similarity_matrix(A, t)
+
+    @property
+    def Hd(self) -> np.ndarray | None:
+        """The desired homography H^d (3x3), None when undefined."""
+        A, t = self.desired
+        return None if A != A else similarity_matrix(A, t)
+
+    @property
+    def goals(self) -> np.ndarray:
+        """Goals p^d as (N, 2) image points."""
+        return as_real(self.goals_c)
+
+    @property
     def reasons(self) -> list[str]:
         return [REASONS[Hold(c)] for c in self.status]
+
+
+_NAN_PAIR: tuple[complex, complex] = (complex("nan"), complex("nan"))
 
 
 class FormationController:
@@ -88,143 +108,192 @@ class FormationController:
     """
 
     def __init__(self, target: np.ndarray, target_height_m: float, params: ControllerParams | None = None):
-        self.target = np.asarray(target, dtype=float)
-        if self.target.ndim != 2 or self.target.shape[1] != 2:
-            raise ValueError(f"target must have shape (N, 2), got {self.target.shape}")
+        target = np.asarray(target, dtype=float)
+        if target.ndim != 2 or target.shape[1] != 2:
+            raise ValueError(f"target must have shape (N, 2), got {target.shape}")
         if not target_height_m > 0:
             raise ValueError(f"target_height_m must be > 0, got {target_height_m}")
+        self.target = target
         self.target_height_m = float(target_height_m)
         self.params = params or ControllerParams()
-        self.n = self.target.shape[0]
-        self.in_target = np.isfinite(self.target).all(axis=1)
-        # Motion-based heading state, plan frame: last estimate and where it was taken.
-        self._phi = np.full(self.n, np.nan)
-        self._anchor = np.full((self.n, 2), np.nan)
+        if self.params.heading not in ("measured", "motion"):
+            raise ValueError(f"heading must be 'measured' or 'motion', got {self.params.heading!r}")
+        self.n = target.shape[0]
+        self.in_target = np.isfinite(target).all(axis=1)
+        self._all_in_target = bool(self.in_target.all())
+        self._target_c = as_complex(np.where(self.in_target[:, None], target, np.nan))
+        # Last heading estimate (image angle) and where it was taken, for motion-based headings.
+        self._heading = np.full(self.n, np.nan)
+        self._turn: tuple | None = None
+        self._parked = np.zeros(self.n, dtype=bool)  # stopped at the goal last tick
+        self._anchor = np.full(self.n, np.nan, dtype=complex)
         self._scaled_for: float | None = None
-        self._target_scaled = self.target
+        self._target_scaled = self._target_c
+        self._target_mean: complex | None = None
+        self._avoid_for: float | None = None
+        self._avoid_image: ImageAvoidance | None = None
 
-    def _target_at(self, height_m: float) -> np.ndarray:
+    def target_at(self, height_m: float) -> np.ndarray:
+        """The target (complex image points) as it would look from ``height_m``."""
         if height_m != self._scaled_for:
-            self._target_scaled = self.target * (self.target_height_m / height_m)
+            self._target_scaled = self._target_c * (self.target_height_m / height_m)
+            self._target_mean = complex(self._target_scaled.mean()) if self._all_in_target else None
             self._scaled_for = height_m
         return self._target_scaled
 
-    def _held(self, status: np.ndarray, H=None, Hd=None, scale=np.nan, used=0, goals=None) -> TickResult:
+    def _avoidance_at(self, height_m: float) -> ImageAvoidance:
+        if height_m != self._avoid_for:
+            self._avoid_image = self.params.avoidance.in_image_units(height_m)
+            self._avoid_for = height_m
+        return self._avoid_image
+
+    def _held(self, status: np.ndarray, used: int) -> TickResult:
         n = self.n
-        return TickResult(np.zeros(n), np.zeros(n), status, goals if goals is not None else np.full((n, 2), np.nan),
-                          np.zeros(n), np.full(n, np.nan), H, Hd, scale, used)
+        return TickResult(np.zeros(n), np.zeros(n), status, np.full(n, np.nan, dtype=complex), np.zeros(n),
+                          np.full(n, np.nan), _NAN_PAIR, _NAN_PAIR, float("nan"), used)
 
     def tick(self, points: np.ndarray, height_m: float, heading_img: np.ndarray | None = None,
              dt: float = 0.0) -> TickResult:
         """One frame. ``points`` (N, 2) calibrated image points (NaN: not detected);
         ``heading_img`` (N,) image-frame headings (NaN: not measured) or None; ``height_m`` the
         camera height above the robots' plane; ``dt`` seconds since the previous tick (used to
-        propagate motion-estimated headings by the commanded turn rate)."""
+        dead-reckon motion-estimated headings by the commanded turn rate)."""
         n = self.n
-        p = np.asarray(points, dtype=float)
+        p = np.ascontiguousarray(points, dtype=np.float64)
         if p.shape != (n, 2):
             raise ValueError(f"points must have shape ({n}, 2), got {p.shape}")
         if not height_m > 0:
             raise ValueError(f"height_m must be > 0, got {height_m}")
-        detected = np.isfinite(p).all(axis=1)
-        usable = detected & self.in_target
-        status = np.full(n, Hold.NOT_DETECTED, dtype=np.int8)
-        status[detected & ~self.in_target] = Hold.NOT_IN_TARGET
-        all_usable = bool(usable.all())
-        idx = None if all_usable else np.flatnonzero(usable)
-        target = self._target_at(height_m)
-        pu = p if all_usable else p[idx]
-        tu = target if all_usable else target[idx]
-        m = pu.shape[0]
-        if m < 2:
-            status[usable] = Hold.TOO_FEW
-            return self._held(status, used=m)
-        H, _ = fit_similarity(pu, tu)
-        if H is None:
-            status[usable] = Hold.DEGENERATE
-            return self._held(status, used=m)
-        Hd, s = desired_homography(H, center=pu.sum(axis=0) / m)
-        goals = np.full((n, 2), np.nan)
-        goals[self.in_target] = goal_points(Hd, target[self.in_target])
+        z_all = p.view(np.complex128).reshape(n)
+        target = self.target_at(height_m)
+        # Fast path: every robot detected and in the target (one reduction tells).
+        total = z_all.sum()
+        all_usable = self._all_in_target and math.isfinite(total.real) and math.isfinite(total.imag)
+        if all_usable:
+            idx = None
+            z, w = z_all, target
+        else:
+            detected = np.isfinite(z_all)
+            usable = detected & self.in_target
+            status = np.full(n, Hold.NOT_DETECTED, dtype=np.int8)
+            status[detected & ~self.in_target] = Hold.NOT_IN_TARGET
+            idx = np.flatnonzero(usable)
+            z, w = z_all[idx], target[idx]
+        m = z.shape[0]
+        z_mean = complex(total) / m if idx is None else None
+        w_mean = self._target_mean if idx is None else None
+        if m < 2 or (A := fit_similarity_c(z, w, z_mean, w_mean))[0] != A[0]:
+            reason = Hold.TOO_FEW if m < 2 else Hold.DEGENERATE
+            if idx is None:
+                status = np.full(n, reason, dtype=np.int8)
+            else:
+                status[idx] = reason
+            return self._held(status, m)
+        A, t, _ = A
+        Ad, td, s = desired_similarity_c(A, t, z_mean if idx is None else complex(z.sum()) / m)
+        goals_all = goal_points_c(Ad, td, target)  # NaN for robots absent from the target
+        goals = goals_all if idx is None else goals_all[idx]
 
-        q = image_to_plan(pu)
-        q_goal = image_to_plan(goals if all_usable else goals[idx])
-        phi = self._headings(q, heading_img, idx, height_m)
-        rho, _, alpha = polar_errors(q, q_goal, phi)
+        heading, all_known = self._headings(z, heading_img, idx, height_m)
+        u_conj = np.exp(-1j * heading)
+        rho, beta = goal_offset(z, goals, heading, u_conj)
+        if not all_known:
+            unknown = np.isnan(heading)
+            rho[unknown] = np.abs(goals[unknown] - z[unknown])
+            beta[unknown] = 0.0
         gains = self.params.gains
-        v, omega = control_law(rho, alpha, height_m, gains)
-        code = np.where(v > 0.0, Hold.ACTIVE, Hold.AT_GOAL).astype(np.int8)
-        unknown = np.isnan(phi)
-        if unknown.any():
-            v[unknown] = np.minimum(v[unknown], self.params.probe_speed)
-            omega[unknown] = 0.0
+        v, omega = control_law(rho, beta, height_m, gains, self._parked if idx is None else self._parked[idx])
+        code = (v <= 0.0).view(np.int8)  # Hold.ACTIVE = 0, Hold.AT_GOAL = 1
+        if not all_known:
+            # Heading unknown: drive straight and slowly so the motion reveals it.
+            np.minimum(v, self.params.probe_speed, out=v, where=unknown)
             code[unknown & (v > 0.0)] = Hold.PROBING
 
-        omega_ca = np.zeros(m)
-        av = self.params.avoidance
-        if av.enabled:
-            omega_ca, v_scale = gyroscopic_steering(q, phi, av.in_image_units(height_m))
+        if self.params.avoidance.enabled:
+            omega_ca, v_scale = gyroscopic_steering(z, heading, self._avoidance_at(height_m), u_conj, all_known)
             omega += omega_ca
             v *= v_scale
-        saturate(v, omega, gains)
-        self._propagate(omega, dt, idx)
-
-        if all_usable:
-            status = code
-            rho_full, ca_full, v_full, w_full = rho * height_m, omega_ca, v, omega
         else:
-            status[idx] = code
-            v_full, w_full, ca_full = np.zeros(n), np.zeros(n), np.zeros(n)
-            rho_full = np.full(n, np.nan)
-            v_full[idx], w_full[idx], ca_full[idx], rho_full[idx] = v, omega, omega_ca, rho * height_m
-        return TickResult(v_full, w_full, status, goals, ca_full, rho_full, H, Hd, s, m)
+            omega_ca = np.zeros(m)
+        # v >= 0 by construction (forward law, brake scale in [0, 1]): only the upper limit binds.
+        np.minimum(v, gains.v_max, out=v)
+        np.minimum(omega, gains.omega_max, out=omega)
+        np.maximum(omega, -gains.omega_max, out=omega)
+        self._turn = (omega, dt, idx)  # dead-reckoning of stored headings, applied when needed
+        if idx is None:
+            self._parked = code == Hold.AT_GOAL
+        else:
+            self._parked[:] = False
+            self._parked[idx] = code == Hold.AT_GOAL
+        rho *= height_m
 
-    def _headings(self, q: np.ndarray, heading_img: np.ndarray | None, idx, height_m: float) -> np.ndarray:
-        """Plan-frame heading of each usable robot: measured where the detector gave one, else
-        the motion estimate (NaN until the robot has moved ``motion_min_step_m``)."""
+        if idx is None:
+            return TickResult(v, omega, code, goals_all, omega_ca, rho, (A, t), (Ad, td), s, m)
+        status[idx] = code
+        v_full, w_full, ca_full = np.zeros(n), np.zeros(n), np.zeros(n)
+        rho_full = np.full(n, np.nan)
+        v_full[idx], w_full[idx], ca_full[idx], rho_full[idx] = v, omega, omega_ca, rho
+        return TickResult(v_full, w_full, status, goals_all, ca_full, rho_full, (A, t), (Ad, td), s, m)
+
+    def _headings(self, z: np.ndarray, heading_img: np.ndarray | None, idx, height_m: float) -> tuple[np.ndarray, bool]:
+        """Image heading of each usable robot: measured where the detector gave one, else the
+        motion estimate (NaN until the robot has moved ``motion_min_step_m``); and whether all
+        are known."""
         sel = slice(None) if idx is None else idx
         if self.params.heading == "measured" and heading_img is not None:
-            h = np.asarray(heading_img, dtype=float)
-            phi = image_heading_to_plan(h if idx is None else h[idx])
-            seen = ~np.isnan(phi)
-            if seen.all():
+            h = np.asarray(heading_img, dtype=np.float64)
+            if idx is not None:
+                h = h[idx]
+            if math.isfinite(h.sum()):
                 # Remember it: a later frame without a heading starts from here.
-                self._phi[sel] = phi
-                self._anchor[sel] = q
-                return phi
+                if idx is None:
+                    self._heading = h.copy()
+                    self._anchor = z.copy()
+                else:
+                    self._apply_turn()  # robots not seen now keep their dead-reckoned heading
+                    self._heading[idx] = h
+                    self._anchor[idx] = z
+                self._turn = None
+                return h, True
+            seen = np.isfinite(h)
         else:
-            phi = np.full(q.shape[0], np.nan)
-            seen = np.zeros(q.shape[0], dtype=bool)
-        est = self._motion_update(q, sel, height_m)
-        phi = np.where(seen, phi, est)
-        self._phi[sel] = phi
+            h = np.full(z.shape[0], np.nan)
+            seen = np.zeros(z.shape[0], dtype=bool)
+        self._apply_turn()
+        est = self._motion_update(z, sel, height_m)
+        h = np.where(seen, h, est)
+        self._heading[sel] = h
         if seen.any():
             anchor = self._anchor[sel]
-            anchor[seen] = q[seen]
+            anchor[seen] = z[seen]
             self._anchor[sel] = anchor
-        return phi
+        return h, bool(np.isfinite(h).all())
 
-    def _motion_update(self, q: np.ndarray, sel, height_m: float) -> np.ndarray:
-        """Heading ``atan2(-dqx, dqy)`` (Sec. III-A) from the displacement since a per-robot
-        anchor, refreshed once it exceeds the minimum step: slow robots still accumulate a
-        measurable step, and between fixes the last estimate is dead-reckoned by the commanded
-        turn rate. The image motion includes the camera's; it averages out as the robot drives,
-        and marker headings (``heading = "measured"``) avoid the issue altogether."""
+    def _motion_update(self, z: np.ndarray, sel, height_m: float) -> np.ndarray:
+        """Heading from the displacement since a per-robot anchor (``heading_from_motion``),
+        refreshed once it exceeds the minimum step: slow robots still accumulate a measurable
+        step, and between fixes the last estimate is dead-reckoned by the commanded turn rate.
+        The image motion includes the camera's; it matters little while the robot drives
+        faster than the image drifts, and marker headings (``heading = "measured"``) avoid it."""
         anchor = self._anchor[sel]
-        d = q - anchor
-        min_step = self.params.motion_min_step_m / height_m
-        moved = np.einsum("ij,ij->i", d, d) >= min_step * min_step  # False where no anchor yet
-        fresh = np.isnan(anchor[:, 0])
-        phi = self._phi[sel]
-        phi[moved] = np.arctan2(-d[moved, 0], d[moved, 1])
-        anchor[moved | fresh] = q[moved | fresh]
+        fix = heading_from_motion(anchor, z, self.params.motion_min_step_m / height_m)
+        moved = ~np.isnan(fix)
+        h = self._heading[sel]
+        h = np.where(moved, fix, h)
+        renew = moved | np.isnan(anchor)
+        anchor[renew] = z[renew]
         self._anchor[sel] = anchor
-        return phi
+        return h
 
-    def _propagate(self, omega: np.ndarray, dt: float, idx) -> None:
-        """Dead-reckon the stored headings by the commanded turn rate until the next fix."""
+    def _apply_turn(self) -> None:
+        """Dead-reckon the stored headings by the last commanded turn rate (lazily, only when a
+        frame lacks headings). World counter-clockwise is clockwise in the mirrored image."""
+        if self._turn is None:
+            return
+        omega, dt, idx = self._turn
+        self._turn = None
         if dt > 0.0:
             if idx is None:
-                self._phi += omega * dt
+                self._heading = self._heading - omega * dt
             else:
-                self._phi[idx] += omega * dt
+                self._heading[idx] -= omega * dt

@@ -10,8 +10,11 @@ Three frames appear, and each function in the core says which one it works in:
 * **plan** — the image with its ``y`` axis flipped: ``q = (x, -y)``. A camera looking straight
   down sees the ground mirrored in image coordinates (pitfall 2 of the design card); in the plan
   frame it is a rotated, scaled copy of the world with the same handedness, so angles, turning
-  directions and the unicycle model (8) read as in the world. The control law (10)-(13) and the
-  avoidance term (14)-(16) are evaluated here.
+  directions and the unicycle model (8) read as in the world. The paper's ``rho_m, psi_m,
+  alpha_m`` (10)-(12) are defined here; the controller evaluates the law (13) and the avoidance
+  term (14)-(16) from image-frame inputs through the identities derived in :mod:`.control` and
+  :mod:`.avoidance` (a plan angle is ``-h - pi/2`` for image angle ``h``), which saves the
+  conversions on the hot path.
 * **world** — metres, ``x``/``y`` in the ground plane, ``z`` up (seen only by the simulator).
   A robot's heading ``phi`` is the paper's: the angle from the world ``+y`` axis to the robot's
   forward axis, counter-clockwise, so forward is ``(-sin phi, cos phi)`` (eq. 8).
@@ -48,7 +51,7 @@ def image_heading_to_plan(heading_img: np.ndarray) -> np.ndarray:
     Forward in the image is ``(cos h, sin h)``; in the plan frame ``(cos h, -sin h)``;
     ``phi_m = atan2(-fx, fy) = atan2(-cos h, -sin h)``.
 
-    >>> round(float(image_heading_to_plan(np.float64(-np.pi / 2))), 6)  # image "up" is plan +y
+    >>> abs(round(float(image_heading_to_plan(np.float64(-np.pi / 2))), 6))  # image "up" is plan +y
     0.0
     """
     return np.arctan2(-np.cos(heading_img), -np.sin(heading_img))
