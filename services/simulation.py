@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from skyherd.sim.camera import CameraPose
+from skyherd.sim.camera import CameraPose, project
 from skyherd.sim.detection import detect
 from skyherd.sim.kinematics import pairwise_min_distance, step_unicycle
 from skyherd.sim.scenario import Scenario, World
@@ -20,7 +20,7 @@ from skyherd.sim.scenario import Scenario, World
 from .core.avoidance import AvoidanceParams
 from .core.control import Gains
 from .core.formation import ControllerParams, FormationController, Hold
-from .core.homography import as_real, pairwise_homographies, rigid_alignment_rms
+from .core.homography import as_complex, as_real, fit_similarity_c, pairwise_homographies, rigid_alignment_rms
 
 # Pairwise homographies are recorded (for plots) only up to this many robots: N(N-1)/2 grows fast.
 PAIRWISE_RECORD_MAX: int = 20
@@ -113,6 +113,16 @@ def count_collisions(pose_trace: np.ndarray, radius: float) -> int:
     return onsets
 
 
+_PROBE = np.array([[0.0, 0.0], [1.0, 0.0]])
+
+
+def frame_motion(prev: CameraPose, now: CameraPose) -> tuple[complex, complex]:
+    """The image motion ``p_now = A p_prev + t`` a planar camera move causes (what a drone's
+    reported pose gives the controller): exact from two ground points."""
+    A, t, _ = fit_similarity_c(as_complex(project(_PROBE, prev)), as_complex(project(_PROBE, now)))
+    return A, t
+
+
 def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = None,
              progress: bool = False, record_pairwise: bool = True) -> SimResult:
     """Run ``sc`` closed-loop for its duration; ``avoidance`` overrides the scenario's switch."""
@@ -133,11 +143,15 @@ def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = Non
 
         bar = tqdm(total=steps, unit="step", desc=f"simulate {sc.name}", leave=False, mininterval=0.25)
     t0 = time.perf_counter()
+    known_motion = sc.controller.camera_motion == "known"
+    prev_cam: CameraPose | None = None
     for k in range(steps):
         t = k * dt
         cam: CameraPose = world.camera_pose(t)
         points, heading = detect(pose, cam, world.intrinsics, world.noise, rng)
-        res = ctl.tick(points, cam.height, heading, dt)
+        motion = frame_motion(prev_cam, cam) if known_motion and prev_cam is not None else None
+        res = ctl.tick(points, cam.height, heading, dt, motion)
+        prev_cam = cam
         tr.t.append(t)
         tr.pose.append(pose)
         tr.camera.append((cam.x, cam.y, cam.yaw))

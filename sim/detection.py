@@ -57,3 +57,9 @@ def detect(world_pose: np.ndarray, cam: CameraPose, intr: Intrinsics, noise: Det
     points[~visible] = np.nan
     heading[~visible] = np.nan
     return points, heading
+
+
+def ideal(world_pose: np.ndarray, cam: CameraPose) -> tuple[np.ndarray, np.ndarray]:
+    """A perfect detector: every robot's calibrated image point and image heading, no view
+    limits. ``world_pose`` (N, 3) -> ((N, 2), (N,))."""
+    return project(world_pose[:, :2], cam), heading_to_image(world_pose[:, 2], cam)

@@ -87,6 +87,7 @@ class ControllerSpec(_Spec):
     omega_max_rps: Pos = 3.0
     goal_deadband_m: NonNeg = 0.02
     heading: Literal["measured", "motion"] = "measured"
+    camera_motion: Literal["unknown", "known"] = "unknown"
     rate_hz: Annotated[float, msgspec.Meta(gt=0, le=1000)] = 30.0
 
 
@@ -166,9 +167,7 @@ def parse(data: bytes, source: str) -> Scenario:
 def _explain(msg: str) -> str:
     """msgspec's 'Expected `float` > 0.0 - at `$.camera.height_m`' -> 'key camera.height_m: ...'."""
     m = re.match(r"(?P<what>.*) - at `\$\.?(?P<path>[^`]*)`$", msg)
-    if not m:
-        return msg
-    what, path = m["what"], m["path"]
+    what, path = (m["what"], m["path"]) if m else (msg, "")
     unknown = re.match(r"Object contains unknown field `(?P<key>[^`]+)`", what)
     if unknown:
         key = f"{path}.{unknown['key']}" if path else unknown["key"]
@@ -178,6 +177,8 @@ def _explain(msg: str) -> str:
     if missing:
         key = f"{path}.{missing['key']}" if path else missing["key"]
         return f"missing required key `{key}`"
+    if not path:
+        return what
     return f"key `{path}`: {what.replace('Expected', 'expected')}"
 
 

@@ -19,8 +19,9 @@ class Trajectory:
     * static: at ``center``.
     * circle: radius ``radius_m`` about ``center`` at ``speed_mps`` along the path, starting at
       angle ``phase_deg``, counter-clockwise (``clockwise`` flips it).
-    * spiral: radius grows linearly from ``radius_m`` to ``radius_end_m`` over ``duration_s``
-      while moving at ``speed_mps`` tangentially (closed form: theta = v/k ln(r(t)/r0)).
+    * spiral: radius grows linearly (rate k) from ``radius_m`` to ``radius_end_m`` over
+      ``duration_s`` at ``speed_mps`` along the path: tangential speed ``v = sqrt(speed^2 - k^2)``,
+      closed form ``theta = v/k ln(r(t)/r0)``; afterwards it keeps circling at ``radius_end_m``.
     * waypoints: straight legs through ``waypoints`` at ``speed_mps``; loops if ``loop``.
     """
 
@@ -60,10 +61,11 @@ class Trajectory:
         if self.kind == "spiral":
             k = (self.radius_end_m - self.radius_m) / self.duration_s
             r = max(self.radius_m + k * min(t, self.duration_s), 1e-9)
+            v_t = np.sqrt(max(self.speed_mps**2 - k * k, 0.0))
             if abs(k) < 1e-12:
-                theta = self.speed_mps * t / self.radius_m
+                theta = v_t * t / self.radius_m
             else:
-                theta = self.speed_mps / k * np.log(r / self.radius_m)
+                theta = v_t / k * np.log(r / self.radius_m)
                 theta += max(t - self.duration_s, 0.0) * self.speed_mps / r  # keeps circling after
             theta = phase + sign * theta
             return cx + r * np.cos(theta), cy + r * np.sin(theta), theta + sign * np.pi / 2

@@ -160,7 +160,7 @@ def gyroscopic_steering(z: np.ndarray, heading: np.ndarray, av: ImageAvoidance,
     if r_min < av.brake:
         g = r - av.stop
         g *= 1.0 / (av.brake - av.stop)  # > 1 beyond brake_m: the 1 in scale wins
-        g[front <= 0.0] = 1.0  # only neighbours ahead brake
+        g[~(front > 0.0)] = 1.0  # only neighbours ahead brake (NaN heading: none)
         np.minimum.at(scale, i, g)
         np.maximum(scale, 0.0, out=scale)  # closer than the stop distance: stand
     return omega, scale

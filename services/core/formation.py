@@ -153,12 +153,21 @@ class FormationController:
                           np.full(n, np.nan), _NAN_PAIR, _NAN_PAIR, float("nan"), used)
 
     def tick(self, points: np.ndarray, height_m: float, heading_img: np.ndarray | None = None,
-             dt: float = 0.0) -> TickResult:
+             dt: float = 0.0, frame_motion: tuple[complex, complex] | None = None) -> TickResult:
         """One frame. ``points`` (N, 2) calibrated image points (NaN: not detected);
         ``heading_img`` (N,) image-frame headings (NaN: not measured) or None; ``height_m`` the
         camera height above the robots' plane; ``dt`` seconds since the previous tick (used to
-        dead-reckon motion-estimated headings by the commanded turn rate)."""
+        dead-reckon motion-estimated headings by the commanded turn rate).
+
+        ``frame_motion`` ``(A, t)``: where the camera's own motion since the previous frame moved
+        the image, ``p_now = A p_prev + t`` (complex), when the drone's pose tells it. Headings
+        estimated from image motion need it whenever the camera turns or moves about as fast as
+        the robots; the law itself never does (it is invariant to the camera's planar pose)."""
         n = self.n
+        if frame_motion is not None:
+            A_f, t_f = frame_motion
+            self._anchor = A_f * self._anchor + t_f
+            self._heading = self._heading + np.angle(A_f)  # image headings turn with the image
         p = np.ascontiguousarray(points, dtype=np.float64)
         if p.shape != (n, 2):
             raise ValueError(f"points must have shape ({n}, 2), got {p.shape}")

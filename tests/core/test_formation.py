@@ -1,0 +1,118 @@
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from skyherd.services.core.avoidance import AvoidanceParams
+from skyherd.services.core.formation import ControllerParams, FormationController, Hold
+from skyherd.sim.camera import CameraPose, project
+
+from skyherd.sim.detection import ideal as see
+
+TARGET_WORLD = np.array([[-10.0, -8.0], [-10.0, -3.0], [-5.0, -8.0], [-5.0, -3.0], [-7.5, -1.0]])
+TARGET_CAM = CameraPose(-7.5, -5.5, 0.5, 20.0)
+
+
+def controller(avoid: bool = True, **kw) -> FormationController:
+    params = ControllerParams(avoidance=AvoidanceParams(enabled=avoid), **kw)
+    return FormationController(project(TARGET_WORLD, TARGET_CAM), TARGET_CAM.height, params)
+
+
+@pytest.mark.parametrize("avoid", [False, True])
+def test_commands_invariant_to_camera_planar_pose(avoid, rng):
+    pose = np.column_stack([rng.uniform(-12, -3, (5, 2)), rng.uniform(-np.pi, np.pi, 5)])
+    pose[1, :2] = pose[0, :2] + [0.9, 0.4]  # a close pair, so the avoidance term is active
+    outs = []
+    for cam in [CameraPose(-7, -6, 0.0, 20.0), CameraPose(-4, -3, 2.5, 20.0), CameraPose(-9, -8, -1.2, 20.0)]:
+        z, h = see(pose, cam)
+        res = controller(avoid).tick(z, cam.height, h)
+        assert (res.status == Hold.ACTIVE).all()
+        outs.append((res.v, res.omega))
+    for v, w in outs[1:]:
+        assert_allclose(v, outs[0][0], rtol=1e-9, atol=1e-12)
+        assert_allclose(w, outs[0][1], rtol=1e-9, atol=1e-12)
+    if avoid:
+        assert np.any(controller(True).tick(*see(pose, CameraPose(0, 0, 0, 20))[:1], 20.0,
+                                            see(pose, CameraPose(0, 0, 0, 20))[1]).omega_ca != 0)
+
+
+def test_in_formation_means_no_motion():
+    """Robots exactly in the target formation, anywhere and rotated, seen by any camera."""
+    c, s = np.cos(0.8), np.sin(0.8)
+    world = TARGET_WORLD @ np.array([[c, -s], [s, c]]).T + [3.0, -2.0]
+    pose = np.column_stack([world, np.zeros(5)])
+    z, h = see(pose, CameraPose(-5, -4, 1.0, 20.0))
+    res = controller().tick(z, 20.0, h)
+    assert_allclose(res.v, 0, atol=1e-9)
+    assert res.scale == pytest.approx(1.0)
+    assert_allclose(res.rho_m, 0, atol=1e-9)
+
+
+def test_target_taken_at_another_height_keeps_true_size():
+    """The target photo is from 20 m; flying at 35 m the formation must still be 5 m wide."""
+    pose = np.column_stack([TARGET_WORLD, np.zeros(5)])
+    z, h = see(pose, CameraPose(-6, -5, 0.3, 35.0))
+    res = controller().tick(z, 35.0, h)
+    assert_allclose(res.rho_m, 0, atol=1e-9)  # already at its true size: nowhere to go
+    assert res.scale == pytest.approx(1.0)
+
+
+def _frame(n_missing: int = 0):
+    pose = np.column_stack([TARGET_WORLD + [[1, 0.5], [0, 1], [0.5, 0], [-1, 0], [0, -1]], np.zeros(5)])
+    z, h = see(pose, TARGET_CAM)
+    return z, h
+
+
+@pytest.mark.parametrize("case", ["none_visible", "one_visible", "coincident", "nan_and_inf", "absent_from_target"])
+def test_degenerate_inputs_hold_with_reason_and_never_raise(case):
+    ctl = controller()
+    z, h = _frame()
+    if case == "none_visible":
+        z[:] = np.nan
+        expect = {i: Hold.NOT_DETECTED for i in range(5)}
+    elif case == "one_visible":
+        z[1:] = np.nan
+        expect = {0: Hold.TOO_FEW, 1: Hold.NOT_DETECTED}
+    elif case == "coincident":
+        z[:] = z[0]
+        expect = {i: Hold.DEGENERATE for i in range(5)}
+    elif case == "nan_and_inf":
+        z[0, 0] = np.nan
+        z[1, 1] = np.inf
+        h[2] = np.nan
+        expect = {0: Hold.NOT_DETECTED, 1: Hold.NOT_DETECTED, 3: Hold.ACTIVE}
+    else:
+        target = project(TARGET_WORLD, TARGET_CAM)
+        target[4] = np.nan
+        ctl = FormationController(target, 20.0)
+        expect = {4: Hold.NOT_IN_TARGET, 0: Hold.ACTIVE}
+    res = ctl.tick(z, 20.0, h)
+    for i, code in expect.items():
+        assert res.status[i] == code, (i, res.reasons[i])
+        if code >= Hold.NOT_DETECTED:
+            assert res.v[i] == 0 and res.omega[i] == 0
+    assert np.isfinite(res.v).all() and np.isfinite(res.omega).all()
+    assert all(isinstance(r, str) and r for r in res.reasons)
+
+
+def test_missing_heading_probes_then_estimates_from_motion():
+    from skyherd.sim.kinematics import step_unicycle
+
+    ctl = controller(heading="motion")
+    pose = np.column_stack([TARGET_WORLD + [[2, 0], [0, 2], [-2, 0], [0, -2], [1, 1]], np.full(5, 0.4)])
+    cam = TARGET_CAM
+    z, _ = see(pose, cam)
+    res = ctl.tick(z, cam.height, None, 0.1)
+    assert (res.status == Hold.PROBING).all()
+    assert (res.v <= ctl.params.probe_speed + 1e-12).all() and (res.omega == 0).all()
+    for _ in range(20):  # 2 s at the probe speed: 0.2 m, more than the 5 cm minimum step
+        pose = step_unicycle(pose, res.v, res.omega, 0.1)
+        res = ctl.tick(see(pose, cam)[0], cam.height, None, 0.1)
+    assert (res.status == Hold.ACTIVE).all()
+
+
+def test_bad_shapes_raise_clear_errors():
+    ctl = controller()
+    with pytest.raises(ValueError, match="shape"):
+        ctl.tick(np.zeros((3, 2)), 20.0)
+    with pytest.raises(ValueError, match="height_m"):
+        ctl.tick(np.zeros((5, 2)), 0.0)

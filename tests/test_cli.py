@@ -1,0 +1,56 @@
+"""The real ``skyherd`` program, run as a subprocess."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+
+def run(*args: str, check: bool = True) -> subprocess.CompletedProcess:
+    proc = subprocess.run([sys.executable, "-m", "skyherd.services.cli", *args], capture_output=True, text=True,
+                          timeout=300)
+    if check:
+        assert proc.returncode == 0, proc.stderr
+    return proc
+
+
+def test_simulate_json_reports_the_documented_keys():
+    out = json.loads(run("simulate", "fig5", "--json").stdout)
+    for key in ("formation_error_m", "converged_s", "min_distance_m", "collisions", "robots", "sim_s", "wall_s"):
+        assert key in out
+    assert out["robots"] == 4 and out["collisions"] == 0 and out["converged_s"] is not None
+    assert out["formation_error_m"] < 0.1
+
+
+def test_simulate_table_and_no_avoidance_flag():
+    text = run("simulate", "square20", "--no-avoidance").stdout
+    assert "avoidance off" in text and "collisions" in text
+
+
+def test_simulate_plot_writes_a_png(tmp_path):
+    path = tmp_path / "fig.png"
+    run("simulate", "fig5", "--plot", str(path), "--json")
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 50_000
+
+
+def test_bad_scenario_gets_a_clear_error_and_exit_2(tmp_path):
+    proc = run("simulate", "nope", check=False)
+    assert proc.returncode == 2 and "built-in ones are fig5, fig6, square20" in proc.stderr
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "x"\n[robots]\nposes = [[0.0, 0.0, 0.0], [1.0, 1.0, 0.0]]\nfooprint = 1\n')
+    proc = run("simulate", str(bad), check=False)
+    assert proc.returncode == 2 and "bad.toml" in proc.stderr and "robots.fooprint" in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_bench_controller_json_rows():
+    rows = json.loads(run("bench", "controller", "--json").stdout)
+    assert [r["robots"] for r in rows] == [4, 20, 100, 1000]
+    for r in rows:
+        assert r["tick_us"] > 0 and r["cv2_us"] > 0
+        assert r["ratio"] == pytest.approx(r["tick_us"] / r["cv2_us"], rel=0.5)
+
+
+def test_scenarios_lists_builtins():
+    assert run("scenarios").stdout.split()[::1].count("fig5") == 1

@@ -1,0 +1,79 @@
+"""The paper's three experiments, reproduced closed-loop (Sec. IV, Figs. 5-6)."""
+
+import msgspec
+import numpy as np
+import pytest
+
+from skyherd.services.simulation import converged_time, count_collisions, simulate
+from skyherd.sim.scenario import load
+
+
+@pytest.mark.parametrize("name", ["fig5", "fig6", "square20"])
+def test_scenarios_converge_without_collision(name):
+    sc = load(name)
+    res = simulate(sc)
+    assert res.formation_error_m < sc.metrics.tolerance_m
+    assert res.converged_s is not None and res.converged_s < 0.8 * sc.duration_s
+    assert res.collisions == 0
+    assert res.min_distance_m > sc.avoidance.safety_radius_m
+    # The formation error fell by orders of magnitude from where it started.
+    assert res.trace.formation_error[0] > 20 * res.formation_error_m
+    # Pairwise homographies converge to H^d (Fig. 5, bottom row).
+    pw = np.asarray(res.trace.pairwise)
+    hd = np.asarray(res.trace.hd)
+    assert np.nanmax(np.abs(pw[-1] - hd[-1])) < 0.02
+    assert np.nanmax(np.abs(pw[0] - hd[0])) > 0.1
+
+
+def test_square20_avoidance_keeps_the_safety_radius_where_none_comes_closer():
+    sc = load("square20")
+    with_ca = simulate(sc, avoidance=True)
+    without = simulate(sc, avoidance=False)
+    r = sc.avoidance.safety_radius_m
+    assert with_ca.min_distance_m > r
+    assert without.min_distance_m < r
+    assert without.collisions > with_ca.collisions == 0
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_square20_other_random_placements(seed):
+    res = simulate(load("square20"), seed=seed, record_pairwise=False)
+    assert res.converged_s is not None and res.collisions == 0
+    assert res.min_distance_m > 0.8
+
+
+def test_fig5_converges_under_detection_noise_and_dropouts():
+    sc = load("fig5")
+    noisy = msgspec.structs.replace(sc, noise=msgspec.structs.replace(sc.noise, pixel_std=0.5, heading_std_deg=2.0,
+                                                                      dropout=0.1))
+    res = simulate(noisy)
+    assert res.formation_error_m < sc.metrics.tolerance_m and res.collisions == 0
+
+
+@pytest.mark.parametrize("name", ["fig5", "fig6"])
+def test_headings_from_image_motion_with_the_drones_reported_motion(name):
+    sc = load(name)
+    c = msgspec.structs.replace(sc.controller, heading="motion", camera_motion="known")
+    res = simulate(msgspec.structs.replace(sc, controller=c))
+    assert res.formation_error_m < sc.metrics.tolerance_m and res.collisions == 0
+
+
+def test_headings_from_image_motion_with_a_static_camera():
+    sc = load("fig5")
+    static = msgspec.structs.replace(sc, trajectory=msgspec.structs.replace(sc.trajectory, kind="static"),
+                                     controller=msgspec.structs.replace(sc.controller, heading="motion"))
+    res = simulate(static)
+    assert res.formation_error_m < sc.metrics.tolerance_m
+
+
+def test_convergence_time_and_collision_counting():
+    t = np.arange(6.0)
+    assert converged_time(t, np.array([5, 3, 0.05, 0.2, 0.05, 0.01]), 0.1) == 4.0
+    assert converged_time(t, np.array([5, 3, 0.05, 0.2, 0.05, 0.3]), 0.1) is None
+    # Two robots touch twice (two separate contacts), a third never.
+    x = np.array([3, 0.5, 0.4, 3, 0.5, 3])
+    poses = np.zeros((6, 3, 3))
+    poses[:, 1, 0] = x
+    poses[:, 2, 0] = 10
+    assert count_collisions(poses, radius=0.3) == 2
+
