@@ -40,7 +40,6 @@ meaning at any flying height: :meth:`AvoidanceParams.in_image_units`.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -86,14 +85,6 @@ class ImageAvoidance:
     keep_right: float = 0.3
 
 
-@lru_cache(maxsize=64)
-def _diagonal_inf(n: int) -> np.ndarray:
-    """N x N zeros with an infinite diagonal (cached per N)."""
-    d = np.zeros((n, n))
-    np.fill_diagonal(d, np.inf)
-    return d
-
-
 def neighbour_pairs(z: np.ndarray, r0: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Directed neighbour pairs of complex points closer than ``r0``: ``(i, d, r)`` with one
     entry per ordered pair (i, j), i != j: the robot ``i``, ``d = p_i - p_j`` and ``r = |d|``.
@@ -105,7 +96,7 @@ def neighbour_pairs(z: np.ndarray, r0: float) -> tuple[np.ndarray, np.ndarray, n
     if n <= BRUTE_FORCE_MAX:
         diff = np.subtract.outer(z, z).ravel()
         dist = np.abs(diff)
-        dist += _diagonal_inf(n).ravel()  # a robot is not its own neighbour
+        dist[:: n + 1] = np.inf  # the diagonal: a robot is not its own neighbour
         k = (dist < r0).nonzero()[0]
         return k // n, diff[k], dist[k]
     pairs = cKDTree(as_real(z)).query_pairs(r0, output_type="ndarray")
@@ -145,11 +136,13 @@ def gyroscopic_steering(z: np.ndarray, heading: np.ndarray, av: ImageAvoidance,
         np.maximum(r, 1e-9 * av.r0, out=r)  # coincident robots: huge, finite push
     inv_r = 1.0 / r
     coef = inv_r - 1.0 / av.r0
-    coef *= inv_r * inv_r * inv_r
+    coef *= inv_r
+    coef *= inv_r
+    coef *= inv_r
     c = u_conj[i] * d
-    front = np.maximum(-c.real, 0.0)  # how far the neighbour is ahead of i (0 if behind)
-    # -k_ca eta sum coef (<l, d> - keep_right front), with <l, d> = -Im c
-    push = front * av.keep_right
+    behind = np.minimum(c.real, 0.0)  # minus how far the neighbour is ahead of i (0 if behind)
+    # -k_ca eta sum coef (<l, d> - keep_right ahead), with <l, d> = -Im c and ahead = -behind
+    push = behind * (-av.keep_right)
     push += c.imag
     push *= coef
     omega = np.bincount(i, weights=push, minlength=n)
@@ -160,7 +153,7 @@ def gyroscopic_steering(z: np.ndarray, heading: np.ndarray, av: ImageAvoidance,
     if r_min < av.brake:
         g = r - av.stop
         g *= 1.0 / (av.brake - av.stop)  # > 1 beyond brake_m: the 1 in scale wins
-        g[~(front > 0.0)] = 1.0  # only neighbours ahead brake (NaN heading: none)
+        g[~(behind < 0.0)] = 1.0  # only neighbours ahead brake (NaN heading: none)
         np.minimum.at(scale, i, g)
         np.maximum(scale, 0.0, out=scale)  # closer than the stop distance: stand
     return omega, scale

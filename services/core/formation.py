@@ -67,11 +67,17 @@ class TickResult:
     status: np.ndarray  # (N,) int8 Hold codes
     goals_c: np.ndarray  # (N,) complex p^d in the current image (NaN where undefined)
     omega_ca: np.ndarray  # (N,) avoidance share of omega (before saturation)
-    rho_m: np.ndarray  # (N,) ground distance to the goal, metres (NaN where undefined)
+    rho: np.ndarray  # (N,) image distance to the goal, rho_m of eq. (11) (NaN where undefined)
     similarity: tuple[complex, complex]  # fitted H_nonrigid as (A, t); NaN when undefined
     desired: tuple[complex, complex]  # H^d as (A_d, t_d)
     scale: float  # s of eq. (7); NaN when H is undefined
     used: int  # robots in the fit
+    height_m: float  # camera height of the frame
+
+    @property
+    def rho_m(self) -> np.ndarray:
+        """(N,) ground distance to the goal in metres (NaN where undefined)."""
+        return self.rho * self.height_m
 
     @property
     def H(self) -> np.ndarray | None:
@@ -147,10 +153,10 @@ class FormationController:
             self._avoid_for = height_m
         return self._avoid_image
 
-    def _held(self, status: np.ndarray, used: int) -> TickResult:
+    def _held(self, status: np.ndarray, used: int, height_m: float) -> TickResult:
         n = self.n
         return TickResult(np.zeros(n), np.zeros(n), status, np.full(n, np.nan, dtype=complex), np.zeros(n),
-                          np.full(n, np.nan), _NAN_PAIR, _NAN_PAIR, float("nan"), used)
+                          np.full(n, np.nan), _NAN_PAIR, _NAN_PAIR, float("nan"), used, height_m)
 
     def tick(self, points: np.ndarray, height_m: float, heading_img: np.ndarray | None = None,
              dt: float = 0.0, frame_motion: tuple[complex, complex] | None = None) -> TickResult:
@@ -197,13 +203,22 @@ class FormationController:
                 status = np.full(n, reason, dtype=np.int8)
             else:
                 status[idx] = reason
-            return self._held(status, m)
+            return self._held(status, m, height_m)
         A, t, _ = A
         Ad, td, s = desired_similarity_c(A, t, z_mean if idx is None else complex(z.sum()) / m)
         goals_all = goal_points_c(Ad, td, target)  # NaN for robots absent from the target
         goals = goals_all if idx is None else goals_all[idx]
 
-        heading, all_known = self._headings(z, heading_img, idx, height_m)
+        if (idx is None and heading_img is not None and self.params.heading == "measured"
+                and math.isfinite((heading := np.asarray(heading_img, dtype=np.float64)).sum())):
+            # Fast path of _headings: every heading measured. Remember them (copies: the caller
+            # may reuse its buffers) for a later frame that lacks some.
+            self._heading = heading.copy()
+            self._anchor = z.copy()
+            self._turn = None
+            all_known = True
+        else:
+            heading, all_known = self._headings(z, heading_img, idx, height_m)
         u_conj = np.exp(-1j * heading)
         rho, beta = goal_offset(z, goals, heading, u_conj)
         if not all_known:
@@ -212,10 +227,12 @@ class FormationController:
             beta[unknown] = 0.0
         gains = self.params.gains
         v, omega = control_law(rho, beta, height_m, gains, self._parked if idx is None else self._parked[idx])
-        code = (v <= 0.0).view(np.int8)  # Hold.ACTIVE = 0, Hold.AT_GOAL = 1
+        parked = v <= 0.0
+        code = parked.view(np.int8)  # Hold.ACTIVE = 0, Hold.AT_GOAL = 1
         if not all_known:
             # Heading unknown: drive straight and slowly so the motion reveals it.
             np.minimum(v, self.params.probe_speed, out=v, where=unknown)
+            code = code.copy()  # not a view of parked any more
             code[unknown & (v > 0.0)] = Hold.PROBING
 
         if self.params.avoidance.enabled:
@@ -230,19 +247,17 @@ class FormationController:
         np.maximum(omega, -gains.omega_max, out=omega)
         self._turn = (omega, dt, idx)  # dead-reckoning of stored headings, applied when needed
         if idx is None:
-            self._parked = code == Hold.AT_GOAL
+            self._parked = parked
         else:
-            self._parked[:] = False
-            self._parked[idx] = code == Hold.AT_GOAL
-        rho *= height_m
-
+            self._parked = np.zeros(n, dtype=bool)
+            self._parked[idx] = parked
         if idx is None:
-            return TickResult(v, omega, code, goals_all, omega_ca, rho, (A, t), (Ad, td), s, m)
+            return TickResult(v, omega, code, goals_all, omega_ca, rho, (A, t), (Ad, td), s, m, height_m)
         status[idx] = code
         v_full, w_full, ca_full = np.zeros(n), np.zeros(n), np.zeros(n)
         rho_full = np.full(n, np.nan)
         v_full[idx], w_full[idx], ca_full[idx], rho_full[idx] = v, omega, omega_ca, rho
-        return TickResult(v_full, w_full, status, goals_all, ca_full, rho_full, (A, t), (Ad, td), s, m)
+        return TickResult(v_full, w_full, status, goals_all, ca_full, rho_full, (A, t), (Ad, td), s, m, height_m)
 
     def _headings(self, z: np.ndarray, heading_img: np.ndarray | None, idx, height_m: float) -> tuple[np.ndarray, bool]:
         """Image heading of each usable robot: measured where the detector gave one, else the

@@ -61,12 +61,20 @@ def fit_similarity_c(z: np.ndarray, w: np.ndarray, z_mean: complex | None = None
         return complex("nan"), complex("nan"), 0.0
     zm = z.sum() / n if z_mean is None else z_mean
     wm = w.sum() / n if w_mean is None else w_mean
-    Z = z - zm
-    spread = float(np.vdot(Z, Z).real)
-    if not spread > MIN_SPREAD:  # also catches NaN
-        return complex("nan"), complex("nan"), spread
-    A = complex(np.vdot(Z, w)) / spread  # sum conj(Z) mean(w) vanishes: no need to centre w
-    return A, complex(wm - A * zm), spread
+    # sum|Z|^2 = sum|z|^2 - n|mean z|^2 and sum conj(Z) W = sum conj(z) w - n conj(mean z) mean w
+    # save the centring pass; where the spread is small next to |z|^2 the cancellation would
+    # cost digits, so centre explicitly.
+    zz = np.vdot(z, z).real
+    spread = zz - n * (zm.real * zm.real + zm.imag * zm.imag)
+    if spread < 1e-6 * zz:
+        Z = z - zm
+        spread = float(np.vdot(Z, Z).real)
+        if not spread > MIN_SPREAD:  # also catches NaN
+            return complex("nan"), complex("nan"), spread
+        A = complex(np.vdot(Z, w)) / spread
+    else:
+        A = (complex(np.vdot(z, w)) - n * zm.conjugate() * wm) / spread
+    return A, complex(wm - A * zm), float(spread)
 
 
 def fit_similarity(p: np.ndarray, p_target: np.ndarray) -> np.ndarray | None:
