@@ -1,0 +1,180 @@
+"""Typed, versioned schemas of every message that crosses a process.
+
+MessagePack through msgspec: decoding validates types and the message's tag (``type`` field,
+``<Name>/<version>``), so a payload of the wrong kind, a wrong version or plain garbage fails to
+decode and is dropped by the receiver (``skyherd bench codec`` measures the cost). Every message
+derived from a camera frame carries that frame's :class:`FrameHeader` (capture stamp and
+sequence), so the latency from capture to robot command is measurable at every hop.
+
+Times: ``*_ns`` are wall-clock nanoseconds (``time.time_ns()``; hosts must be NTP-synced for
+cross-host latencies); ``frame_time_s`` is the camera's own time base (simulated time in
+simulation), used for time steps. Angles in radians, lengths in metres, image points in
+calibrated (normalised) image coordinates, OpenCV axes.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import msgspec
+
+VERSION = 1
+
+
+class _Msg(msgspec.Struct, tag_field="type", forbid_unknown_fields=True, array_like=False, kw_only=True):
+    pass
+
+
+def _tag(name: str) -> str:
+    return f"{name}/{VERSION}"
+
+
+def _same_length(msg, *fields: str) -> None:
+    """Parallel arrays must line up, and ids must be unique (raised errors fail the decode)."""
+    n = len(getattr(msg, fields[0]))
+    for f in fields[1:]:
+        if len(getattr(msg, f)) != n:
+            raise ValueError(f"`{f}` has {len(getattr(msg, f))} entries, `{fields[0]}` has {n}")
+    if fields[0] == "ids" and len(set(msg.ids)) != n:
+        raise ValueError("duplicate robot ids")
+
+
+class FrameHeader(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """Identity of the camera frame a message derives from."""
+
+    seq: Annotated[int, msgspec.Meta(ge=0)]
+    stamp_ns: Annotated[int, msgspec.Meta(ge=0)]  # capture time, wall clock
+    frame_time_s: float = 0.0  # camera time base (simulated time in simulation)
+    compute_ns: Annotated[int, msgspec.Meta(ge=0)] = 0  # processing time accumulated by each hop
+
+
+class Detections(_Msg, tag=_tag("Detections")):
+    """camera/vision -> controller: the robots found in one frame."""
+
+    header: FrameHeader
+    height_m: Annotated[float, msgspec.Meta(gt=0)]  # camera height above the robots' plane
+    ids: list[int]
+    x: list[float]  # calibrated image coordinates
+    y: list[float]
+    heading: list[float]  # image angle atan2(dy, dx) of the robot's forward axis; NaN: unknown
+    frame_motion: tuple[float, float, float, float] | None = None  # (Re A, Im A, Re t, Im t) prev->this
+
+    def __post_init__(self) -> None:
+        _same_length(self, "ids", "x", "y", "heading")
+
+
+class CommandBatch(_Msg, tag=_tag("CommandBatch")):
+    """controller -> bridge: one velocity command per robot for one frame."""
+
+    header: FrameHeader
+    ids: list[int]
+    v: list[float]  # m/s
+    omega: list[float]  # rad/s
+    status: list[int]  # skyherd.services.core.formation.Hold codes
+
+    def __post_init__(self) -> None:
+        _same_length(self, "ids", "v", "omega", "status")
+
+
+class VelocityCommand(_Msg, tag=_tag("VelocityCommand")):
+    """bridge -> one robot: the velocity to apply now (zero when held, stale or e-stopped)."""
+
+    robot: int
+    v: float
+    omega: float
+    issued_ns: int  # when the bridge sent it
+    seq: int = -1  # frame it derives from; -1 for watchdog / e-stop zeros
+    reason: str = ""  # why it is zero, when it is
+
+
+class CommandAck(_Msg, tag=_tag("CommandAck")):
+    """bridge -> observers: a batch accepted (for end-to-end latency)."""
+
+    header: FrameHeader
+    accepted_ns: int
+    robots: int
+
+
+class EStop(_Msg, tag=_tag("EStop")):
+    """Engage (stop every robot until released) or release the emergency stop."""
+
+    engaged: bool
+    source: str = ""
+    stamp_ns: int = 0
+
+
+class RobotStates(_Msg, tag=_tag("RobotStates")):
+    """Simulated ground truth: only the simulated camera and telemetry read it."""
+
+    sim_time_s: float
+    stamp_ns: int
+    ids: list[int]
+    x: list[float]
+    y: list[float]
+    phi: list[float]  # paper's heading: counter-clockwise from +y
+    v: list[float]  # applied velocities
+    omega: list[float]
+
+    def __post_init__(self) -> None:
+        _same_length(self, "ids", "x", "y", "phi", "v", "omega")
+
+
+class DronePose(_Msg, tag=_tag("DronePose")):
+    """The camera drone's planar pose (world frame, metres, yaw of the image +x axis)."""
+
+    stamp_ns: int
+    frame_time_s: float
+    x: float
+    y: float
+    yaw: float
+    height_m: float
+    source: str = "trajectory"
+
+
+class ControllerTelemetry(_Msg, tag=_tag("ControllerTelemetry")):
+    """controller -> telemetry: H^d, s, goals, pairwise homography entries."""
+
+    header: FrameHeader
+    hd: tuple[float, float, float, float]  # h11, h12, h13, h23 of H^d
+    scale: float
+    goals_x: list[float]
+    goals_y: list[float]
+    pairwise: list[tuple[float, float, float, float]] = []  # only for small fleets
+
+
+class ServiceHealth(_Msg, tag=_tag("ServiceHealth")):
+    """A service's periodic self-report."""
+
+    service: str
+    pid: int
+    stamp_ns: int
+    uptime_s: float
+    state: str  # "ok" | "degraded"
+    detail: str = ""
+    rates: dict[str, float] = {}  # messages per second, by "in:<key>" / "out:<key>"
+    counters: dict[str, int] = {}  # received, published, rejected, errors, dropped, ...
+
+
+MESSAGE_TYPES = (Detections, CommandBatch, VelocityCommand, CommandAck, EStop, RobotStates, DronePose,
+                 ControllerTelemetry, ServiceHealth)
+
+
+class Codec:
+    """Encoder and a validating decoder for one message type."""
+
+    __slots__ = ("type", "_enc", "_dec")
+
+    def __init__(self, msg_type: type):
+        self.type = msg_type
+        self._enc = msgspec.msgpack.Encoder()
+        self._dec = msgspec.msgpack.Decoder(msg_type)
+
+    def encode(self, msg) -> bytes:
+        return self._enc.encode(msg)
+
+    def decode(self, data: bytes):
+        """Raise ``msgspec.DecodeError`` (a ``ValueError``) on anything but a valid message."""
+        return self._dec.decode(data)
+
+
+DecodeError = msgspec.DecodeError

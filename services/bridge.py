@@ -1,0 +1,168 @@
+"""``skyherd bridge``: the safety layer between the controller and the robots.
+
+Command batch in, one velocity per robot out, through each robot's own transport. Every command
+is saturated to the bridge's limits; a watchdog gives a robot zero velocity when no fresh
+command has arrived for ``--timeout`` (default 200 ms) and repeats the zero while it stays
+stale; an e-stop (``skyherd estop``) stops every robot until released. Batches older than the
+timeout on arrival, unknown robot ids and non-finite values are dropped and counted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import threading
+import time
+from typing import Protocol
+
+from skyherd.protocol.keys import Keys
+from skyherd.protocol.messages import CommandAck, CommandBatch, EStop, VelocityCommand
+from skyherd.sim.scenario import load
+
+from .runtime import Publisher, Runtime, add_common_args, log, serve, setup_logging, zenoh_config
+
+WATCHDOG_HZ: float = 50.0
+STALE_REPEAT_S: float = 0.1  # while stale, the zero is re-sent this often (a lost zero is not final)
+
+
+class RobotTransport(Protocol):
+    """How a velocity reaches one robot (Zenoh here; serial, ROS, ... for other robots)."""
+
+    def send(self, cmd: VelocityCommand) -> None: ...
+
+
+class ZenohTransport:
+    """One Zenoh key per robot: ``skyherd/<fleet>/robot/<id>/cmd``."""
+
+    def __init__(self, rt: Runtime):
+        self.rt = rt
+        self._pubs: dict[int, Publisher] = {}
+
+    def send(self, cmd: VelocityCommand) -> None:
+        pub = self._pubs.get(cmd.robot)
+        if pub is None:
+            pub = self._pubs[cmd.robot] = self.rt.publisher(self.rt.keys.robot_cmd(cmd.robot), VelocityCommand)
+        pub.put(cmd)
+
+
+class BridgeService:
+    name = "bridge"
+
+    def __init__(self, rt: Runtime, robot_ids: list[int], v_max: float, omega_max: float, timeout_s: float = 0.2,
+                 transport: RobotTransport | None = None):
+        if not (v_max > 0 and omega_max > 0 and timeout_s > 0):
+            raise ValueError("v_max, omega_max and timeout_s must be > 0")
+        self.rt = rt
+        self.robots = set(robot_ids)
+        self.v_max, self.omega_max, self.timeout_s = v_max, omega_max, timeout_s
+        self.transport = transport or ZenohTransport(rt)
+        self.estop_engaged = False
+        self._fresh_at = {rid: -math.inf for rid in self.robots}  # monotonic time of the last fresh command
+        self._zero_sent_at = {rid: -math.inf for rid in self.robots}
+        self._lock = threading.Lock()
+        self._ack = rt.publisher(rt.keys.acks, CommandAck)
+        rt.subscribe(rt.keys.commands, CommandBatch, self.on_batch)
+        rt.subscribe(rt.keys.estop, EStop, self.on_estop)
+
+    def _zero(self, rid: int, reason: str) -> None:
+        self.transport.send(VelocityCommand(robot=rid, v=0.0, omega=0.0, issued_ns=time.time_ns(), reason=reason))
+        self._zero_sent_at[rid] = time.monotonic()
+
+    def on_batch(self, batch: CommandBatch, key: str) -> None:
+        t0 = time.perf_counter_ns()
+        now_ns = time.time_ns()
+        age_s = (now_ns - batch.header.stamp_ns) * 1e-9
+        with self._lock:
+            if self.estop_engaged:
+                self.rt.counters["estopped"] += 1
+                return
+            if age_s > self.timeout_s:
+                self.rt.reject(key, f"batch for frame {batch.header.seq} is {age_s * 1e3:.0f} ms old "
+                                    f"(timeout {self.timeout_s * 1e3:.0f} ms)", "stale_batch")
+                return
+            now = time.monotonic()
+            sent = 0
+            for rid, v, w in zip(batch.ids, batch.v, batch.omega):
+                if rid not in self.robots:
+                    self.rt.reject(key, f"unknown robot id {rid}", "unknown_robot")
+                    continue
+                if not (math.isfinite(v) and math.isfinite(w)):
+                    self.rt.reject(key, f"non-finite command for robot {rid}", "invalid")
+                    self._zero(rid, "invalid command")
+                    continue
+                v = min(max(v, -self.v_max), self.v_max)
+                w = min(max(w, -self.omega_max), self.omega_max)
+                self.transport.send(VelocityCommand(robot=rid, v=v, omega=w, issued_ns=time.time_ns(),
+                                                    seq=batch.header.seq))
+                self._fresh_at[rid] = now
+                sent += 1
+            hdr = batch.header
+            hdr.compute_ns += time.perf_counter_ns() - t0
+            self._ack.put(CommandAck(header=hdr, accepted_ns=now_ns, robots=sent))
+
+    def on_estop(self, msg: EStop, _key: str) -> None:
+        with self._lock:
+            changed = msg.engaged != self.estop_engaged
+            self.estop_engaged = msg.engaged
+            if msg.engaged:
+                for rid in self.robots:
+                    self._zero(rid, "e-stop")
+                    self._fresh_at[rid] = -math.inf
+        if changed:
+            log.warning("bridge: e-stop %s by %s", "ENGAGED" if msg.engaged else "released", msg.source or "?")
+            self.rt.counters["estop_engaged" if msg.engaged else "estop_released"] += 1
+
+    def watchdog(self) -> int:
+        """One watchdog pass: zero every stale robot (re-sent every STALE_REPEAT_S while stale).
+        Returns how many robots are stale."""
+        now = time.monotonic()
+        stale = 0
+        with self._lock:
+            for rid in self.robots:
+                if now - self._fresh_at[rid] > self.timeout_s:
+                    stale += 1
+                    if now - self._zero_sent_at[rid] >= STALE_REPEAT_S:
+                        if self._zero_sent_at[rid] < self._fresh_at[rid]:
+                            self.rt.counters["watchdog_stops"] += 1  # a transition, not a repeat
+                        self._zero(rid, "e-stop" if self.estop_engaged else "watchdog: no fresh command")
+            self.rt.degraded = self.estop_engaged or stale > 0
+            self.rt.detail = ("e-stop engaged" if self.estop_engaged
+                              else f"{stale} robot(s) without fresh commands" if stale else "")
+        return stale
+
+    def run(self, stop: threading.Event) -> None:
+        period = 1.0 / WATCHDOG_HZ
+        while not stop.wait(period):
+            self.watchdog()
+        with self._lock:  # leaving: stop the robots rather than let them coast
+            for rid in self.robots:
+                self._zero(rid, "bridge shutting down")
+
+
+def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    parser = parser or argparse.ArgumentParser(prog="skyherd bridge", description=__doc__.splitlines()[0])
+    add_common_args(parser)
+    parser.add_argument("--timeout", type=float, default=0.2, metavar="S",
+                        help="watchdog: zero a robot after this long without a fresh command (default 0.2 s)")
+    parser.add_argument("--v-max", type=float, default=None, help="speed limit, m/s (default: the scenario's)")
+    parser.add_argument("--omega-max", type=float, default=None, help="turn-rate limit, rad/s (default: the scenario's)")
+    return parser
+
+
+def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) -> int:
+    args = args or build_parser().parse_args(argv)
+    setup_logging(args.log_level)
+    sc = load(args.scenario)
+    n = len(sc.robots.poses) if sc.robots.poses is not None else sc.robots.random.count
+
+    def run(stop: threading.Event) -> None:
+        with Runtime("bridge", Keys(args.fleet), zenoh_config(args)) as rt:
+            BridgeService(rt, list(range(n)), args.v_max or sc.controller.v_max_mps,
+                          args.omega_max or sc.controller.omega_max_rps, args.timeout).run(stop)
+
+    return serve(run)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

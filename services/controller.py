@@ -1,0 +1,119 @@
+"""``skyherd controller``: detections + target -> one command batch per frame.
+
+Wraps the pure core (:class:`~skyherd.services.core.formation.FormationController`). Matches
+detections to the target by robot id (unknown ids are ignored and counted), drops frames that
+arrive out of order, and publishes the commands, then H^d, the goals and (for small fleets) the
+pairwise homographies for telemetry.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+import time
+
+import numpy as np
+
+from skyherd.protocol.keys import Keys
+from skyherd.protocol.messages import CommandBatch, ControllerTelemetry, Detections, FrameHeader
+from skyherd.sim.scenario import World, load
+
+from .core.formation import FormationController
+from .core.homography import as_real, pairwise_homographies
+from .runtime import Runtime, add_common_args, serve, setup_logging, zenoh_config
+from .simulation import PAIRWISE_RECORD_MAX, controller_params
+
+
+class ControllerService:
+    name = "controller"
+
+    def __init__(self, rt: Runtime, target_ids: list[int], target: np.ndarray, target_height_m: float, params,
+                 telemetry_every: int = 1):
+        self.rt = rt
+        self.ids = list(target_ids)
+        self.index = {rid: k for k, rid in enumerate(self.ids)}
+        self.ctl = FormationController(target, target_height_m, params)
+        self.telemetry_every = telemetry_every
+        self._last_seq = -1
+        self._last_time: float | None = None
+        self._lock = threading.Lock()
+        self._cmd = rt.publisher(rt.keys.commands, CommandBatch)
+        self._tel = rt.publisher(rt.keys.controller_telemetry, ControllerTelemetry)
+        rt.subscribe(rt.keys.detections, Detections, self.on_detections)
+
+    @classmethod
+    def from_world(cls, rt: Runtime, world: World, avoidance: bool | None = None) -> "ControllerService":
+        return cls(rt, list(range(world.n)), world.target_image, world.target_height_m,
+                   controller_params(world.scenario, avoidance))
+
+    def on_detections(self, det: Detections, key: str) -> None:
+        t0 = time.perf_counter_ns()
+        with self._lock:  # one frame at a time, in order
+            if det.header.seq <= self._last_seq:
+                self.rt.reject(key, f"frame {det.header.seq} arrived after frame {self._last_seq}", "stale")
+                return
+            self._last_seq = det.header.seq
+            n = len(self.ids)
+            points = np.full((n, 2), np.nan)
+            heading = np.full(n, np.nan)
+            for rid, x, y, h in zip(det.ids, det.x, det.y, det.heading):
+                k = self.index.get(rid)
+                if k is None:
+                    self.rt.reject(key, f"unknown robot id {rid}: not in the target", "unknown_id")
+                    continue
+                points[k] = (x, y)
+                heading[k] = h
+            dt = 0.0 if self._last_time is None else max(det.header.frame_time_s - self._last_time, 0.0)
+            self._last_time = det.header.frame_time_s
+            motion = None
+            if det.frame_motion is not None:
+                a, b, c, d = det.frame_motion
+                motion = (complex(a, b), complex(c, d))
+            res = self.ctl.tick(points, det.height_m, heading, dt, motion)
+            hdr = det.header
+            header = FrameHeader(seq=hdr.seq, stamp_ns=hdr.stamp_ns, frame_time_s=hdr.frame_time_s,
+                                 compute_ns=hdr.compute_ns + time.perf_counter_ns() - t0)
+            self._cmd.put(CommandBatch(header=header, ids=self.ids, v=res.v.tolist(), omega=res.omega.tolist(),
+                                       status=res.status.tolist()))
+            self.rt.counters["batches"] += 1
+            if hdr.seq % self.telemetry_every == 0:
+                self._telemetry(header, res, det.height_m, points)
+
+    def _telemetry(self, header: FrameHeader, res, height_m: float, points: np.ndarray) -> None:
+        """Off the command path: published after the batch."""
+        Ad, td = res.desired
+        goals = res.goals
+        pairwise = []
+        if len(self.ids) <= PAIRWISE_RECORD_MAX:
+            entries, _ = pairwise_homographies(points, as_real(self.ctl.target_at(height_m)))
+            pairwise = [tuple(map(float, e)) for e in entries]
+        self._tel.put(ControllerTelemetry(header=header, hd=(Ad.real, -Ad.imag, td.real, td.imag), scale=res.scale,
+                                          goals_x=goals[:, 0].tolist(), goals_y=goals[:, 1].tolist(),
+                                          pairwise=pairwise))
+
+    def run(self, stop: threading.Event) -> None:
+        stop.wait()  # all work happens in the subscriber callback, as frames arrive
+
+
+def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    parser = parser or argparse.ArgumentParser(prog="skyherd controller", description=__doc__.splitlines()[0])
+    add_common_args(parser)
+    parser.add_argument("--no-avoidance", action="store_true", help="switch the collision-avoidance term off")
+    return parser
+
+
+def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) -> int:
+    args = args or build_parser().parse_args(argv)
+    setup_logging(args.log_level)
+    world = World.from_scenario(load(args.scenario))
+
+    def run(stop: threading.Event) -> None:
+        with Runtime("controller", Keys(args.fleet), zenoh_config(args)) as rt:
+            ControllerService.from_world(rt, world, False if args.no_avoidance else None).run(stop)
+
+    return serve(run)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

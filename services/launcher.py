@@ -1,0 +1,178 @@
+"""Start a whole stack: as threads in one process (each service with its own Zenoh session, for
+the integration tests) or as separate processes (``skyherd run``, the latency benchmark).
+``skyherd up`` starts the same command lines under supervisord (:mod:`.supervisor`).
+"""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+from skyherd.protocol.keys import Keys
+from skyherd.sim.scenario import Scenario, World
+
+from .bridge import BridgeService
+from .camera import CameraService, ProjectionSource
+from .controller import ControllerService
+from .fleet import FleetService
+from .runtime import Runtime, client_config, log
+
+SERVICES: tuple[str, ...] = ("router", "fleet", "camera", "controller", "bridge")
+
+
+def free_port() -> int:
+    """A TCP port on the loopback nobody listens on right now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def router_config(endpoint: str):
+    import json
+
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"router"')
+    conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
+
+
+@dataclass
+class _Running:
+    thread: threading.Thread
+    stop: threading.Event
+    runtime: Runtime | None = None
+    service: object | None = None
+
+
+@dataclass
+class ThreadStack:
+    """Every service as a thread of this process, each on its own Zenoh session, meeting at an
+    embedded router on a private port. ``start()`` returns once all are up."""
+
+    scenario: Scenario
+    fleet: str = "test"
+    speed: float = 1.0
+    seed: int | None = None
+    endpoint: str = ""
+    bridge_timeout_s: float = 0.2
+    avoidance: bool | None = None
+    running: dict[str, _Running] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.endpoint = self.endpoint or f"tcp/127.0.0.1:{free_port()}"
+        self.world = World.from_scenario(self.scenario, self.seed)
+        self.keys = Keys(self.fleet)
+
+    def _spawn(self, name: str, make) -> None:
+        stop = threading.Event()
+        ready = threading.Event()
+        slot = _Running(threading.Thread(name=name, daemon=True, target=lambda: None), stop)
+
+        def body() -> None:
+            conf = router_config(self.endpoint) if name == "router" else client_config(self.endpoint)
+            with Runtime(name, self.keys, conf) as rt:
+                slot.runtime = rt
+                slot.service = make(rt)
+                ready.set()
+                if slot.service is None:
+                    stop.wait()
+                else:
+                    slot.service.run(stop)
+
+        slot.thread = threading.Thread(target=body, name=f"skyherd-{name}", daemon=True)
+        self.running[name] = slot
+        slot.thread.start()
+        if not ready.wait(10.0):
+            raise RuntimeError(f"{name} did not start within 10 s")
+
+    def start(self) -> "ThreadStack":
+        w, sc = self.world, self.scenario
+        self._spawn("router", lambda rt: None)
+        self._spawn("bridge", lambda rt: BridgeService(rt, list(range(w.n)), sc.controller.v_max_mps,
+                                                        sc.controller.omega_max_rps, self.bridge_timeout_s))
+        self._spawn("controller", lambda rt: ControllerService.from_world(rt, w, self.avoidance))
+        self._spawn("fleet", lambda rt: FleetService(rt, w, self.speed))
+        source = ProjectionSource(w, report_motion=sc.controller.camera_motion == "known")
+        self._spawn("camera", lambda rt: CameraService(rt, source, sc.controller.rate_hz))
+        return self
+
+    def stop(self, name: str, timeout_s: float = 5.0) -> None:
+        slot = self.running.pop(name, None)
+        if slot is not None:
+            slot.stop.set()
+            slot.thread.join(timeout_s)
+
+    def close(self) -> None:
+        for name in ("camera", "controller", "fleet", "bridge", "router"):
+            self.stop(name)
+
+    def __enter__(self) -> "ThreadStack":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def service_command(service: str, scenario: str, endpoint: str, fleet: str, speed: float = 1.0,
+                    extra: dict[str, list[str]] | None = None) -> list[str]:
+    """The command line of one service process (also what the supervisor config runs)."""
+    cmd = [sys.executable, "-m", f"skyherd.services.{service}", "--fleet", fleet]
+    if service == "router":
+        cmd += ["--listen", endpoint]
+    else:
+        cmd += ["--connect", endpoint, "--scenario", scenario]
+    if service == "fleet":
+        cmd += ["--speed", repr(speed)]
+    return cmd + list((extra or {}).get(service, []))
+
+
+class ProcessStack:
+    """Every service as its own process (children of this one), on a private port."""
+
+    def __init__(self, scenario: str, fleet: str = "run", speed: float = 1.0, endpoint: str | None = None,
+                 extra: dict[str, list[str]] | None = None, log_dir=None):
+        self.scenario = scenario
+        self.fleet = fleet
+        self.speed = speed
+        self.endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
+        self.extra = extra or {}
+        self.log_dir = log_dir
+        self.procs: dict[str, subprocess.Popen] = {}
+
+    def start(self) -> "ProcessStack":
+        for name in SERVICES:
+            out = subprocess.DEVNULL
+            if self.log_dir is not None:
+                out = open(f"{self.log_dir}/{name}.log", "wb")  # noqa: SIM115 (closed with the process)
+            self.procs[name] = subprocess.Popen(
+                service_command(name, self.scenario, self.endpoint, self.fleet, self.speed, self.extra),
+                stdout=out, stderr=subprocess.STDOUT)
+            if name == "router":
+                time.sleep(0.3)  # let it listen before the clients dial
+        return self
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        for name in reversed(SERVICES):
+            p = self.procs.get(name)
+            if p is not None and p.poll() is None:
+                p.terminate()
+        for name, p in self.procs.items():
+            try:
+                p.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                log.warning("%s did not stop on SIGTERM; killing it", name)
+                p.kill()
+                p.wait()
+
+    def __enter__(self) -> "ProcessStack":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,113 @@
+"""An observer of a running stack: ground truth, bridge acks and service health, turned into
+the figures ``skyherd run`` reports (formation error, convergence, distances, latency, drops).
+
+Reads only what telemetry may read; commands nothing.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from skyherd.protocol.keys import Keys
+from skyherd.protocol.messages import CommandAck, RobotStates, ServiceHealth
+from skyherd.sim.kinematics import pairwise_min_distance
+
+from .core.homography import rigid_alignment_rms
+from .runtime import Runtime
+from .simulation import converged_time
+
+
+@dataclass
+class Observations:
+    sim_t: list[float] = field(default_factory=list)
+    error: list[float] = field(default_factory=list)
+    min_distance: list[float] = field(default_factory=list)
+    speed_max: list[float] = field(default_factory=list)
+    latency_ms: list[float] = field(default_factory=list)
+    compute_ms: list[float] = field(default_factory=list)
+    ack_seqs: list[int] = field(default_factory=list)
+    health: dict[str, ServiceHealth] = field(default_factory=dict)
+    last_truth: RobotStates | None = None
+
+
+class Monitor:
+    """Subscribes on its own runtime (service name ``monitor``)."""
+
+    def __init__(self, rt: Runtime, target_shape_m: np.ndarray):
+        self.rt = rt
+        self.target_shape_m = target_shape_m
+        self.obs = Observations()
+        self._lock = threading.Lock()
+        rt.subscribe(rt.keys.truth, RobotStates, self._on_truth)
+        rt.subscribe(rt.keys.acks, CommandAck, self._on_ack)
+        rt.subscribe(rt.keys.status_all, ServiceHealth, self._on_health)
+
+    def _on_truth(self, msg: RobotStates, _key: str) -> None:
+        xy = np.column_stack([msg.x, msg.y])
+        with self._lock:
+            o = self.obs
+            o.last_truth = msg
+            o.sim_t.append(msg.sim_time_s)
+            o.error.append(rigid_alignment_rms(xy, self.target_shape_m))
+            o.min_distance.append(pairwise_min_distance(xy))
+            o.speed_max.append(float(np.max(np.abs(msg.v))) if msg.v else 0.0)
+
+    def _on_ack(self, msg: CommandAck, _key: str) -> None:
+        with self._lock:
+            self.obs.latency_ms.append((msg.accepted_ns - msg.header.stamp_ns) * 1e-6)
+            self.obs.compute_ms.append(msg.header.compute_ns * 1e-6)
+            self.obs.ack_seqs.append(msg.header.seq)
+
+    def _on_health(self, msg: ServiceHealth, _key: str) -> None:
+        with self._lock:
+            self.obs.health[msg.service] = msg
+
+    def wait_for(self, predicate, timeout_s: float, poll_s: float = 0.05) -> bool:
+        """Poll ``predicate(observations)`` until true or ``timeout_s`` passes."""
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            with self._lock:
+                if predicate(self.obs):
+                    return True
+            time.sleep(poll_s)
+        with self._lock:
+            return bool(predicate(self.obs))
+
+    def report(self, tolerance_m: float) -> dict:
+        """The ``skyherd run`` figures from everything observed so far."""
+        with self._lock:
+            o = self.obs
+            err = np.asarray(o.error)
+            lat = np.asarray(o.latency_ms)
+            seqs = np.asarray(sorted(set(o.ack_seqs)))
+            rejected = {name: int(h.counters.get("rejected", 0) + h.counters.get("stale", 0)
+                                  + h.counters.get("stale_batch", 0) + h.counters.get("unknown_id", 0)
+                                  + h.counters.get("unknown_robot", 0) + h.counters.get("invalid", 0))
+                        for name, h in sorted(o.health.items()) if name != "monitor"}
+            frames_missing = int(seqs[-1] - seqs[0] + 1 - len(seqs)) if len(seqs) else 0
+            return {
+                "formation_error_m": float(err[-1]) if len(err) else None,
+                "converged_s": converged_time(np.asarray(o.sim_t), err, tolerance_m) if len(err) else None,
+                "tolerance_m": tolerance_m,
+                "min_distance_m": float(np.min(o.min_distance)) if o.min_distance else None,
+                "sim_s": float(o.sim_t[-1] - o.sim_t[0]) if o.sim_t else 0.0,
+                "latency_p50_ms": float(np.percentile(lat, 50)) if len(lat) else None,
+                "latency_p99_ms": float(np.percentile(lat, 99)) if len(lat) else None,
+                "compute_p50_ms": float(np.percentile(o.compute_ms, 50)) if o.compute_ms else None,
+                "frames_commanded": len(seqs),
+                "frames_missing": frames_missing,
+                "rejected": rejected,
+                "counters": {name: dict(h.counters) for name, h in sorted(o.health.items()) if name != "monitor"},
+            }
+
+
+def observe(endpoint: str, fleet: str, target_shape_m: np.ndarray) -> tuple[Runtime, Monitor]:
+    """A monitor on a fresh client session to ``endpoint``."""
+    from .runtime import client_config
+
+    rt = Runtime("monitor", Keys(fleet), client_config(endpoint))
+    return rt, Monitor(rt, target_shape_m)

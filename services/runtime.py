@@ -1,0 +1,259 @@
+"""The small runtime every skyherd service shares.
+
+* the common flags (``--mode --connect --listen --config --cfg``, ``--fleet``, ``--scenario``)
+  and the ``zenoh.Config`` they make;
+* :class:`Runtime`: one Zenoh session per service, typed publishers, subscribers that decode or
+  count-and-drop (logged once per burst with the key and the reason), a liveliness token, and a
+  1 Hz :class:`~skyherd.protocol.messages.ServiceHealth` with message rates and counters;
+* :func:`serve`: run a service's loop in the foreground until SIGTERM/SIGINT.
+
+A service is a class with ``name`` and ``run(stop: threading.Event)``; it can run as its own
+process (``skyherd <service>``) or as a thread beside the others (the integration tests).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import threading
+import time
+from collections import Counter, deque
+from typing import Callable
+
+import zenoh
+
+from skyherd.protocol.keys import Keys
+from skyherd.protocol.messages import Codec, DecodeError, ServiceHealth
+
+DEFAULT_ROUTER: str = "tcp/127.0.0.1:7447"
+HEALTH_PERIOD_S: float = 1.0
+BURST_QUIET_S: float = 5.0  # a reject after this much quiet starts a new burst (and is logged)
+
+log = logging.getLogger("skyherd")
+
+
+def add_common_args(parser: argparse.ArgumentParser, scenario: bool = True) -> None:
+    """The flags every service takes."""
+    g = parser.add_argument_group("zenoh")
+    g.add_argument("--mode", choices=["client", "peer", "router"], default="client",
+                   help="Zenoh session mode (default client: talk through the router)")
+    g.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help=f"endpoint to connect to, repeatable (default {DEFAULT_ROUTER})")
+    g.add_argument("--listen", action="append", metavar="ENDPOINT", help="endpoint to listen on, repeatable")
+    g.add_argument("--config", metavar="FILE", help="a Zenoh JSON5 configuration file (flags override it)")
+    g.add_argument("--cfg", action="append", metavar="KEY:VALUE", default=[],
+                   help="set one Zenoh configuration key, VALUE in JSON5, e.g. --cfg 'scouting/multicast/enabled:true'")
+    parser.add_argument("--fleet", default="default", help="fleet name: the key prefix skyherd/<fleet>/ (default default)")
+    if scenario:
+        parser.add_argument("--scenario", default="fig5", help="built-in scenario name or .toml path (default fig5)")
+    parser.add_argument("--log-level", default=os.environ.get("SKYHERD_LOG", "INFO"), help="logging level")
+
+
+def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
+    """``zenoh.Config`` from the common flags. Multicast scouting is off unless asked for: on one
+    machine everything meets at the router, and a lab network stays quiet."""
+    conf = zenoh.Config.from_file(args.config) if args.config else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(args.mode))
+    if args.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(args.connect))
+    elif args.mode == "client" and not args.config:
+        conf.insert_json5("connect/endpoints", json.dumps([DEFAULT_ROUTER]))
+    if args.listen:
+        conf.insert_json5("listen/endpoints", json.dumps(args.listen))
+    if not args.config:
+        conf.insert_json5("scouting/multicast/enabled", "false")
+    for item in args.cfg:
+        key, sep, value = item.partition(":")
+        if not sep:
+            raise SystemExit(f"--cfg expects KEY:VALUE, got {item!r}")
+        conf.insert_json5(key, value)
+    return conf
+
+
+def client_config(endpoint: str) -> zenoh.Config:
+    """A client session to one router endpoint (what the launcher and tests use)."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
+
+
+class _Rejects:
+    """Counts undecodable payloads per key; logs the first of each burst with its reason."""
+
+    def __init__(self, service: str):
+        self.service = service
+        self._last: dict[str, float] = {}
+        self._suppressed: Counter = Counter()
+        self._lock = threading.Lock()
+
+    def __call__(self, key: str, reason: str) -> None:
+        now = time.monotonic()
+        with self._lock:
+            last = self._last.get(key)
+            self._last[key] = now
+            if last is None or now - last > BURST_QUIET_S:
+                extra = f" ({self._suppressed[key]} more since the last report)" if self._suppressed[key] else ""
+                self._suppressed[key] = 0
+                log.warning("%s: dropped a payload on %s: %s%s", self.service, key, reason, extra)
+            else:
+                self._suppressed[key] += 1
+
+
+class _Rate:
+    """Messages per second over the last few seconds."""
+
+    __slots__ = ("_stamps",)
+
+    def __init__(self) -> None:
+        self._stamps: deque[float] = deque(maxlen=4096)
+
+    def tick(self) -> None:
+        self._stamps.append(time.monotonic())
+
+    def per_s(self, window: float = 3.0) -> float:
+        now = time.monotonic()
+        n = sum(1 for t in reversed(self._stamps) if now - t <= window)
+        return n / window
+
+
+class Publisher:
+    """A declared Zenoh publisher that encodes typed messages and counts them."""
+
+    def __init__(self, rt: "Runtime", key: str, codec: Codec):
+        self._pub = rt.session.declare_publisher(key)
+        self._codec = codec
+        self._rt = rt
+        self._rate = rt._rate(f"out:{key}")
+
+    def put(self, msg) -> None:
+        self._pub.put(self._codec.encode(msg))
+        self._rt.counters["published"] += 1
+        self._rate.tick()
+
+    def put_bytes(self, data: bytes) -> None:
+        self._pub.put(data)
+
+
+class Runtime:
+    """One service's Zenoh session and bookkeeping. Use as a context manager."""
+
+    def __init__(self, name: str, keys: Keys, conf: zenoh.Config, health_period: float = HEALTH_PERIOD_S):
+        self.name = name
+        self.keys = keys
+        self.session = zenoh.open(conf)
+        self.counters: Counter = Counter()
+        self.detail = ""
+        self.degraded = False
+        self._rates: dict[str, _Rate] = {}
+        self._rejects = _Rejects(name)
+        self._subscribers: list = []
+        self._started = time.monotonic()
+        self._health_period = health_period
+        self._health_stop = threading.Event()
+        self._token = self.session.liveliness().declare_token(keys.liveliness(name))
+        self._health_pub = Publisher(self, keys.status(name), Codec(ServiceHealth))
+        self._health_thread = threading.Thread(target=self._health_loop, name=f"{name}-health", daemon=True)
+        self._health_thread.start()
+
+    def __enter__(self) -> "Runtime":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _rate(self, label: str) -> _Rate:
+        rate = self._rates.get(label)
+        if rate is None:
+            rate = self._rates[label] = _Rate()
+        return rate
+
+    def publisher(self, key: str, msg_type: type) -> Publisher:
+        return Publisher(self, key, Codec(msg_type))
+
+    def subscribe(self, key: str, msg_type: type, handler: Callable[[object, str], None]) -> None:
+        """Call ``handler(message, key)`` for each valid ``msg_type`` payload on ``key``; count
+        and drop anything else. A handler's exception is logged and counted, never fatal."""
+        codec = Codec(msg_type)
+        rate = self._rate(f"in:{key}")
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            actual_key = str(sample.key_expr)
+            self.counters["received"] += 1
+            rate.tick()
+            try:
+                msg = codec.decode(sample.payload.to_bytes())
+            except DecodeError as exc:
+                self.counters["rejected"] += 1
+                self._rejects(actual_key, f"not a valid {msg_type.__name__}: {exc}")
+                return
+            try:
+                handler(msg, actual_key)
+            except Exception:  # a bug in one message's handling must not stop the service
+                self.counters["errors"] += 1
+                log.exception("%s: error handling a message on %s", self.name, actual_key)
+
+        self._subscribers.append(self.session.declare_subscriber(key, on_sample))
+
+    def reject(self, key: str, reason: str, counter: str = "rejected") -> None:
+        """Count and log (once per burst) a message that decoded but cannot be used."""
+        self.counters[counter] += 1
+        self._rejects(key, reason)
+
+    def health(self) -> ServiceHealth:
+        return ServiceHealth(
+            service=self.name, pid=os.getpid(), stamp_ns=time.time_ns(),
+            uptime_s=round(time.monotonic() - self._started, 3),
+            state="degraded" if self.degraded else "ok", detail=self.detail,
+            rates={k: round(r.per_s(), 2) for k, r in list(self._rates.items())},
+            counters=dict(self.counters))
+
+    def _health_loop(self) -> None:
+        while not self._health_stop.wait(self._health_period):
+            try:
+                self._health_pub.put(self.health())
+            except Exception:  # the session may be closing
+                if not self._health_stop.is_set():
+                    log.exception("%s: could not publish health", self.name)
+
+    def close(self) -> None:
+        if self._health_stop.is_set():
+            return
+        self._health_stop.set()
+        try:
+            self._health_pub.put(self.health())  # a last report: final counters are not lost
+        except Exception:
+            pass
+        for sub in self._subscribers:
+            try:
+                sub.undeclare()
+            except Exception:
+                pass
+        try:
+            self._token.undeclare()
+        except Exception:
+            pass
+        self.session.close()
+
+
+def setup_logging(level: str) -> None:
+    logging.basicConfig(level=getattr(logging, str(level).upper(), logging.INFO),
+                        format="%(asctime)s %(levelname)s %(name)s %(message)s")
+
+
+def serve(run: Callable[[threading.Event], None]) -> int:
+    """Run ``run(stop)`` until SIGTERM or SIGINT sets ``stop``; return the exit status."""
+    stop = threading.Event()
+
+    def on_signal(signum, _frame) -> None:
+        log.info("signal %s: stopping", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    run(stop)
+    return 0
