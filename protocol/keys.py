@@ -91,15 +91,6 @@ class Keys:
     def status_all(self) -> str:
         return f"{self.base}/status/*"
 
-    def subscribed_by(self, service: str) -> list[str]:
-        """The keys a service subscribes to (for tests that feed every one of them garbage)."""
-        return {
-            "camera": [self.truth, self.drone_pose],
-            "controller": [self.detections, self.drone_pose],
-            "bridge": [self.commands, self.estop],
-            "fleet": [self.robot_cmd_all],
-        }.get(service, [])
-
 
 def robot_id_of(key: str) -> int | None:
     """The robot id in a ``.../robot/<id>/cmd`` key, None if there is none."""

@@ -53,7 +53,8 @@ class ProjectionSource:
         truth = self.truth
         if truth is None:
             return None
-        stamp = time.time_ns()
+        stamp = time.time_ns()  # "capture"
+        t0 = time.perf_counter_ns()
         cam = self.world.camera_pose(truth.sim_time_s)
         pose = np.column_stack([truth.x, truth.y, truth.phi])
         points, heading = detect(pose, cam, self.world.intrinsics, self.world.noise, self.rng)
@@ -64,9 +65,11 @@ class ProjectionSource:
             motion = (A.real, A.imag, t.real, t.imag)
         self._prev_pose, self.pose = cam, cam
         ids = np.asarray(truth.ids)[seen]
-        return Detections(header=FrameHeader(seq=seq, stamp_ns=stamp, frame_time_s=truth.sim_time_s),
-                          height_m=cam.height, ids=ids.tolist(), x=points[seen, 0].tolist(),
-                          y=points[seen, 1].tolist(), heading=heading[seen].tolist(), frame_motion=motion)
+        det = Detections(header=FrameHeader(seq=seq, stamp_ns=stamp, frame_time_s=truth.sim_time_s),
+                         height_m=cam.height, ids=ids.tolist(), x=points[seen, 0].tolist(),
+                         y=points[seen, 1].tolist(), heading=heading[seen].tolist(), frame_motion=motion)
+        det.header.compute_ns = time.perf_counter_ns() - t0  # the simulated detector's work
+        return det
 
 
 class CameraService:

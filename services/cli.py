@@ -50,16 +50,132 @@ def _format_summary(s: dict) -> str:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from .bench import bench_controller
+    if args.what == "controller":
+        from .bench import bench_controller
 
-    rows = bench_controller()
+        rows = bench_controller()
+        title = "one controller tick (fit + goals + control + avoidance) vs cv2.estimateAffinePartial2D(LMEDS)"
+        cols = [("robots", "d"), ("tick_us", ".1f"), ("cv2_us", ".1f"), ("ratio", ".2f"), ("pairs_in_range", "d")]
+    elif args.what == "latency":
+        from .bench_latency import bench_latency
+
+        rows = bench_latency(progress=not args.json and sys.stderr.isatty())
+        title = ("frame capture -> command accepted by the bridge, through the processes, vs raw Zenoh over the "
+                 "same hops; ratio = (p50 - compute) / floor p50")
+        cols = [("robots", "d"), ("p50_ms", ".3f"), ("p99_ms", ".3f"), ("compute_p50_ms", ".3f"),
+                ("floor_p50_ms", ".3f"), ("ratio", ".2f"), ("frames", "d"), ("dropped", "d")]
+    else:
+        from .bench_latency import bench_codec
+
+        rows = bench_codec()
+        title = "encode + decode of one message, msgspec MessagePack (validating) vs json (stdlib, no validation)"
+        cols = [("message", "s"), ("robots", "d"), ("bytes", "d"), ("msgspec_us", ".2f"), ("json_us", ".2f"),
+                ("ratio", ".2f")]
     if args.json:
         print(json.dumps(rows))
         return 0
-    print("one controller tick (fit + goals + control + avoidance) vs cv2.estimateAffinePartial2D(LMEDS)")
-    print(f"{'robots':>7} {'tick_us':>10} {'cv2_us':>10} {'ratio':>7} {'pairs<r0':>9}")
+    print(title)
+    print(" ".join(f"{name:>14}" for name, _ in cols))
     for r in rows:
-        print(f"{r['robots']:>7} {r['tick_us']:>10.1f} {r['cv2_us']:>10.1f} {r['ratio']:>7.2f} {r['pairs_in_range']:>9}")
+        print(" ".join(f"{r[name]:>14{fmt}}" for name, fmt in cols))
+    return 0
+
+
+def _cmd_service(args: argparse.Namespace) -> int:
+    import importlib
+
+    return importlib.import_module(f"skyherd.services.{args.command}").main(args=args)
+
+
+def _cmd_up(args: argparse.Namespace) -> int:
+    from . import supervisor
+
+    supervisor.up(args.scenario, args.run_dir, args.port, args.fleet, args.speed, args.foreground)
+    print(f"skyherd: {args.scenario} is up (run dir {args.run_dir}); `skyherd status` watches it, "
+          "`skyherd down` stops it", file=sys.stderr)
+    ok, rows = supervisor.status(args.run_dir)
+    print(_format_status(rows))
+    return 0 if ok else 1
+
+
+def _format_status(rows: list[dict]) -> str:
+    lines = [f"{'service':<11} {'state':<9} {'pid':>7} {'uptime':>8} {'alive':<6} {'health':<9} rates / detail"]
+    for r in rows:
+        up = "" if r["uptime_s"] is None else f"{r['uptime_s']}s"
+        rates = ", ".join(f"{k.split('/')[-1] if k.startswith('out') else k.split('/', 2)[-1]}: {v:g}/s"
+                          for k, v in sorted(r["rates"].items()) if v and "status" not in k)
+        drops = {k: v for k, v in r["counters"].items() if k not in ("received", "published", "frames", "batches") and v}
+        extra = "; ".join(x for x in (r["detail"], rates, ", ".join(f"{k}={v}" for k, v in drops.items())) if x)
+        lines.append(f"{r['service']:<11} {r['state']:<9} {r['pid'] or '-':>7} {up:>8} {'yes' if r['alive'] else 'NO':<6} "
+                     f"{r['health'] or '-':<9} {extra}")
+    return "\n".join(lines)
+
+
+def _cmd_status(args: argparse.Namespace) -> int:
+    from . import supervisor
+
+    ok, rows = supervisor.status(args.run_dir)
+    print(json.dumps({"ok": ok, "services": rows}) if args.json else _format_status(rows))
+    return 0 if ok else 1
+
+
+def _cmd_down(args: argparse.Namespace) -> int:
+    from . import supervisor
+
+    pids = supervisor.down(args.run_dir)
+    print(f"skyherd: stopped {len(pids)} service(s)" if pids else "skyherd: nothing was running", file=sys.stderr)
+    return 0
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from .stack_run import run_stack
+
+    report = run_stack(args.scenario, args.duration, speed=args.speed, fleet=args.fleet,
+                       progress=not args.json and sys.stderr.isatty())
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(_format_run(report))
+    return 0
+
+
+def _format_run(r: dict) -> str:
+    def f(x, fmt):
+        return "-" if x is None else format(x, fmt)
+
+    conv = "never" if r["converged_s"] is None else f"{r['converged_s']:.2f} s (simulated)"
+    return "\n".join([
+        f"scenario          {r['scenario']} for {r['duration_s']:.0f} s wall, {r['sim_s']:.1f} s simulated",
+        f"formation error   {f(r['formation_error_m'], '.4f')} m",
+        f"converged         {conv}",
+        f"min distance      {f(r['min_distance_m'], '.3f')} m",
+        f"latency           p50 {f(r['latency_p50_ms'], '.2f')} ms, p99 {f(r['latency_p99_ms'], '.2f')} ms "
+        f"(frame capture -> accepted by the bridge; compute p50 {f(r['compute_p50_ms'], '.2f')} ms)",
+        f"frames            {r['frames_commanded']} commanded, {r['frames_missing']} missing",
+        f"rejected          {', '.join(f'{k}={v}' for k, v in r['rejected'].items())}",
+    ])
+
+
+def _cmd_estop(args: argparse.Namespace) -> int:
+    import time
+
+    import zenoh
+
+    from skyherd.protocol.keys import Keys
+    from skyherd.protocol.messages import Codec, EStop
+
+    from .runtime import zenoh_config
+
+    keys = Keys(args.fleet)
+    msg = EStop(engaged=not args.release, source=f"skyherd estop (pid {__import__('os').getpid()})",
+                stamp_ns=time.time_ns())
+    with zenoh.open(zenoh_config(args)) as session:
+        pub = session.declare_publisher(keys.estop)
+        time.sleep(0.3)  # let the route to the bridge establish
+        for _ in range(3):  # a stop must not hinge on one datagram
+            pub.put(Codec(EStop).encode(msg))
+            time.sleep(0.05)
+    print(f"skyherd: e-stop {'released' if args.release else 'ENGAGED'} on {keys.estop}", file=sys.stderr)
     return 0
 
 
@@ -85,22 +201,74 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_simulate)
 
     p = sub.add_parser("bench", help="benchmarks")
-    p.add_argument("what", choices=["controller"], help="controller: one tick vs OpenCV's estimator")
+    p.add_argument("what", choices=["controller", "latency", "codec"],
+                   help="controller: one tick vs OpenCV's estimator; latency: end to end through the processes vs "
+                        "raw Zenoh; codec: the wire encoding")
     p.add_argument("--json", action="store_true", help="print a JSON list of rows")
     p.set_defaults(func=_cmd_bench)
 
     p = sub.add_parser("scenarios", help="list the built-in scenarios")
     p.set_defaults(func=_cmd_scenarios)
+
+    from . import bridge, camera, controller, fleet, router
+
+    for mod, text in ((router, "the embedded Zenoh router"), (fleet, "the simulated robots"),
+                      (camera, "frames in, detections out"), (controller, "detections in, command batches out"),
+                      (bridge, "command batches in, per-robot velocities out: limits, watchdog, e-stop")):
+        name = mod.__name__.rsplit(".", 1)[-1]
+        p = sub.add_parser(name, help=f"run one service: {text}", description=mod.__doc__.splitlines()[0])
+        mod.build_parser(p)
+        p.set_defaults(func=_cmd_service)
+
+    from .supervisor import DEFAULT_PORT, DEFAULT_RUN_DIR
+
+    def stack_args(p, scenario: bool = True) -> None:
+        if scenario:
+            p.add_argument("scenario", nargs="?", default="fig5", help="built-in name or .toml path (default fig5)")
+        p.add_argument("--run-dir", default=DEFAULT_RUN_DIR, help=f"where config, socket, pid and logs live "
+                       f"(default {DEFAULT_RUN_DIR})")
+
+    p = sub.add_parser("up", help="start the whole stack under supervisord")
+    stack_args(p)
+    p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"router port on 127.0.0.1 (default {DEFAULT_PORT})")
+    p.add_argument("--fleet", default="default", help="fleet name (key prefix)")
+    p.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
+    p.add_argument("--foreground", action="store_true", help="keep supervisord in the foreground (Ctrl-C stops all)")
+    p.set_defaults(func=_cmd_up)
+    p = sub.add_parser("status", help="each service's state, health and message rates; exit 0 only if all run")
+    stack_args(p, scenario=False)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_status)
+    p = sub.add_parser("down", help="stop the stack; leaves no process behind")
+    stack_args(p, scenario=False)
+    p.set_defaults(func=_cmd_down)
+
+    p = sub.add_parser("run", help="run the multi-process stack for a while and report")
+    p.add_argument("scenario", help="built-in name or .toml path")
+    p.add_argument("--duration", type=float, default=30.0, metavar="S", help="wall seconds (default 30)")
+    p.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second (default 1)")
+    p.add_argument("--fleet", default="run", help="fleet name (key prefix)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser("estop", help="engage (or --release) the emergency stop of a fleet")
+    from .runtime import add_common_args
+
+    add_common_args(p, scenario=False)
+    p.add_argument("--release", action="store_true", help="release instead of engage")
+    p.set_defaults(func=_cmd_estop)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     from skyherd.sim.scenario import ScenarioError
 
+    from .supervisor import StackError
+
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except ScenarioError as exc:
+    except (ScenarioError, StackError) as exc:
         print(f"skyherd: {exc}", file=sys.stderr)
         return 2
     except BrokenPipeError:

@@ -48,7 +48,7 @@ class ControllerService:
                    controller_params(world.scenario, avoidance))
 
     def on_detections(self, det: Detections, key: str) -> None:
-        t0 = time.perf_counter_ns()
+        t0 = self.rt.arrived_ns()
         with self._lock:  # one frame at a time, in order
             if det.header.seq <= self._last_seq:
                 self.rt.reject(key, f"frame {det.header.seq} arrived after frame {self._last_seq}", "stale")
@@ -73,9 +73,11 @@ class ControllerService:
             res = self.ctl.tick(points, det.height_m, heading, dt, motion)
             hdr = det.header
             header = FrameHeader(seq=hdr.seq, stamp_ns=hdr.stamp_ns, frame_time_s=hdr.frame_time_s,
-                                 compute_ns=hdr.compute_ns + time.perf_counter_ns() - t0)
-            self._cmd.put(CommandBatch(header=header, ids=self.ids, v=res.v.tolist(), omega=res.omega.tolist(),
-                                       status=res.status.tolist()))
+                                 compute_ns=hdr.compute_ns)
+            batch = CommandBatch(header=header, ids=self.ids, v=res.v.tolist(), omega=res.omega.tolist(),
+                                 status=res.status.tolist())
+            header.compute_ns += time.perf_counter_ns() - t0
+            self._cmd.put(batch)
             self.rt.counters["batches"] += 1
             if hdr.seq % self.telemetry_every == 0:
                 self._telemetry(header, res, det.height_m, points)

@@ -159,17 +159,22 @@ class ProcessStack:
         return self
 
     def close(self, timeout_s: float = 5.0) -> None:
-        for name in reversed(SERVICES):
-            p = self.procs.get(name)
-            if p is not None and p.poll() is None:
-                p.terminate()
-        for name, p in self.procs.items():
-            try:
-                p.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                log.warning("%s did not stop on SIGTERM; killing it", name)
-                p.kill()
-                p.wait()
+        """SIGTERM the services, then the router: their last health reports still get out."""
+        for group in ([n for n in SERVICES if n != "router"], ["router"]):
+            for name in group:
+                p = self.procs.get(name)
+                if p is not None and p.poll() is None:
+                    p.terminate()
+            for name in group:
+                p = self.procs.get(name)
+                if p is None:
+                    continue
+                try:
+                    p.wait(timeout_s)
+                except subprocess.TimeoutExpired:
+                    log.warning("%s did not stop on SIGTERM; killing it", name)
+                    p.kill()
+                    p.wait()
 
     def __enter__(self) -> "ProcessStack":
         return self.start()

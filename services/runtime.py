@@ -130,6 +130,9 @@ class Publisher:
         self._rt = rt
         self._rate = rt._rate(f"out:{key}")
 
+    def encode(self, msg) -> bytes:
+        return self._codec.encode(msg)
+
     def put(self, msg) -> None:
         self._pub.put(self._codec.encode(msg))
         self._rt.counters["published"] += 1
@@ -152,6 +155,8 @@ class Runtime:
         self._rates: dict[str, _Rate] = {}
         self._rejects = _Rejects(name)
         self._subscribers: list = []
+        self.subscribed: list[str] = []  # key expressions, in declaration order
+        self._local = threading.local()
         self._started = time.monotonic()
         self._health_period = health_period
         self._health_stop = threading.Event()
@@ -180,8 +185,10 @@ class Runtime:
         and drop anything else. A handler's exception is logged and counted, never fatal."""
         codec = Codec(msg_type)
         rate = self._rate(f"in:{key}")
+        local = self._local
 
         def on_sample(sample: zenoh.Sample) -> None:
+            local.arrived_ns = time.perf_counter_ns()
             actual_key = str(sample.key_expr)
             self.counters["received"] += 1
             rate.tick()
@@ -198,6 +205,12 @@ class Runtime:
                 log.exception("%s: error handling a message on %s", self.name, actual_key)
 
         self._subscribers.append(self.session.declare_subscriber(key, on_sample))
+        self.subscribed.append(key)
+
+    def arrived_ns(self) -> int:
+        """``perf_counter_ns`` when the message being handled on this thread arrived (before
+        decoding): services count their processing from here, codec included."""
+        return getattr(self._local, "arrived_ns", time.perf_counter_ns())
 
     def reject(self, key: str, reason: str, counter: str = "rejected") -> None:
         """Count and log (once per burst) a message that decoded but cannot be used."""

@@ -1,0 +1,42 @@
+"""``skyherd run``: the whole multi-process stack for a while, then a report."""
+
+from __future__ import annotations
+
+import time
+
+from skyherd.sim.scenario import World, load
+
+from .launcher import ProcessStack
+from .monitor import observe
+
+
+def run_stack(scenario: str, duration_s: float, speed: float = 1.0, fleet: str = "run", progress: bool = False,
+              extra: dict[str, list[str]] | None = None) -> dict:
+    """Start every service as a process on a private port, observe for ``duration_s`` wall
+    seconds, stop them, and report (see :meth:`Monitor.report`)."""
+    sc = load(scenario)
+    world = World.from_scenario(sc)
+    stack = ProcessStack(scenario, fleet=fleet, speed=speed, extra=extra).start()
+    rt, mon = observe(stack.endpoint, fleet, world.target_shape_m)
+    try:
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=round(duration_s), unit="s", desc=f"run {sc.name}", leave=False)
+        end = time.monotonic() + duration_s
+        while (left := end - time.monotonic()) > 0:
+            time.sleep(min(1.0, left))
+            if bar is not None:
+                err = mon.obs.error[-1] if mon.obs.error else float("nan")
+                bar.set_postfix(error_m=f"{err:.3f}", refresh=False)
+                bar.update(1)
+        if bar is not None:
+            bar.close()
+    finally:
+        stack.close()  # services send a last health report as they stop
+        time.sleep(0.3)
+        report = mon.report(sc.metrics.tolerance_m)
+        rt.close()
+    report.update({"scenario": sc.name, "duration_s": duration_s, "speed": speed})
+    return report

@@ -1,0 +1,218 @@
+"""``skyherd up / status / down``: the stack under supervisord.
+
+Everything lives in a project-local run directory (default ``./.skyherd``): the generated
+``supervisord.conf``, the control socket, the pid file, ``stack.json`` (what was started) and
+``logs/``. supervisord restarts any service that exits and stops each by process group, so
+``down`` leaves no process behind.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import subprocess
+import sys
+import time
+import xmlrpc.client
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+from .launcher import SERVICES, service_command
+
+DEFAULT_RUN_DIR = ".skyherd"
+DEFAULT_PORT = 7447
+
+
+class StackError(RuntimeError):
+    """Something the user must act on (already up, not up, failed to start)."""
+
+
+@dataclass
+class RunDir:
+    path: Path
+
+    @property
+    def conf(self) -> Path:
+        return self.path / "supervisord.conf"
+
+    @property
+    def sock(self) -> Path:
+        return self.path / "supervisor.sock"
+
+    @property
+    def pidfile(self) -> Path:
+        return self.path / "supervisord.pid"
+
+    @property
+    def stack(self) -> Path:
+        return self.path / "stack.json"
+
+    def supervisord_pid(self) -> int | None:
+        """The pid of a live supervisord for this run dir, else None."""
+        try:
+            pid = int(self.pidfile.read_text().strip())
+        except (OSError, ValueError):
+            return None
+        return pid if _alive(pid) else None
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    # A zombie child of ours counts as gone.
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return True
+
+
+def rpc(run: RunDir):
+    """An XML-RPC proxy to the run dir's supervisord (supervisor's own unix-socket transport)."""
+    from supervisor.xmlrpc import SupervisorTransport
+
+    transport = SupervisorTransport(None, None, f"unix://{run.sock}")
+    return xmlrpc.client.ServerProxy("http://127.0.0.1", transport=transport)
+
+
+def write_config(run: RunDir, scenario: str, port: int, fleet: str, speed: float) -> dict:
+    """Fill deploy/supervisord.conf.in for this run; returns what was started (stack.json)."""
+    endpoint = f"tcp/127.0.0.1:{port}"
+    deploy = resources.files("skyherd.deploy")
+    main_tpl = (deploy / "supervisord.conf.in").read_text()
+    prog_tpl = (deploy / "program.conf.in").read_text()
+    (run.path / "logs").mkdir(parents=True, exist_ok=True)
+    programs = []
+    for priority, name in enumerate(SERVICES, start=1):
+        cmd = service_command(name, scenario, endpoint, fleet, speed)
+        programs.append(prog_tpl.format(name=name, command=shlex.join(cmd).replace("%", "%%"),
+                                        priority=priority * 10, run_dir=run.path))
+    run.conf.write_text(main_tpl.format(run_dir=run.path, cwd=Path.cwd(), fleet=fleet, programs="\n".join(programs)))
+    info = {"scenario": scenario, "endpoint": endpoint, "fleet": fleet, "speed": speed, "services": list(SERVICES)}
+    run.stack.write_text(json.dumps(info, indent=2))
+    return info
+
+
+def up(scenario: str, run_dir: str = DEFAULT_RUN_DIR, port: int = DEFAULT_PORT, fleet: str = "default",
+       speed: float = 1.0, foreground: bool = False, wait_s: float = 20.0) -> dict:
+    """Start the stack under supervisord; returns the process table once all are RUNNING."""
+    from skyherd.sim.scenario import load
+
+    load(scenario)  # a bad scenario fails here, with its message, not in five log files
+    run = RunDir(Path(run_dir).resolve())
+    pid = run.supervisord_pid()
+    if pid is not None:
+        raise StackError(f"a stack is already up in {run.path} (supervisord pid {pid}); `skyherd down` first")
+    run.path.mkdir(parents=True, exist_ok=True)
+    write_config(run, scenario, port, fleet, speed)
+    cmd = [sys.executable, "-m", "supervisor.supervisord", "-c", str(run.conf)]
+    if foreground:
+        os.execv(sys.executable, cmd + ["-n"])  # Ctrl-C stops supervisord and, with it, every service
+    subprocess.run(cmd, check=True)
+    return wait_running(run, wait_s)
+
+
+def processes(run: RunDir) -> list[dict]:
+    return rpc(run).supervisor.getAllProcessInfo()
+
+
+def wait_running(run: RunDir, wait_s: float) -> dict:
+    end = time.monotonic() + wait_s
+    last: list[dict] = []
+    while time.monotonic() < end:
+        try:
+            last = processes(run)
+            if last and all(p["statename"] == "RUNNING" for p in last):
+                return {p["name"]: p for p in last}
+        except (OSError, xmlrpc.client.Fault):
+            pass  # socket not there yet
+        time.sleep(0.2)
+    states = ", ".join(f"{p['name']}={p['statename']}" for p in last) or "no answer from supervisord"
+    raise StackError(f"the stack did not come up within {wait_s:.0f} s ({states}); logs in {run.path / 'logs'}")
+
+
+def down(run_dir: str = DEFAULT_RUN_DIR, wait_s: float = 20.0) -> list[int]:
+    """Stop every service and supervisord; returns the pids that were stopped. Raises
+    StackError if any is still alive afterwards."""
+    run = RunDir(Path(run_dir).resolve())
+    pid = run.supervisord_pid()
+    if pid is None:
+        return []
+    try:
+        pids = [p["pid"] for p in processes(run) if p["pid"]]
+        rpc(run).supervisor.shutdown()
+    except (OSError, xmlrpc.client.Fault):
+        pids = []
+        os.kill(pid, 15)
+    end = time.monotonic() + wait_s
+    while time.monotonic() < end and any(_alive(p) for p in pids + [pid]):
+        time.sleep(0.1)
+    left = [p for p in pids + [pid] if _alive(p)]
+    if left:
+        raise StackError(f"still running after {wait_s:.0f} s: pids {left}")
+    return pids
+
+
+def status(run_dir: str = DEFAULT_RUN_DIR, listen_s: float = 1.5) -> tuple[bool, list[dict]]:
+    """Each service's supervisor state, liveliness and health; ``ok`` only when all run."""
+    run = RunDir(Path(run_dir).resolve())
+    if run.supervisord_pid() is None:
+        raise StackError(f"no stack is up in {run.path} (`skyherd up` starts one)")
+    info = json.loads(run.stack.read_text())
+    procs = {p["name"]: p for p in processes(run)}
+    alive, health = _zenoh_health(info["endpoint"], info["fleet"], listen_s)
+    rows = []
+    for name in info["services"]:
+        p = procs.get(name, {})
+        h = health.get(name)
+        rows.append({
+            "service": name, "state": p.get("statename", "MISSING"), "pid": p.get("pid") or None,
+            "uptime_s": (p["now"] - p["start"]) if p.get("statename") == "RUNNING" else None,
+            "alive": name in alive, "health": h.state if h else None, "detail": h.detail if h else "",
+            "rates": dict(h.rates) if h else {}, "counters": dict(h.counters) if h else {},
+        })
+    ok = all(r["state"] == "RUNNING" and r["alive"] for r in rows)
+    return ok, rows
+
+
+def _zenoh_health(endpoint: str, fleet: str, listen_s: float):
+    """Liveliness tokens present now, and the latest health report of each service."""
+    import zenoh
+
+    from skyherd.protocol.keys import Keys
+    from skyherd.protocol.messages import Codec, ServiceHealth
+
+    from .runtime import client_config
+
+    keys = Keys(fleet)
+    codec = Codec(ServiceHealth)
+    health: dict = {}
+
+    def on_health(sample) -> None:
+        try:
+            msg = codec.decode(sample.payload.to_bytes())
+            health[msg.service] = msg
+        except Exception:
+            pass
+
+    try:
+        session = zenoh.open(client_config(endpoint))
+    except zenoh.ZError:
+        return set(), {}
+    try:
+        sub = session.declare_subscriber(keys.status_all, on_health)
+        alive = set()
+        for reply in session.liveliness().get(keys.liveliness_all, timeout=2.0):
+            if reply.ok is not None:
+                alive.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+        time.sleep(listen_s)
+        sub.undeclare()
+    finally:
+        session.close()
+    return alive, health

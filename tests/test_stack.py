@@ -1,0 +1,143 @@
+"""The live stack through Zenoh: all services in one process (each on its own session, private
+port), then as real processes under supervisord."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import msgspec
+import numpy as np
+import pytest
+import zenoh
+
+from skyherd.protocol.messages import Codec, CommandBatch, EStop, FrameHeader
+from skyherd.services.launcher import ThreadStack, free_port
+from skyherd.services.monitor import observe
+from skyherd.services.runtime import client_config
+from skyherd.sim.scenario import World, load
+
+SPEED = 3.0
+
+
+@pytest.fixture
+def fig5_stack():
+    stack = ThreadStack(load("fig5"), speed=SPEED).start()
+    rt, mon = observe(stack.endpoint, stack.fleet, stack.world.target_shape_m)
+    yield stack, mon
+    rt.close()
+    stack.close()
+
+
+def test_fig5_converges_through_zenoh(fig5_stack):
+    stack, mon = fig5_stack
+    tol = stack.scenario.metrics.tolerance_m
+    assert mon.wait_for(lambda o: o.error and o.error[-1] < tol and o.sim_t[-1] > 10, timeout_s=30)
+    assert mon.wait_for(lambda o: "controller" in o.health and "bridge" in o.health, timeout_s=3)
+    rep = mon.report(tol)
+    assert rep["formation_error_m"] < tol and rep["min_distance_m"] > stack.scenario.avoidance.safety_radius_m
+    assert rep["frames_commanded"] > 50 and rep["latency_p50_ms"] < 50
+    # The controller never sees the ground truth: it subscribes to the detections only.
+    assert stack.running["controller"].runtime.subscribed == [stack.keys.detections]
+
+
+def _moving(o) -> bool:
+    return o.last_truth is not None and max(map(abs, o.last_truth.v)) > 0.05
+
+
+def test_watchdog_stops_every_robot_when_the_controller_stops(fig5_stack):
+    stack, mon = fig5_stack
+    timeout = stack.bridge_timeout_s
+    assert mon.wait_for(_moving, timeout_s=10)
+    t_stop = time.monotonic()
+    stack.stop("controller")
+    assert mon.wait_for(lambda o: o.last_truth.stamp_ns > 0 and max(map(abs, o.last_truth.v)) == 0
+                        and max(map(abs, o.last_truth.omega)) == 0, timeout_s=2 * timeout)
+    assert time.monotonic() - t_stop <= 2 * timeout + 0.05
+    assert stack.running["bridge"].runtime.counters["watchdog_stops"] >= 1
+
+
+def test_estop_holds_every_robot_until_released(fig5_stack):
+    stack, mon = fig5_stack
+    assert mon.wait_for(_moving, timeout_s=10)
+    with zenoh.open(client_config(stack.endpoint)) as session:
+        pub = session.declare_publisher(stack.keys.estop)
+        time.sleep(0.3)
+        pub.put(Codec(EStop).encode(EStop(engaged=True, source="test")))
+        assert mon.wait_for(lambda o: max(map(abs, o.last_truth.v)) == 0, timeout_s=0.5)
+        time.sleep(0.5)  # commands keep coming; the robots must stay put
+        assert max(map(abs, mon.obs.last_truth.v)) == 0
+        assert stack.running["bridge"].runtime.counters["estopped"] > 0
+        pub.put(Codec(EStop).encode(EStop(engaged=False, source="test")))
+        assert mon.wait_for(_moving, timeout_s=3)
+
+
+def test_garbage_on_every_subscribed_key_is_dropped_and_counted(fig5_stack):
+    stack, mon = fig5_stack
+    assert mon.wait_for(lambda o: len(o.ack_seqs) > 10, timeout_s=10)
+    junk = [b"", b"\xff\xfe garbage", msgspec.msgpack.encode({"type": "Detections/1", "header": 3}),
+            msgspec.msgpack.encode({"type": "Nope/9"})]
+    services = ["camera", "controller", "bridge", "fleet"]
+    with zenoh.open(client_config(stack.endpoint)) as session:
+        time.sleep(0.3)
+        for svc in services:
+            for key in stack.running[svc].runtime.subscribed:
+                target = key.replace("*", "0")
+                for data in junk:
+                    session.put(target, data)
+        # A valid batch naming an unknown robot, and a valid one that is far too old.
+        hdr = FrameHeader(seq=10**9, stamp_ns=time.time_ns())
+        session.put(stack.keys.commands, Codec(CommandBatch).encode(
+            CommandBatch(header=hdr, ids=[99], v=[0.1], omega=[0.0], status=[0])))
+        old = FrameHeader(seq=10**9 + 1, stamp_ns=time.time_ns() - 10**9)
+        session.put(stack.keys.commands, Codec(CommandBatch).encode(
+            CommandBatch(header=old, ids=[0], v=[0.1], omega=[0.0], status=[0])))
+        time.sleep(0.5)
+    for svc in services:
+        counters = stack.running[svc].runtime.counters
+        assert counters["rejected"] >= len(junk) * len(stack.running[svc].runtime.subscribed), (svc, counters)
+    bridge = stack.running["bridge"].runtime.counters
+    assert bridge["unknown_robot"] >= 1 and bridge["stale_batch"] >= 1
+    # Valid traffic went on, and the formation still converges.
+    n_acks = len(mon.obs.ack_seqs)
+    tol = stack.scenario.metrics.tolerance_m
+    assert mon.wait_for(lambda o: len(o.ack_seqs) > n_acks + 20, timeout_s=3)
+    assert mon.wait_for(lambda o: o.error[-1] < tol and o.sim_t[-1] > 10, timeout_s=30)
+
+
+def test_supervisor_restarts_a_killed_service_and_down_leaves_nothing(tmp_path):
+    from skyherd.services import supervisor
+
+    run_dir = str(tmp_path / "run")
+    port = free_port()
+    procs = supervisor.up("fig5", run_dir=run_dir, port=port, fleet="sup", speed=SPEED)
+    pids = {name: p["pid"] for name, p in procs.items()}
+    try:
+        world = World.from_scenario(load("fig5"))
+        rt, mon = observe(f"tcp/127.0.0.1:{port}", "sup", world.target_shape_m)
+        assert mon.wait_for(lambda o: len(o.ack_seqs) > 10, timeout_s=15)
+        ok, rows = supervisor.status(run_dir)
+        assert ok and {r["service"] for r in rows} == set(pids) and all(r["alive"] for r in rows)
+
+        os.kill(pids["controller"], signal.SIGKILL)  # mid-run
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline:
+            info = {p["name"]: p for p in supervisor.processes(supervisor.RunDir(tmp_path / "run"))}
+            if info["controller"]["statename"] == "RUNNING" and info["controller"]["pid"] != pids["controller"]:
+                break
+            time.sleep(0.2)
+        else:
+            pytest.fail(f"controller was not restarted: {info['controller']}")
+        tol = 0.1
+        assert mon.wait_for(lambda o: o.error and o.error[-1] < tol and o.sim_t[-1] > 12, timeout_s=30)
+        n = len(mon.obs.ack_seqs)
+        assert mon.wait_for(lambda o: len(o.ack_seqs) > n + 10, timeout_s=5)  # the new controller commands
+        rt.close()
+    finally:
+        stopped = supervisor.down(run_dir)
+    every = set(pids.values()) | set(stopped)
+    for pid in every:
+        assert not supervisor._alive(pid), f"pid {pid} survived `down`"
+    with pytest.raises(supervisor.StackError, match="no stack is up"):
+        supervisor.status(run_dir)
