@@ -1,5 +1,6 @@
 # Two commands do all the set-up on a fresh machine (Python >= 3.11 with venv and pip):
-#   make run    the main job: the full closed loop on the paper's Fig. 5 scenario, with a figure
+#   make run    the main job: the whole stack as processes over an embedded Zenoh router,
+#               driving the paper's Fig. 5 fleet into formation, then a report
 #   make test   the test suite
 # Both create ./.venv and install skyherd into it (editable) on first use.
 
@@ -8,7 +9,7 @@ PYTHON ?= python3
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: run test bench clean
+.PHONY: run test up status down simulate bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -17,6 +18,18 @@ $(STAMP): pyproject.toml
 	touch $@
 
 run: $(STAMP)
+	$(BIN)/skyherd run fig5 --duration 25
+
+up: $(STAMP)
+	$(BIN)/skyherd up fig5
+
+status: $(STAMP)
+	$(BIN)/skyherd status
+
+down: $(STAMP)
+	$(BIN)/skyherd down
+
+simulate: $(STAMP)
 	$(BIN)/skyherd simulate fig5 --plot out/fig5.png
 
 test: $(STAMP)
@@ -24,6 +37,8 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/skyherd bench controller
+	$(BIN)/skyherd bench codec
+	$(BIN)/skyherd bench latency
 
 clean:
-	rm -rf $(VENV) out .pytest_cache
+	rm -rf $(VENV) out .pytest_cache .skyherd

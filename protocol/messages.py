@@ -83,7 +83,7 @@ class VelocityCommand(_Msg, tag=_tag("VelocityCommand")):
     v: float
     omega: float
     issued_ns: int  # when the bridge sent it
-    seq: int = -1  # frame it derives from; -1 for watchdog / e-stop zeros
+    header: FrameHeader | None = None  # the frame it derives from; None for watchdog / e-stop zeros
     reason: str = ""  # why it is zero, when it is
 
 

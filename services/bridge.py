@@ -95,7 +95,7 @@ class BridgeService:
                 v = min(max(v, -self.v_max), self.v_max)
                 w = min(max(w, -self.omega_max), self.omega_max)
                 self.transport.send(VelocityCommand(robot=rid, v=v, omega=w, issued_ns=time.time_ns(),
-                                                    seq=batch.header.seq))
+                                                    header=batch.header))
                 self._fresh_at[rid] = now
                 sent += 1
             hdr = batch.header

@@ -98,14 +98,33 @@ def _cmd_up(args: argparse.Namespace) -> int:
     return 0 if ok else 1
 
 
+def _format_rates(rates: dict[str, float]) -> str:
+    """``in:skyherd/f/camera/detections`` -> grouped ``in camera/detections 30/s``; the
+    per-robot keys are summed into ``robot/*/cmd``."""
+    import re
+    from collections import defaultdict
+
+    grouped: dict[tuple[str, str], float] = defaultdict(float)
+    for label, rate in rates.items():
+        direction, _, key = label.partition(":")
+        short = re.sub(r"/robot/\d+/", "/robot/*/", key).split("/", 2)[-1]
+        if not short.startswith("status/"):
+            grouped[(direction, short)] += rate
+    parts = []
+    for direction in ("in", "out"):
+        items = [f"{k} {v:g}/s" for (d, k), v in sorted(grouped.items()) if d == direction and v > 0]
+        if items:
+            parts.append(f"{direction}: " + ", ".join(items))
+    return " | ".join(parts)
+
+
 def _format_status(rows: list[dict]) -> str:
-    lines = [f"{'service':<11} {'state':<9} {'pid':>7} {'uptime':>8} {'alive':<6} {'health':<9} rates / detail"]
+    lines = [f"{'service':<11} {'state':<9} {'pid':>7} {'uptime':>8} {'alive':<6} {'health':<9} rates, drops, detail"]
     for r in rows:
         up = "" if r["uptime_s"] is None else f"{r['uptime_s']}s"
-        rates = ", ".join(f"{k.split('/')[-1] if k.startswith('out') else k.split('/', 2)[-1]}: {v:g}/s"
-                          for k, v in sorted(r["rates"].items()) if v and "status" not in k)
         drops = {k: v for k, v in r["counters"].items() if k not in ("received", "published", "frames", "batches") and v}
-        extra = "; ".join(x for x in (r["detail"], rates, ", ".join(f"{k}={v}" for k, v in drops.items())) if x)
+        extra = "; ".join(x for x in (r["detail"], _format_rates(r["rates"]),
+                                      ", ".join(f"{k}={v}" for k, v in drops.items())) if x)
         lines.append(f"{r['service']:<11} {r['state']:<9} {r['pid'] or '-':>7} {up:>8} {'yes' if r['alive'] else 'NO':<6} "
                      f"{r['health'] or '-':<9} {extra}")
     return "\n".join(lines)

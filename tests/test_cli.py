@@ -54,3 +54,42 @@ def test_bench_controller_json_rows():
 
 def test_scenarios_lists_builtins():
     assert run("scenarios").stdout.split()[::1].count("fig5") == 1
+
+
+def test_run_reports_the_stack_figures():
+    out = json.loads(run("run", "fig5", "--duration", "4", "--speed", "4", "--json").stdout)
+    for key in ("formation_error_m", "converged_s", "min_distance_m", "latency_p50_ms", "latency_p99_ms", "rejected"):
+        assert key in out
+    assert out["frames_commanded"] > 50 and out["latency_p50_ms"] > 0
+    assert set(out["rejected"]) == {"router", "fleet", "camera", "controller", "bridge"}
+    assert all(v == 0 for v in out["rejected"].values())
+
+
+def test_status_and_down_without_a_stack(tmp_path):
+    proc = run("status", "--run-dir", str(tmp_path), check=False)
+    assert proc.returncode == 2 and "no stack is up" in proc.stderr
+    proc = run("down", "--run-dir", str(tmp_path))
+    assert "nothing was running" in proc.stderr
+
+
+def test_up_status_down_through_the_cli(tmp_path):
+    from skyherd.services.launcher import free_port
+
+    rd = str(tmp_path / "rd")
+    port = str(free_port())
+    up = run("up", "fig5", "--run-dir", rd, "--port", port, "--fleet", "cli", check=False)
+    try:
+        assert up.returncode == 0, up.stderr
+        assert "controller" in up.stdout and "RUNNING" in up.stdout
+        assert run("up", "fig5", "--run-dir", rd, "--port", port, check=False).returncode == 2  # already up
+        status = json.loads(run("status", "--run-dir", rd, "--json").stdout)
+        assert status["ok"] and {s["service"] for s in status["services"]} >= {"controller", "bridge"}
+        run("estop", "--fleet", "cli", "--connect", f"tcp/127.0.0.1:{port}")
+        import time
+
+        time.sleep(1.5)
+        bridge = next(s for s in json.loads(run("status", "--run-dir", rd, "--json").stdout)["services"]
+                      if s["service"] == "bridge")
+        assert bridge["detail"] == "e-stop engaged"
+    finally:
+        run("down", "--run-dir", rd)

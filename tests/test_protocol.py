@@ -13,7 +13,7 @@ HDR = FrameHeader(seq=3, stamp_ns=time.time_ns(), frame_time_s=1.5, compute_ns=1
 SAMPLES = [
     Detections(header=HDR, height_m=20.0, ids=[0, 2], x=[0.1, 0.2], y=[0.0, -0.1], heading=[0.5, math.nan]),
     CommandBatch(header=HDR, ids=[0, 1], v=[0.5, 0.0], omega=[0.1, 0.0], status=[0, 3]),
-    VelocityCommand(robot=1, v=0.2, omega=-0.1, issued_ns=5, seq=3),
+    VelocityCommand(robot=1, v=0.2, omega=-0.1, issued_ns=5, header=HDR),
     CommandAck(header=HDR, accepted_ns=7, robots=2),
     EStop(engaged=True, source="test"),
     RobotStates(sim_time_s=1.0, stamp_ns=1, ids=[0], x=[1.0], y=[2.0], phi=[0.0], v=[0.0], omega=[0.0]),
