@@ -128,7 +128,9 @@ class DronePose(_Msg, tag=_tag("DronePose")):
     y: float
     yaw: float
     height_m: float
-    source: str = "trajectory"
+    source: str = "trajectory"  # "trajectory" (simulated camera flying itself) | "mavlink" (reported)
+    phase: str = "mission"  # the adapter's flight phase: connecting, configuring, takeoff, mission, lost
+    setpoint: tuple[float, float] | None = None  # where the trajectory wants the drone now (world x, y)
 
 
 class ControllerTelemetry(_Msg, tag=_tag("ControllerTelemetry")):

@@ -57,7 +57,7 @@ class BridgeService:
         self.robots = set(robot_ids)
         self.v_max, self.omega_max, self.timeout_s = v_max, omega_max, timeout_s
         self.transport = transport or ZenohTransport(rt)
-        self.estop_engaged = False
+        self.estops: set[str] = set()  # sources holding the e-stop; engaged while any does
         self._fresh_at = {rid: -math.inf for rid in self.robots}  # monotonic time of the last fresh command
         self._zero_sent_at = {rid: -math.inf for rid in self.robots}
         self._lock = threading.Lock()
@@ -102,16 +102,27 @@ class BridgeService:
             hdr.compute_ns += decode_ns
             self._ack.put(CommandAck(header=hdr, accepted_ns=now_ns, robots=sent))
 
+    @property
+    def estop_engaged(self) -> bool:
+        return bool(self.estops)
+
     def on_estop(self, msg: EStop, _key: str) -> None:
+        """Each source engages and releases its own stop: the drone adapter releasing its hold
+        does not release an operator's."""
+        source = msg.source or "unnamed"
         with self._lock:
-            changed = msg.engaged != self.estop_engaged
-            self.estop_engaged = msg.engaged
+            changed = (source in self.estops) != msg.engaged
             if msg.engaged:
+                self.estops.add(source)
                 for rid in self.robots:
-                    self._zero(rid, "e-stop")
+                    self._zero(rid, f"e-stop ({source})")
                     self._fresh_at[rid] = -math.inf
+            else:
+                self.estops.discard(source)
+            holding = sorted(self.estops)
         if changed:
-            log.warning("bridge: e-stop %s by %s", "ENGAGED" if msg.engaged else "released", msg.source or "?")
+            log.warning("bridge: e-stop %s by %s%s", "ENGAGED" if msg.engaged else "released", source,
+                        f"; still held by {', '.join(holding)}" if holding and not msg.engaged else "")
             self.rt.counters["estop_engaged" if msg.engaged else "estop_released"] += 1
 
     def watchdog(self) -> int:
@@ -128,7 +139,7 @@ class BridgeService:
                             self.rt.counters["watchdog_stops"] += 1  # a transition, not a repeat
                         self._zero(rid, "e-stop" if self.estop_engaged else "watchdog: no fresh command")
             self.rt.degraded = self.estop_engaged or stale > 0
-            self.rt.detail = ("e-stop engaged" if self.estop_engaged
+            self.rt.detail = (f"e-stop engaged ({', '.join(sorted(self.estops))})" if self.estop_engaged
                               else f"{stale} robot(s) without fresh commands" if stale else "")
         return stale
 

@@ -186,8 +186,7 @@ def _cmd_estop(args: argparse.Namespace) -> int:
     from .runtime import zenoh_config
 
     keys = Keys(args.fleet)
-    msg = EStop(engaged=not args.release, source=f"skyherd estop (pid {__import__('os').getpid()})",
-                stamp_ns=time.time_ns())
+    msg = EStop(engaged=not args.release, source=args.source, stamp_ns=time.time_ns())
     with zenoh.open(zenoh_config(args)) as session:
         pub = session.declare_publisher(keys.estop)
         time.sleep(0.3)  # let the route to the bridge establish
@@ -275,6 +274,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_common_args(p, scenario=False)
     p.add_argument("--release", action="store_true", help="release instead of engage")
+    p.add_argument("--source", default="operator",
+                   help="who holds the stop (default operator); a release only lifts that source's stop")
     p.set_defaults(func=_cmd_estop)
     return parser
 

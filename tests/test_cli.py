@@ -90,6 +90,6 @@ def test_up_status_down_through_the_cli(tmp_path):
         time.sleep(1.5)
         bridge = next(s for s in json.loads(run("status", "--run-dir", rd, "--json").stdout)["services"]
                       if s["service"] == "bridge")
-        assert bridge["detail"] == "e-stop engaged"
+        assert bridge["detail"] == "e-stop engaged (operator)"
     finally:
         run("down", "--run-dir", rd)

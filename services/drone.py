@@ -1,0 +1,324 @@
+"""``skyherd drone``: the MAVLink adapter a companion computer runs next to ArduPilot or PX4.
+
+It speaks MAVLink 2 through pymavlink (``--mavlink udpin:0.0.0.0:14550``, ``tcp:HOST:5760``, a
+serial device ``/dev/ttyAMA0,921600``): heartbeat at 1 Hz; SET_MESSAGE_INTERVAL for
+LOCAL_POSITION_NED and ATTITUDE; GUIDED (ArduPilot) or OFFBOARD (PX4, setpoints streaming before
+the switch); arm; take off to the mission height; then the scenario's planar trajectory (circle,
+spiral, waypoints, hold; yaw as configured) as SET_POSITION_TARGET_LOCAL_NED at 20 Hz, height
+constant. It publishes the drone pose over Zenoh. If the vehicle's heartbeat stops for 3 s the
+vehicle is reported lost and the robots are held (an e-stop with source ``drone``); when it comes
+back the flight resumes where it stopped. On shutdown it holds (or lands, ``--on-exit land``).
+
+Frames: the world is x east, y north (metres); MAVLink's local frame is NED. A camera whose image
+top is the drone's nose has image yaw ``-yaw_ned`` in skyherd's convention (``sim.camera``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import threading
+import time
+
+os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported: MAVLink 2 (signing)
+
+from pymavlink import mavutil  # noqa: E402
+from pymavlink.dialects.v20 import ardupilotmega as mav  # noqa: E402
+
+from skyherd.protocol.keys import Keys  # noqa: E402
+from skyherd.protocol.mavlink_modes import FLAVOURS, MAV_MODE_FLAG_SAFETY_ARMED, Flavour, flavour_of  # noqa: E402
+from skyherd.protocol.messages import DronePose, EStop  # noqa: E402
+from skyherd.sim.mavlink_vehicle import load_signing_key  # noqa: E402
+from skyherd.sim.scenario import World, load  # noqa: E402
+from skyherd.sim.trajectory import Trajectory  # noqa: E402
+
+from .runtime import Runtime, add_common_args, log, serve, setup_logging, zenoh_config  # noqa: E402
+
+COMPANION_COMPONENT = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
+LOST_AFTER_S = 3.0
+SETPOINT_HZ = 20.0
+STREAM_INTERVAL_US = 20_000  # 50 Hz pose
+# Position + velocity feed-forward + yaw; ignore acceleration and yaw rate.
+TYPE_MASK_POS_VEL_YAW = 64 | 128 | 256 | 2048
+
+
+def world_to_ned(x: float, y: float, height: float) -> tuple[float, float, float]:
+    return y, x, -height
+
+
+def ned_to_world(n: float, e: float, d: float) -> tuple[float, float, float]:
+    return e, n, -d
+
+
+class DroneAdapter:
+    name = "drone"
+
+    def __init__(self, rt: Runtime | None, connection: str, trajectory: Trajectory, height_m: float,
+                 autopilot: str = "auto", target_system: int = 1, signing_key: bytes | None = None,
+                 on_exit: str = "hold", lost_after_s: float = LOST_AFTER_S):
+        self.rt = rt
+        self.trajectory = trajectory
+        self.height_m = height_m
+        self.forced_flavour: Flavour | None = None if autopilot == "auto" else FLAVOURS[autopilot]
+        self.flavour: Flavour | None = self.forced_flavour
+        self.target_system = target_system
+        self.on_exit = on_exit
+        self.lost_after_s = lost_after_s
+        self.conn = mavutil.mavlink_connection(connection, source_system=target_system,
+                                               source_component=COMPANION_COMPONENT, dialect="ardupilotmega")
+        if signing_key is not None:
+            self.conn.setup_signing(signing_key, sign_outgoing=True)
+        self.phase = "connecting"
+        self.last_heartbeat = -math.inf
+        self.vehicle_mode = ""
+        self.armed = False
+        self.ned = (0.0, 0.0, 0.0)
+        self.yaw_ned = 0.0
+        self.have_position = False
+        self.mission_t = 0.0  # trajectory time, frozen while the vehicle is lost
+        self.setpoint: tuple[float, float, float, float, float, float, float] | None = None  # n e d vn ve vd yaw
+        self.tracking_errors: list[float] = []
+        self.ignored = 0
+        self.lost_count = 0
+        self._acks: dict[int, int] = {}
+        self._ack_event = threading.Condition()
+        self._link_stop = threading.Event()
+        self._send_lock = threading.Lock()  # pymavlink's sequence counter is not thread-safe
+        self._pose_pub = rt.publisher(rt.keys.drone_pose, DronePose) if rt else None
+        self._estop_pub = rt.publisher(rt.keys.estop, EStop) if rt else None
+
+    # ------------------------------------------------------------------ link thread
+    def _link(self) -> None:
+        """Heartbeat out at 1 Hz, setpoints out at 20 Hz while streaming, everything in."""
+        next_hb = next_sp = time.monotonic()
+        while not self._link_stop.is_set():
+            now = time.monotonic()
+            if now >= next_hb:
+                self.heartbeat()
+                next_hb = now + 1.0
+            if now >= next_sp:
+                sp = self.setpoint
+                if sp is not None:
+                    with self._send_lock:
+                        self.conn.mav.set_position_target_local_ned_send(
+                            int((now * 1000)) & 0xFFFFFFFF, self.target_system, 1, mav.MAV_FRAME_LOCAL_NED,
+                            TYPE_MASK_POS_VEL_YAW, sp[0], sp[1], sp[2], sp[3], sp[4], sp[5], 0, 0, 0, sp[6], 0)
+                next_sp = now + 1.0 / SETPOINT_HZ
+            try:
+                m = self.conn.recv_match(blocking=True, timeout=0.01)
+            except Exception:  # unsigned or mangled input when signing: refused by pymavlink
+                continue
+            if m is not None and m.get_type() != "BAD_DATA":
+                self._on_message(m)
+
+    def heartbeat(self) -> None:
+        with self._send_lock:
+            self.conn.mav.heartbeat_send(mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID, 0, 0,
+                                         mav.MAV_STATE_ACTIVE)
+
+    def _on_message(self, m) -> None:
+        if m.get_srcSystem() != self.target_system or m.get_srcComponent() == COMPANION_COMPONENT:
+            self.ignored += 1  # another vehicle, a GCS, or our own echo
+            return
+        kind = m.get_type()
+        if kind == "HEARTBEAT":
+            if m.type in (mav.MAV_TYPE_GCS, mav.MAV_TYPE_ONBOARD_CONTROLLER):
+                return
+            self.last_heartbeat = time.monotonic()
+            if self.forced_flavour is None:
+                self.flavour = flavour_of(m.autopilot)
+            self.armed = bool(m.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
+            if self.flavour is not None:
+                self.vehicle_mode = self.flavour.mode_name(m.custom_mode)
+        elif kind == "COMMAND_ACK":
+            with self._ack_event:
+                self._acks[m.command] = m.result
+                self._ack_event.notify_all()
+        elif kind == "LOCAL_POSITION_NED":
+            self.ned = (m.x, m.y, m.z)
+            self.have_position = True
+            self._publish_pose()
+        elif kind == "ATTITUDE":
+            self.yaw_ned = m.yaw
+        elif kind == "STATUSTEXT":
+            log.info("drone: vehicle says: %s", m.text)
+
+    def _publish_pose(self) -> None:
+        x, y, h = ned_to_world(*self.ned)
+        sp = self.setpoint if self.phase == "mission" else None
+        target = None
+        if sp is not None:
+            tx, ty, _ = ned_to_world(sp[0], sp[1], sp[2])
+            target = (tx, ty)
+            self.tracking_errors.append(math.hypot(x - tx, y - ty))
+        if self._pose_pub is not None:
+            self._pose_pub.put(DronePose(stamp_ns=time.time_ns(), frame_time_s=self.mission_t, x=x, y=y,
+                                         yaw=-self.yaw_ned, height_m=h, source="mavlink", phase=self.phase,
+                                         setpoint=target))
+
+    # ------------------------------------------------------------------ commands
+    def command(self, command: int, *params: float, timeout_s: float = 1.0, tries: int = 3) -> int | None:
+        """COMMAND_LONG with retries; returns the MAV_RESULT, or None without an answer."""
+        p = list(params) + [0.0] * (7 - len(params))
+        for attempt in range(tries):
+            with self._ack_event:
+                self._acks.pop(command, None)
+            with self._send_lock:
+                self.conn.mav.command_long_send(self.target_system, 1, command, attempt, *p)
+            end = time.monotonic() + timeout_s
+            with self._ack_event:
+                while command not in self._acks and time.monotonic() < end:
+                    self._ack_event.wait(end - time.monotonic())
+                if command in self._acks:
+                    return self._acks[command]
+        return None
+
+    def set_mode(self, mode: str) -> bool:
+        return self.command(mav.MAV_CMD_DO_SET_MODE, *self.flavour.set_mode_params(mode)) == mav.MAV_RESULT_ACCEPTED
+
+    def _alive(self) -> bool:
+        return time.monotonic() - self.last_heartbeat < self.lost_after_s
+
+    def _trajectory_setpoint(self, t: float):
+        x, y, yaw = self.trajectory.pose(t)
+        x2, y2, _ = self.trajectory.pose(t + 0.05)
+        n, e, d = world_to_ned(x, y, self.height_m)
+        vn, ve = (y2 - y) / 0.05, (x2 - x) / 0.05
+        return (n, e, d, vn, ve, 0.0, -yaw)
+
+    def _set_phase(self, phase: str, detail: str = "") -> None:
+        if phase != self.phase:
+            log.info("drone: %s -> %s%s", self.phase, phase, f" ({detail})" if detail else "")
+        self.phase = phase
+        if self.rt is not None:
+            self.rt.detail = f"{phase}{': ' + detail if detail else ''}"
+            self.rt.degraded = phase in ("lost", "connecting", "failed")
+
+    def _estop(self, engaged: bool, why: str) -> None:
+        if self._estop_pub is not None:
+            for _ in range(3):
+                self._estop_pub.put(EStop(engaged=engaged, source="drone", stamp_ns=time.time_ns()))
+        log.warning("drone: robots %s: %s", "held" if engaged else "released", why)
+
+    # ------------------------------------------------------------------ the flight
+    def _get_on_station(self, stop: threading.Event) -> bool:
+        """From a live link to the mission: intervals, mode, arm, takeoff. False to retry."""
+        f = self.flavour
+        self.heartbeat()  # the vehicle hears us before we ask it for anything (its failsafe counts heartbeats)
+        for msg_id in (mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mav.MAVLINK_MSG_ID_ATTITUDE):
+            if self.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, STREAM_INTERVAL_US) != mav.MAV_RESULT_ACCEPTED:
+                self._set_phase("configuring", "SET_MESSAGE_INTERVAL not accepted")
+                return False
+        end = time.monotonic() + 3.0
+        while not self.have_position and time.monotonic() < end and not stop.is_set():
+            time.sleep(0.05)
+        if not self.have_position:
+            return False
+        n, e, d = self.ned
+        airborne = -d > 0.5 * self.height_m
+        if self.mission_t > 0 and airborne:
+            self.setpoint = self._trajectory_setpoint(self.mission_t)  # resume where we were
+        else:
+            self.setpoint = (n, e, -self.height_m if f.needs_stream_before_offboard else d, 0, 0, 0, self.yaw_ned)
+        if not f.needs_stream_before_offboard and not airborne:
+            self.setpoint = None  # ArduPilot: the takeoff command flies the climb
+        if f.needs_stream_before_offboard:
+            time.sleep(1.0)  # PX4 takes OFFBOARD only with setpoints already streaming
+        if self.vehicle_mode != f.offboard and not self.set_mode(f.offboard):
+            self._set_phase("configuring", f"{f.offboard} refused")
+            return False
+        if not self.armed:
+            if self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) != mav.MAV_RESULT_ACCEPTED:
+                self._set_phase("configuring", "arming refused")
+                return False
+        if not airborne:
+            self._set_phase("takeoff")
+            if f.takeoff_by_command and self.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0,
+                                                     self.height_m) != mav.MAV_RESULT_ACCEPTED:
+                self._set_phase("configuring", "takeoff refused")
+                return False
+            while -self.ned[2] < 0.95 * self.height_m and not stop.is_set():
+                if not self._alive():
+                    return False
+                time.sleep(0.05)
+        return True
+
+    def run(self, stop: threading.Event) -> None:
+        link = threading.Thread(target=self._link, name="drone-link", daemon=True)
+        link.start()
+        held = False
+        try:
+            while not stop.is_set():
+                if not self._alive():
+                    if self.phase not in ("connecting", "lost"):
+                        self.lost_count += 1
+                        self._set_phase("lost", f"no heartbeat for {self.lost_after_s:.0f} s")
+                        self._estop(True, "vehicle lost")
+                        held = True
+                    stop.wait(0.1)
+                    continue
+                if self.phase in ("connecting", "lost", "configuring"):
+                    self._set_phase("configuring", f"{self.flavour.name} vehicle {self.target_system}")
+                    if not self._get_on_station(stop):
+                        stop.wait(0.5)
+                        continue
+                    self._set_phase("mission")
+                    if held:
+                        self._estop(False, "vehicle back, flight resumed")
+                        held = False
+                    last = time.monotonic()
+                now = time.monotonic()
+                self.mission_t += now - last
+                last = now
+                self.setpoint = self._trajectory_setpoint(self.mission_t)
+                stop.wait(1.0 / SETPOINT_HZ)
+        finally:
+            self._finish()
+            self._link_stop.set()
+            link.join(2.0)
+            self.conn.close()
+
+    def _finish(self) -> None:
+        if self.flavour is None or not self._alive():
+            return
+        self.setpoint = None
+        mode = self.flavour.land if self.on_exit == "land" else self.flavour.hold
+        ok = self.set_mode(mode)
+        log.info("drone: leaving, vehicle to %s (%s)", mode, "accepted" if ok else "no answer")
+
+    def tracking_rms(self) -> float | None:
+        e = self.tracking_errors
+        return math.sqrt(sum(x * x for x in e) / len(e)) if e else None
+
+
+def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    parser = parser or argparse.ArgumentParser(prog="skyherd drone", description=__doc__.splitlines()[0])
+    add_common_args(parser)
+    parser.add_argument("--mavlink", default="udpin:0.0.0.0:14550", help="pymavlink connection string")
+    parser.add_argument("--autopilot", choices=["auto", *sorted(FLAVOURS)], default="auto",
+                        help="autopilot flavour (default: from the vehicle's heartbeat)")
+    parser.add_argument("--target-system", type=int, default=1, help="the vehicle's MAVLink system id")
+    parser.add_argument("--signing-key", metavar="FILE", help="sign with this 32-byte key (64 hex digits)")
+    parser.add_argument("--on-exit", choices=["hold", "land"], default="hold", help="what the vehicle does when we stop")
+    return parser
+
+
+def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) -> int:
+    args = args or build_parser().parse_args(argv)
+    setup_logging(args.log_level)
+    sc = load(args.scenario)
+    world = World.from_scenario(sc)
+    key = load_signing_key(args.signing_key) if args.signing_key else None
+
+    def run(stop: threading.Event) -> None:
+        with Runtime("drone", Keys(args.fleet), zenoh_config(args)) as rt:
+            DroneAdapter(rt, args.mavlink, world.trajectory, sc.camera.height_m, args.autopilot,
+                         args.target_system, key, args.on_exit).run(stop)
+
+    return serve(run)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
