@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml
 	touch $@
 
 run: $(STAMP)
-	$(BIN)/skyherd run fig5 --duration 25
+	$(BIN)/skyherd run fig5 --duration 40
 
 up: $(STAMP)
 	$(BIN)/skyherd up fig5

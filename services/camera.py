@@ -38,24 +38,46 @@ class FrameSource(Protocol):
 class ProjectionSource:
     """The simulated camera: latest ground truth through the camera model, with faults."""
 
-    def __init__(self, world: World, seed: int | None = None, report_motion: bool = False):
+    def __init__(self, world: World, seed: int | None = None, report_motion: bool = False,
+                 pose_from_drone: bool = False, pose_max_age_s: float = 0.5):
         self.world = world
         self.rng = np.random.default_rng(world.scenario.seed + 2 if seed is None else seed)
         self.report_motion = report_motion
+        self.pose_from_drone = pose_from_drone
+        self.pose_max_age_s = pose_max_age_s
         self.truth: RobotStates | None = None
+        self.drone: DronePose | None = None
         self.pose: CameraPose | None = None
         self._prev_pose: CameraPose | None = None
+        self.waiting_for = "ground truth"
 
     def on_truth(self, msg: RobotStates, _key: str = "") -> None:
         self.truth = msg
 
+    def on_drone_pose(self, msg: DronePose, _key: str = "") -> None:
+        self.drone = msg
+
+    def _camera_pose(self, sim_time_s: float) -> CameraPose | None:
+        """Where the camera is: the pose the drone reports (as a real camera would be), or the
+        scenario's trajectory when the camera flies itself."""
+        if not self.pose_from_drone:
+            return self.world.camera_pose(sim_time_s)
+        d = self.drone
+        if d is None or d.phase != "mission" or time.time_ns() - d.stamp_ns > self.pose_max_age_s * 1e9:
+            self.waiting_for = "the drone on station" if d is None or d.phase != "mission" else "a fresh drone pose"
+            return None
+        return CameraPose(d.x, d.y, d.yaw, d.height_m)
+
     def capture(self, seq: int) -> Detections | None:
         truth = self.truth
         if truth is None:
+            self.waiting_for = "ground truth"
             return None
         stamp = time.time_ns()  # "capture"
         t0 = time.perf_counter_ns()
-        cam = self.world.camera_pose(truth.sim_time_s)
+        cam = self._camera_pose(truth.sim_time_s)
+        if cam is None:
+            return None
         pose = np.column_stack([truth.x, truth.y, truth.phi])
         points, heading = detect(pose, cam, self.world.intrinsics, self.world.noise, self.rng)
         seen = np.isfinite(points[:, 0])
@@ -80,9 +102,13 @@ class CameraService:
         self.source = source
         self.rate_hz = rate_hz
         self._det = rt.publisher(rt.keys.detections, Detections)
-        self._pose = rt.publisher(rt.keys.drone_pose, DronePose)
+        self._pose = None
         if isinstance(source, ProjectionSource):
             rt.subscribe(rt.keys.truth, RobotStates, source.on_truth)
+            if source.pose_from_drone:
+                rt.subscribe(rt.keys.drone_pose, DronePose, source.on_drone_pose)
+            else:  # the camera flies the trajectory itself and says where it is
+                self._pose = rt.publisher(rt.keys.drone_pose, DronePose)
 
     def run(self, stop: threading.Event) -> None:
         period = 1.0 / self.rate_hz
@@ -93,17 +119,19 @@ class CameraService:
             next_t += period
             det = self.source.capture(seq)
             if det is None:
-                self.rt.detail = "waiting for frames"
-                if not waiting_logged:
-                    log.info("camera: waiting for the first frame (ground truth)")
-                    waiting_logged = True
+                waiting = getattr(self.source, "waiting_for", "frames")
+                self.rt.detail = f"waiting for {waiting}"
+                if waiting_logged != waiting:
+                    log.info("camera: no frame: waiting for %s", waiting)
+                    waiting_logged = waiting
             else:
+                waiting_logged = False
                 self.rt.detail = ""
                 self._det.put(det)
                 seq += 1
                 self.rt.counters["frames"] += 1
                 pose = getattr(self.source, "pose", None)
-                if pose is not None:
+                if pose is not None and self._pose is not None:
                     self._pose.put(DronePose(stamp_ns=det.header.stamp_ns, frame_time_s=det.header.frame_time_s,
                                              x=pose.x, y=pose.y, yaw=pose.yaw, height_m=pose.height))
             delay = next_t - time.monotonic()
@@ -121,6 +149,8 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     parser.add_argument("--rate", type=float, default=None, metavar="HZ",
                         help="frames per second (default: the scenario's controller.rate_hz)")
     parser.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
+    parser.add_argument("--pose-from-drone", action="store_true",
+                        help="take the camera pose from the drone adapter (MAVLink) instead of flying the trajectory")
     return parser
 
 
@@ -129,7 +159,8 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
     setup_logging(args.log_level)
     sc = load(args.scenario)
     world = World.from_scenario(sc, args.seed)
-    source = ProjectionSource(world, report_motion=sc.controller.camera_motion == "known")
+    source = ProjectionSource(world, report_motion=sc.controller.camera_motion == "known",
+                              pose_from_drone=args.pose_from_drone)
 
     def run(stop: threading.Event) -> None:
         with Runtime("camera", Keys(args.fleet), zenoh_config(args)) as rt:

@@ -90,7 +90,8 @@ def _cmd_service(args: argparse.Namespace) -> int:
 def _cmd_up(args: argparse.Namespace) -> int:
     from . import supervisor
 
-    supervisor.up(args.scenario, args.run_dir, args.port, args.fleet, args.speed, args.foreground)
+    supervisor.up(args.scenario, args.run_dir, args.port, args.fleet, args.speed, args.foreground,
+                  drone=not args.no_drone, autopilot=args.autopilot)
     print(f"skyherd: {args.scenario} is up (run dir {args.run_dir}); `skyherd status` watches it, "
           "`skyherd down` stops it", file=sys.stderr)
     ok, rows = supervisor.status(args.run_dir)
@@ -125,7 +126,8 @@ def _format_status(rows: list[dict]) -> str:
         drops = {k: v for k, v in r["counters"].items() if k not in ("received", "published", "frames", "batches") and v}
         extra = "; ".join(x for x in (r["detail"], _format_rates(r["rates"]),
                                       ", ".join(f"{k}={v}" for k, v in drops.items())) if x)
-        lines.append(f"{r['service']:<11} {r['state']:<9} {r['pid'] or '-':>7} {up:>8} {'yes' if r['alive'] else 'NO':<6} "
+        alive = "n/a" if r["alive"] is None else "yes" if r["alive"] else "NO"
+        lines.append(f"{r['service']:<11} {r['state']:<9} {r['pid'] or '-':>7} {up:>8} {alive:<6} "
                      f"{r['health'] or '-':<9} {extra}")
     return "\n".join(lines)
 
@@ -150,7 +152,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from .stack_run import run_stack
 
     report = run_stack(args.scenario, args.duration, speed=args.speed, fleet=args.fleet,
-                       progress=not args.json and sys.stderr.isatty())
+                       progress=not args.json and sys.stderr.isatty(), drone=not args.no_drone,
+                       autopilot=args.autopilot)
     if args.json:
         print(json.dumps(report))
     else:
@@ -171,6 +174,7 @@ def _format_run(r: dict) -> str:
         f"latency           p50 {f(r['latency_p50_ms'], '.2f')} ms, p99 {f(r['latency_p99_ms'], '.2f')} ms "
         f"(frame capture -> accepted by the bridge; compute p50 {f(r['compute_p50_ms'], '.2f')} ms)",
         f"frames            {r['frames_commanded']} commanded, {r['frames_missing']} missing",
+        f"drone             {r['drone']}, tracking error {f(r['drone_tracking_error_m'], '.3f')} m RMS",
         f"rejected          {', '.join(f'{k}={v}' for k, v in r['rejected'].items())}",
     ])
 
@@ -230,13 +234,22 @@ def build_parser() -> argparse.ArgumentParser:
 
     from . import bridge, camera, controller, fleet, router
 
+    from skyherd.sim import mavlink_vehicle
+
+    from . import drone
+
     for mod, text in ((router, "the embedded Zenoh router"), (fleet, "the simulated robots"),
+                      (drone, "the MAVLink adapter flying the camera drone"),
                       (camera, "frames in, detections out"), (controller, "detections in, command batches out"),
                       (bridge, "command batches in, per-robot velocities out: limits, watchdog, e-stop")):
         name = mod.__name__.rsplit(".", 1)[-1]
         p = sub.add_parser(name, help=f"run one service: {text}", description=mod.__doc__.splitlines()[0])
         mod.build_parser(p)
         p.set_defaults(func=_cmd_service)
+    p = sub.add_parser("vehicle", help="a simulated MAVLink autopilot (ArduCopter or PX4) for the drone adapter",
+                       description=mavlink_vehicle.__doc__.splitlines()[0])
+    mavlink_vehicle.build_parser(p)
+    p.set_defaults(func=lambda a: mavlink_vehicle.main(args=a))
 
     from .supervisor import DEFAULT_PORT, DEFAULT_RUN_DIR
 
@@ -246,12 +259,19 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--run-dir", default=DEFAULT_RUN_DIR, help=f"where config, socket, pid and logs live "
                        f"(default {DEFAULT_RUN_DIR})")
 
+    def drone_args(p) -> None:
+        p.add_argument("--no-drone", action="store_true",
+                       help="no MAVLink vehicle and adapter: the simulated camera flies the trajectory itself")
+        p.add_argument("--autopilot", choices=["ardupilot", "px4"], default="ardupilot",
+                       help="which autopilot the simulated vehicle imitates (default ardupilot)")
+
     p = sub.add_parser("up", help="start the whole stack under supervisord")
     stack_args(p)
     p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"router port on 127.0.0.1 (default {DEFAULT_PORT})")
     p.add_argument("--fleet", default="default", help="fleet name (key prefix)")
     p.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
     p.add_argument("--foreground", action="store_true", help="keep supervisord in the foreground (Ctrl-C stops all)")
+    drone_args(p)
     p.set_defaults(func=_cmd_up)
     p = sub.add_parser("status", help="each service's state, health and message rates; exit 0 only if all run")
     stack_args(p, scenario=False)
@@ -267,6 +287,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second (default 1)")
     p.add_argument("--fleet", default="run", help="fleet name (key prefix)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    drone_args(p)
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("estop", help="engage (or --release) the emergency stop of a fleet")

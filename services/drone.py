@@ -254,6 +254,8 @@ class DroneAdapter:
                 if not self._alive():
                     if self.phase not in ("connecting", "lost"):
                         self.lost_count += 1
+                        # resume from where the link was last known good, not from the detection
+                        self.mission_t = max(0.0, self.mission_t - (time.monotonic() - self.last_heartbeat))
                         self._set_phase("lost", f"no heartbeat for {self.lost_after_s:.0f} s")
                         self._estop(True, "vehicle lost")
                         held = True

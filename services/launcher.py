@@ -22,11 +22,24 @@ from .fleet import FleetService
 from .runtime import Runtime, client_config, log
 
 SERVICES: tuple[str, ...] = ("router", "fleet", "camera", "controller", "bridge")
+DRONE_SERVICES: tuple[str, ...] = ("vehicle", "drone")  # the simulated autopilot and the MAVLink adapter
+ZENOH_LESS: frozenset[str] = frozenset({"vehicle"})  # speaks MAVLink only, like a real autopilot
+
+
+def stack_services(drone: bool) -> tuple[str, ...]:
+    """The processes of a stack, in start order."""
+    return SERVICES[:1] + (DRONE_SERVICES if drone else ()) + SERVICES[1:]
 
 
 def free_port() -> int:
     """A TCP port on the loopback nobody listens on right now."""
     with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
@@ -63,12 +76,27 @@ class ThreadStack:
     endpoint: str = ""
     bridge_timeout_s: float = 0.2
     avoidance: bool | None = None
+    drone: bool = False  # fly the camera with the MAVLink adapter and a simulated vehicle
+    autopilot: str = "ardupilot"
     running: dict[str, _Running] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.endpoint = self.endpoint or f"tcp/127.0.0.1:{free_port()}"
         self.world = World.from_scenario(self.scenario, self.seed)
         self.keys = Keys(self.fleet)
+
+    def _spawn_vehicle(self) -> None:
+        from skyherd.protocol.mavlink_modes import FLAVOURS
+        from skyherd.sim.mavlink_vehicle import SimulatedVehicle
+
+        x, y, _ = self.world.trajectory.pose(0.0)
+        self.mavlink_port = free_udp_port()
+        self.vehicle = SimulatedVehicle(f"udpout:127.0.0.1:{self.mavlink_port}", FLAVOURS[self.autopilot],
+                                        home_ned=(y, x))
+        stop = threading.Event()
+        thread = threading.Thread(target=self.vehicle.run, args=(stop,), name="skyherd-vehicle", daemon=True)
+        self.running["vehicle"] = _Running(thread, stop)
+        thread.start()
 
     def _spawn(self, name: str, make) -> None:
         stop = threading.Event()
@@ -99,7 +127,13 @@ class ThreadStack:
                                                         sc.controller.omega_max_rps, self.bridge_timeout_s))
         self._spawn("controller", lambda rt: ControllerService.from_world(rt, w, self.avoidance))
         self._spawn("fleet", lambda rt: FleetService(rt, w, self.speed))
-        source = ProjectionSource(w, report_motion=sc.controller.camera_motion == "known")
+        if self.drone:
+            from .drone import DroneAdapter
+
+            self._spawn_vehicle()
+            self._spawn("drone", lambda rt: DroneAdapter(rt, f"udpin:127.0.0.1:{self.mavlink_port}", w.trajectory,
+                                                         sc.camera.height_m, self.autopilot))
+        source = ProjectionSource(w, report_motion=sc.controller.camera_motion == "known", pose_from_drone=self.drone)
         self._spawn("camera", lambda rt: CameraService(rt, source, sc.controller.rate_hz))
         return self
 
@@ -110,7 +144,7 @@ class ThreadStack:
             slot.thread.join(timeout_s)
 
     def close(self) -> None:
-        for name in ("camera", "controller", "fleet", "bridge", "router"):
+        for name in ("camera", "controller", "drone", "vehicle", "fleet", "bridge", "router"):
             self.stop(name)
 
     def __enter__(self) -> "ThreadStack":
@@ -121,8 +155,14 @@ class ThreadStack:
 
 
 def service_command(service: str, scenario: str, endpoint: str, fleet: str, speed: float = 1.0,
+                    mavlink_port: int | None = None, autopilot: str = "ardupilot",
                     extra: dict[str, list[str]] | None = None) -> list[str]:
-    """The command line of one service process (also what the supervisor config runs)."""
+    """The command line of one service process (also what the supervisor config runs).
+    ``mavlink_port`` set: the drone is flown over MAVLink on that UDP port of the loopback."""
+    if service == "vehicle":
+        cmd = [sys.executable, "-m", "skyherd.sim.mavlink_vehicle", "--mavlink", f"udpout:127.0.0.1:{mavlink_port}",
+               "--scenario", scenario, "--autopilot", autopilot]
+        return cmd + list((extra or {}).get(service, []))
     cmd = [sys.executable, "-m", f"skyherd.services.{service}", "--fleet", fleet]
     if service == "router":
         cmd += ["--listen", endpoint]
@@ -130,6 +170,10 @@ def service_command(service: str, scenario: str, endpoint: str, fleet: str, spee
         cmd += ["--connect", endpoint, "--scenario", scenario]
     if service == "fleet":
         cmd += ["--speed", repr(speed)]
+    if service == "drone":
+        cmd += ["--mavlink", f"udpin:127.0.0.1:{mavlink_port}"]
+    if service == "camera" and mavlink_port is not None:
+        cmd += ["--pose-from-drone"]
     return cmd + list((extra or {}).get(service, []))
 
 
@@ -137,22 +181,27 @@ class ProcessStack:
     """Every service as its own process (children of this one), on a private port."""
 
     def __init__(self, scenario: str, fleet: str = "run", speed: float = 1.0, endpoint: str | None = None,
-                 extra: dict[str, list[str]] | None = None, log_dir=None):
+                 extra: dict[str, list[str]] | None = None, log_dir=None, drone: bool = False,
+                 autopilot: str = "ardupilot"):
         self.scenario = scenario
         self.fleet = fleet
         self.speed = speed
         self.endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
         self.extra = extra or {}
         self.log_dir = log_dir
+        self.services = stack_services(drone)
+        self.mavlink_port = free_udp_port() if drone else None
+        self.autopilot = autopilot
         self.procs: dict[str, subprocess.Popen] = {}
 
     def start(self) -> "ProcessStack":
-        for name in SERVICES:
+        for name in self.services:
             out = subprocess.DEVNULL
             if self.log_dir is not None:
                 out = open(f"{self.log_dir}/{name}.log", "wb")  # noqa: SIM115 (closed with the process)
             self.procs[name] = subprocess.Popen(
-                service_command(name, self.scenario, self.endpoint, self.fleet, self.speed, self.extra),
+                service_command(name, self.scenario, self.endpoint, self.fleet, self.speed, self.mavlink_port,
+                                self.autopilot, self.extra),
                 stdout=out, stderr=subprocess.STDOUT)
             if name == "router":
                 time.sleep(0.3)  # let it listen before the clients dial
@@ -160,7 +209,7 @@ class ProcessStack:
 
     def close(self, timeout_s: float = 5.0) -> None:
         """SIGTERM the services, then the router: their last health reports still get out."""
-        for group in ([n for n in SERVICES if n != "router"], ["router"]):
+        for group in ([n for n in self.services if n != "router"], ["router"]):
             for name in group:
                 p = self.procs.get(name)
                 if p is not None and p.poll() is None:

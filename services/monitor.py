@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from skyherd.protocol.keys import Keys
-from skyherd.protocol.messages import CommandAck, RobotStates, ServiceHealth
+from skyherd.protocol.messages import CommandAck, DronePose, RobotStates, ServiceHealth
 from skyherd.sim.kinematics import pairwise_min_distance
 
 from .core.homography import rigid_alignment_rms
@@ -30,6 +30,8 @@ class Observations:
     latency_ms: list[float] = field(default_factory=list)
     compute_ms: list[float] = field(default_factory=list)
     ack_seqs: list[int] = field(default_factory=list)
+    drone_errors: list[float] = field(default_factory=list)  # |reported - setpoint| while on mission
+    last_drone: DronePose | None = None
     health: dict[str, ServiceHealth] = field(default_factory=dict)
     last_truth: RobotStates | None = None
 
@@ -45,6 +47,13 @@ class Monitor:
         rt.subscribe(rt.keys.truth, RobotStates, self._on_truth)
         rt.subscribe(rt.keys.acks, CommandAck, self._on_ack)
         rt.subscribe(rt.keys.status_all, ServiceHealth, self._on_health)
+        rt.subscribe(rt.keys.drone_pose, DronePose, self._on_drone)
+
+    def _on_drone(self, msg: DronePose, _key: str) -> None:
+        with self._lock:
+            self.obs.last_drone = msg
+            if msg.setpoint is not None:
+                self.obs.drone_errors.append(float(np.hypot(msg.x - msg.setpoint[0], msg.y - msg.setpoint[1])))
 
     def _on_truth(self, msg: RobotStates, _key: str) -> None:
         xy = np.column_stack([msg.x, msg.y])
@@ -98,6 +107,8 @@ class Monitor:
                 "latency_p50_ms": float(np.percentile(lat, 50)) if len(lat) else None,
                 "latency_p99_ms": float(np.percentile(lat, 99)) if len(lat) else None,
                 "compute_p50_ms": float(np.percentile(o.compute_ms, 50)) if o.compute_ms else None,
+                "drone_tracking_error_m": (float(np.sqrt(np.mean(np.square(o.drone_errors))))
+                                           if o.drone_errors else None),
                 "frames_commanded": len(seqs),
                 "frames_missing": frames_missing,
                 "rejected": rejected,

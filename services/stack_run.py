@@ -11,12 +11,12 @@ from .monitor import observe
 
 
 def run_stack(scenario: str, duration_s: float, speed: float = 1.0, fleet: str = "run", progress: bool = False,
-              extra: dict[str, list[str]] | None = None) -> dict:
+              extra: dict[str, list[str]] | None = None, drone: bool = True, autopilot: str = "ardupilot") -> dict:
     """Start every service as a process on a private port, observe for ``duration_s`` wall
     seconds, stop them, and report (see :meth:`Monitor.report`)."""
     sc = load(scenario)
     world = World.from_scenario(sc)
-    stack = ProcessStack(scenario, fleet=fleet, speed=speed, extra=extra).start()
+    stack = ProcessStack(scenario, fleet=fleet, speed=speed, extra=extra, drone=drone, autopilot=autopilot).start()
     rt, mon = observe(stack.endpoint, fleet, world.target_shape_m)
     try:
         bar = None
@@ -38,5 +38,6 @@ def run_stack(scenario: str, duration_s: float, speed: float = 1.0, fleet: str =
         time.sleep(0.3)
         report = mon.report(sc.metrics.tolerance_m)
         rt.close()
-    report.update({"scenario": sc.name, "duration_s": duration_s, "speed": speed})
+    report.update({"scenario": sc.name, "duration_s": duration_s, "speed": speed,
+                   "drone": f"mavlink ({autopilot})" if drone else "trajectory"})
     return report

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
-from .launcher import SERVICES, service_command
+from .launcher import ZENOH_LESS, free_udp_port, service_command, stack_services
 
 DEFAULT_RUN_DIR = ".skyherd"
 DEFAULT_PORT = 7447
@@ -81,26 +81,31 @@ def rpc(run: RunDir):
     return xmlrpc.client.ServerProxy("http://127.0.0.1", transport=transport)
 
 
-def write_config(run: RunDir, scenario: str, port: int, fleet: str, speed: float) -> dict:
+def write_config(run: RunDir, scenario: str, port: int, fleet: str, speed: float, drone: bool = True,
+                 autopilot: str = "ardupilot", mavlink_port: int | None = None) -> dict:
     """Fill deploy/supervisord.conf.in for this run; returns what was started (stack.json)."""
     endpoint = f"tcp/127.0.0.1:{port}"
+    services = stack_services(drone)
+    mavlink_port = (mavlink_port or free_udp_port()) if drone else None
     deploy = resources.files("skyherd.deploy")
     main_tpl = (deploy / "supervisord.conf.in").read_text()
     prog_tpl = (deploy / "program.conf.in").read_text()
     (run.path / "logs").mkdir(parents=True, exist_ok=True)
     programs = []
-    for priority, name in enumerate(SERVICES, start=1):
-        cmd = service_command(name, scenario, endpoint, fleet, speed)
+    for priority, name in enumerate(services, start=1):
+        cmd = service_command(name, scenario, endpoint, fleet, speed, mavlink_port, autopilot)
         programs.append(prog_tpl.format(name=name, command=shlex.join(cmd).replace("%", "%%"),
                                         priority=priority * 10, run_dir=run.path))
     run.conf.write_text(main_tpl.format(run_dir=run.path, cwd=Path.cwd(), fleet=fleet, programs="\n".join(programs)))
-    info = {"scenario": scenario, "endpoint": endpoint, "fleet": fleet, "speed": speed, "services": list(SERVICES)}
+    info = {"scenario": scenario, "endpoint": endpoint, "fleet": fleet, "speed": speed, "services": list(services),
+            "mavlink": None if mavlink_port is None else f"udp 127.0.0.1:{mavlink_port} ({autopilot})"}
     run.stack.write_text(json.dumps(info, indent=2))
     return info
 
 
 def up(scenario: str, run_dir: str = DEFAULT_RUN_DIR, port: int = DEFAULT_PORT, fleet: str = "default",
-       speed: float = 1.0, foreground: bool = False, wait_s: float = 20.0) -> dict:
+       speed: float = 1.0, foreground: bool = False, wait_s: float = 20.0, drone: bool = True,
+       autopilot: str = "ardupilot") -> dict:
     """Start the stack under supervisord; returns the process table once all are RUNNING."""
     from skyherd.sim.scenario import load
 
@@ -110,7 +115,7 @@ def up(scenario: str, run_dir: str = DEFAULT_RUN_DIR, port: int = DEFAULT_PORT, 
     if pid is not None:
         raise StackError(f"a stack is already up in {run.path} (supervisord pid {pid}); `skyherd down` first")
     run.path.mkdir(parents=True, exist_ok=True)
-    write_config(run, scenario, port, fleet, speed)
+    write_config(run, scenario, port, fleet, speed, drone, autopilot)
     cmd = [sys.executable, "-m", "supervisor.supervisord", "-c", str(run.conf)]
     if foreground:
         os.execv(sys.executable, cmd + ["-n"])  # Ctrl-C stops supervisord and, with it, every service
@@ -174,10 +179,12 @@ def status(run_dir: str = DEFAULT_RUN_DIR, listen_s: float = 1.5) -> tuple[bool,
         rows.append({
             "service": name, "state": p.get("statename", "MISSING"), "pid": p.get("pid") or None,
             "uptime_s": (p["now"] - p["start"]) if p.get("statename") == "RUNNING" else None,
-            "alive": name in alive, "health": h.state if h else None, "detail": h.detail if h else "",
+            # the simulated autopilot speaks MAVLink only: no liveliness token to look for
+            "alive": None if name in ZENOH_LESS else name in alive,
+            "health": h.state if h else None, "detail": h.detail if h else "",
             "rates": dict(h.rates) if h else {}, "counters": dict(h.counters) if h else {},
         })
-    ok = all(r["state"] == "RUNNING" and r["alive"] for r in rows)
+    ok = all(r["state"] == "RUNNING" and r["alive"] is not False for r in rows)
     return ok, rows
 
 

@@ -57,7 +57,7 @@ def test_scenarios_lists_builtins():
 
 
 def test_run_reports_the_stack_figures():
-    out = json.loads(run("run", "fig5", "--duration", "4", "--speed", "4", "--json").stdout)
+    out = json.loads(run("run", "fig5", "--duration", "4", "--speed", "4", "--no-drone", "--json").stdout)
     for key in ("formation_error_m", "converged_s", "min_distance_m", "latency_p50_ms", "latency_p99_ms", "rejected"):
         assert key in out
     assert out["frames_commanded"] > 50 and out["latency_p50_ms"] > 0

@@ -118,7 +118,8 @@ def test_supervisor_restarts_a_killed_service_and_down_leaves_nothing(tmp_path):
         rt, mon = observe(f"tcp/127.0.0.1:{port}", "sup", world.target_shape_m)
         assert mon.wait_for(lambda o: len(o.ack_seqs) > 10, timeout_s=15)
         ok, rows = supervisor.status(run_dir)
-        assert ok and {r["service"] for r in rows} == set(pids) and all(r["alive"] for r in rows)
+        assert ok and {r["service"] for r in rows} == set(pids) >= {"vehicle", "drone", "controller"}
+        assert all(r["alive"] for r in rows if r["service"] != "vehicle")  # the autopilot speaks MAVLink only
 
         os.kill(pids["controller"], signal.SIGKILL)  # mid-run
         deadline = time.monotonic() + 15

@@ -1,0 +1,239 @@
+"""The drone adapter against the simulated vehicle over real UDP MAVLink 2."""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+from pymavlink.dialects.v20 import ardupilotmega as mav  # noqa: E402
+
+from skyherd.protocol.mavlink_modes import ARDUPILOT_FLAVOUR, FLAVOURS, PX4_FLAVOUR  # noqa: E402
+from skyherd.services.drone import DroneAdapter  # noqa: E402
+from skyherd.services.launcher import ThreadStack, free_udp_port  # noqa: E402
+from skyherd.services.monitor import observe  # noqa: E402
+from skyherd.sim.mavlink_vehicle import SimulatedVehicle, load_signing_key  # noqa: E402
+from skyherd.sim.scenario import World, load  # noqa: E402
+
+KEY = bytes(range(32))
+HEIGHT = 6.0  # metres: a short climb keeps the tests quick
+
+
+class Flight:
+    """A vehicle and an adapter, each on its own thread, over UDP on the loopback."""
+
+    def __init__(self, autopilot="ardupilot", vehicle_key=None, adapter_key=None, scenario="fig5", height=HEIGHT):
+        world = World.from_scenario(load(scenario))
+        x, y, _ = world.trajectory.pose(0.0)
+        port = free_udp_port()
+        self.vehicle = SimulatedVehicle(f"udpout:127.0.0.1:{port}", FLAVOURS[autopilot], home_ned=(y, x),
+                                        signing_key=vehicle_key)
+        self.adapter = DroneAdapter(None, f"udpin:127.0.0.1:{port}", world.trajectory, height, signing_key=adapter_key)
+        self._stops = [threading.Event(), threading.Event()]
+        self._threads = [threading.Thread(target=self.vehicle.run, args=(self._stops[0],), daemon=True),
+                         threading.Thread(target=self.adapter.run, args=(self._stops[1],), daemon=True)]
+        for t in self._threads:
+            t.start()
+
+    def wait(self, predicate, timeout_s: float) -> bool:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            if predicate():
+                return True
+            time.sleep(0.02)
+        return predicate()
+
+    def close(self) -> None:
+        self._stops[1].set()
+        self._threads[1].join(5)
+        time.sleep(0.2)
+        self._stops[0].set()
+        self._threads[0].join(5)
+
+
+@pytest.fixture
+def flight(request):
+    f = Flight(*getattr(request, "param", ("ardupilot",)))
+    yield f
+    f.close()
+
+
+@pytest.mark.parametrize("flight", [("ardupilot",), ("px4",)], indirect=True, ids=["ardupilot", "px4"])
+def test_takeoff_then_circle_tracking(flight):
+    v, a = flight.vehicle, flight.adapter
+    assert flight.wait(lambda: a.phase == "mission", 25), a.phase
+    assert abs(-v.pos[2] - HEIGHT) < 0.5  # at the mission height
+    assert v.mode == v.flavour.offboard and v.armed
+    assert v.intervals == {mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 0.02, mav.MAVLINK_MSG_ID_ATTITUDE: 0.02}
+    a.tracking_errors.clear()
+    time.sleep(5.0)
+    assert len(a.tracking_errors) > 150  # ~50 Hz pose
+    assert a.tracking_rms() < 0.1  # metres, on fig5's 2 m circle at 0.5 m/s
+    assert abs(-v.pos[2] - HEIGHT) < 0.2  # height held constant
+
+
+def test_shutdown_holds_the_vehicle(flight):
+    v, a = flight.vehicle, flight.adapter
+    assert flight.wait(lambda: a.phase == "mission", 25)
+    flight._stops[1].set()
+    flight._threads[1].join(5)
+    assert flight.wait(lambda: v.mode == v.flavour.hold, 2)
+    assert v.armed  # holding in the air, not falling
+
+
+def test_heartbeat_loss_detected_within_3_s_and_flight_resumes(flight):
+    v, a = flight.vehicle, flight.adapter
+    assert flight.wait(lambda: a.phase == "mission", 25)
+    time.sleep(1.0)
+    t_lost = a.mission_t
+    v.go_silent(5.0)
+    t0 = time.monotonic()
+    assert flight.wait(lambda: a.phase == "lost", 3.2)
+    assert time.monotonic() - t0 <= 3.2
+    assert a.lost_count == 1
+    assert abs(a.mission_t - t_lost) < 1.0  # the trajectory clock stops while the vehicle is gone
+    assert flight.wait(lambda: v.mode == v.flavour.hold, 3)  # the vehicle's own failsafe: hold
+    assert flight.wait(lambda: a.phase == "mission" and v.mode == v.flavour.offboard, 8)
+    a.tracking_errors.clear()
+    time.sleep(2.0)
+    assert a.tracking_rms() < 0.3
+
+
+def test_signing_on_both_ends():
+    f = Flight("ardupilot", vehicle_key=KEY, adapter_key=KEY)
+    try:
+        assert f.wait(lambda: f.adapter.phase == "mission", 25)
+    finally:
+        f.close()
+
+
+def test_unsigned_peer_is_refused():
+    f = Flight("ardupilot", vehicle_key=KEY, adapter_key=None)
+    try:
+        time.sleep(4.0)
+        assert f.adapter.phase in ("connecting", "configuring")
+        assert not f.vehicle.armed and f.vehicle.mode != "GUIDED"
+    finally:
+        f.close()
+
+
+def test_signing_key_file(tmp_path):
+    path = tmp_path / "key"
+    path.write_text(KEY.hex())
+    assert load_signing_key(str(path)) == KEY
+    path.write_text("abcd")
+    with pytest.raises(ValueError, match="32 bytes"):
+        load_signing_key(str(path))
+
+
+class RawLink:
+    """A bare pymavlink peer talking to a vehicle, to test messages one by one."""
+
+    def __init__(self, flavour_name: str, sysid: int = 1):
+        port = free_udp_port()
+        self.vehicle = SimulatedVehicle(f"udpout:127.0.0.1:{port}", FLAVOURS[flavour_name])
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self.vehicle.run, args=(self.stop,), daemon=True)
+        self.thread.start()
+        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=sysid, source_component=191)
+        assert self.conn.wait_heartbeat(timeout=5)
+
+    def command(self, cmd: int, *params: float) -> int | None:
+        p = list(params) + [0.0] * (7 - len(params))
+        self.conn.mav.command_long_send(1, 1, cmd, 0, *p)
+        m = self.conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=2)
+        return None if m is None else m.result
+
+    def heartbeat_mode(self) -> tuple[int, int]:
+        self.conn.recv_match(type="HEARTBEAT", blocking=True, timeout=2)  # one may predate the change
+        m = self.conn.recv_match(type="HEARTBEAT", blocking=True, timeout=2)
+        return m.custom_mode, m.base_mode
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(5)
+        self.conn.close()
+
+
+def test_ardupilot_modes_at_message_level():
+    link = RawLink("ardupilot")
+    try:
+        assert link.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 10) == mav.MAV_RESULT_DENIED  # disarmed
+        assert link.command(mav.MAV_CMD_DO_SET_MODE, *ARDUPILOT_FLAVOUR.set_mode_params("GUIDED")) == \
+            mav.MAV_RESULT_ACCEPTED
+        custom, _ = link.heartbeat_mode()
+        assert custom == 4 and ARDUPILOT_FLAVOUR.mode_name(custom) == "GUIDED"
+        assert link.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+        _, base = link.heartbeat_mode()
+        assert base & mav.MAV_MODE_FLAG_SAFETY_ARMED
+        assert link.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 10) == mav.MAV_RESULT_ACCEPTED
+        assert link.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, 9999, 1000) == mav.MAV_RESULT_UNSUPPORTED
+    finally:
+        link.close()
+
+
+def test_px4_offboard_needs_a_setpoint_stream_first():
+    link = RawLink("px4")
+    try:
+        params = PX4_FLAVOUR.set_mode_params("OFFBOARD")
+        assert params[1:] == (6.0, 0.0)  # PX4 main mode OFFBOARD in param2
+        assert link.command(mav.MAV_CMD_DO_SET_MODE, *params) == mav.MAV_RESULT_DENIED
+        for _ in range(10):
+            link.conn.mav.set_position_target_local_ned_send(0, 1, 1, mav.MAV_FRAME_LOCAL_NED, 3576,
+                                                              0, 0, -5, 0, 0, 0, 0, 0, 0, 0, 0)
+            time.sleep(0.05)
+        assert link.command(mav.MAV_CMD_DO_SET_MODE, *params) == mav.MAV_RESULT_ACCEPTED
+        custom, _ = link.heartbeat_mode()
+        assert custom == 6 << 16 and PX4_FLAVOUR.mode_name(custom) == "OFFBOARD"
+        assert PX4_FLAVOUR.mode_name(PX4_FLAVOUR.custom_mode("LOITER")) == "LOITER"
+    finally:
+        link.close()
+
+
+def test_messages_from_unexpected_system_ids_are_ignored():
+    link = RawLink("ardupilot", sysid=42)
+    try:
+        link.conn.mav.command_long_send(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, 4, 0, 0, 0, 0, 0)
+        link.conn.mav.command_long_send(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+        assert link.conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=1.0) is None
+        assert not link.vehicle.armed and link.vehicle.ignored >= 2
+    finally:
+        link.close()
+    # And the adapter ignores a "vehicle" with the wrong system id.
+    port = free_udp_port()
+    impostor = SimulatedVehicle(f"udpout:127.0.0.1:{port}", ARDUPILOT_FLAVOUR, sysid=42)
+    adapter = DroneAdapter(None, f"udpin:127.0.0.1:{port}", World.from_scenario(load("fig5")).trajectory, 20.0)
+    stops = [threading.Event(), threading.Event()]
+    threads = [threading.Thread(target=impostor.run, args=(stops[0],), daemon=True),
+               threading.Thread(target=adapter.run, args=(stops[1],), daemon=True)]
+    for t in threads:
+        t.start()
+    time.sleep(2.5)
+    try:
+        assert adapter.phase == "connecting" and adapter.ignored >= 2
+    finally:
+        for s in stops:
+            s.set()
+        for t in threads:
+            t.join(5)
+
+
+def test_lost_vehicle_holds_the_robots_in_the_stack():
+    stack = ThreadStack(load("fig5"), speed=3.0, drone=True).start()
+    rt, mon = observe(stack.endpoint, stack.fleet, stack.world.target_shape_m)
+    bridge = stack.running["bridge"].service
+    try:
+        assert mon.wait_for(lambda o: o.last_truth is not None and max(map(abs, o.last_truth.v)) > 0.05, 30)
+        assert mon.obs.last_drone is not None and mon.obs.last_drone.source == "mavlink"
+        stack.vehicle.go_silent(6.0)
+        assert mon.wait_for(lambda o: "drone" in bridge.estops and max(map(abs, o.last_truth.v)) == 0, 3.5)
+        assert mon.wait_for(lambda o: "drone" not in bridge.estops, 8)
+        assert mon.wait_for(lambda o: max(map(abs, o.last_truth.v)) > 0.05, 5)  # the formation goes on
+        assert mon.report(0.1)["drone_tracking_error_m"] < 0.5
+    finally:
+        rt.close()
+        stack.close()
