@@ -57,7 +57,7 @@ class DroneAdapter:
 
     def __init__(self, rt: Runtime | None, connection: str, trajectory: Trajectory, height_m: float,
                  autopilot: str = "auto", target_system: int = 1, signing_key: bytes | None = None,
-                 on_exit: str = "hold", lost_after_s: float = LOST_AFTER_S):
+                 on_exit: str = "hold", lost_after_s: float = LOST_AFTER_S, source_system: int | None = None):
         self.rt = rt
         self.trajectory = trajectory
         self.height_m = height_m
@@ -66,7 +66,9 @@ class DroneAdapter:
         self.target_system = target_system
         self.on_exit = on_exit
         self.lost_after_s = lost_after_s
-        self.conn = mavutil.mavlink_connection(connection, source_system=target_system,
+        # A companion computer usually shares the vehicle's system id (component 191, onboard computer).
+        self.source_system = target_system if source_system is None else source_system
+        self.conn = mavutil.mavlink_connection(connection, source_system=self.source_system,
                                                source_component=COMPANION_COMPONENT, dialect="ardupilotmega")
         if signing_key is not None:
             self.conn.setup_signing(signing_key, sign_outgoing=True)
@@ -302,6 +304,8 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     parser.add_argument("--autopilot", choices=["auto", *sorted(FLAVOURS)], default="auto",
                         help="autopilot flavour (default: from the vehicle's heartbeat)")
     parser.add_argument("--target-system", type=int, default=1, help="the vehicle's MAVLink system id")
+    parser.add_argument("--source-system", type=int, default=None,
+                        help="our MAVLink system id (default: the vehicle's, as a companion computer)")
     parser.add_argument("--signing-key", metavar="FILE", help="sign with this 32-byte key (64 hex digits)")
     parser.add_argument("--on-exit", choices=["hold", "land"], default="hold", help="what the vehicle does when we stop")
     return parser
@@ -317,7 +321,7 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
     def run(stop: threading.Event) -> None:
         with Runtime("drone", Keys(args.fleet), zenoh_config(args)) as rt:
             DroneAdapter(rt, args.mavlink, world.trajectory, sc.camera.height_m, args.autopilot,
-                         args.target_system, key, args.on_exit).run(stop)
+                         args.target_system, key, args.on_exit, source_system=args.source_system).run(stop)
 
     return serve(run)
 
