@@ -24,7 +24,7 @@ import numpy as np
 
 from skyherd.protocol.messages import CommandBatch, Codec, Detections, FrameHeader
 
-from .launcher import ProcessStack, free_port, router_config
+from .launcher import ProcessStack
 from .monitor import observe
 from .runtime import client_config
 

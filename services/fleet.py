@@ -20,7 +20,7 @@ from skyherd.protocol.messages import RobotStates, VelocityCommand
 from skyherd.sim.kinematics import step_unicycle
 from skyherd.sim.scenario import World, load
 
-from .runtime import Runtime, add_common_args, client_config, log, serve, setup_logging, zenoh_config
+from .runtime import Runtime, add_common_args, log, serve, setup_logging, zenoh_config
 
 STEP_HZ: float = 100.0
 TRUTH_HZ: float = 50.0

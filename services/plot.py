@@ -35,8 +35,6 @@ def plot_run(result: SimResult, path: str | Path, compare: SimResult | None = No
     tr = result.trace
     t_cmd = np.asarray(tr.t[:-1])
     t_all = np.asarray(tr.t)
-    poses = np.asarray(tr.pose)
-    cams = np.asarray(tr.camera)
     n = result.robots
     colors = plt.cm.tab20(np.linspace(0, 1, max(n, 2))) if n > 10 else plt.cm.tab10(np.arange(n) % 10)
 

@@ -142,7 +142,7 @@ class SimulatedVehicle:
         return mav.MAV_RESULT_ACCEPTED
 
     def _hold_here(self) -> None:
-        self.target_pos = list(self.pos)
+        self.target_pos = list(self.pos)  # hold: a position target here, no velocity
         self.target_vel = [0.0, 0.0, 0.0]
         self.target_yaw = None
 
@@ -191,8 +191,8 @@ class SimulatedVehicle:
             return  # PX4 counts the stream before the switch; nobody follows it outside offboard
         self.stream_started = True
         mask = m.type_mask
-        if not mask & 0b111:
-            self.target_pos = [m.x, m.y, m.z]
+        # Position given: track it (velocity as feed-forward). Velocity only: fly that velocity.
+        self.target_pos = None if mask & 0b111 else [m.x, m.y, m.z]
         self.target_vel = [0.0, 0.0, 0.0] if mask & 0b111000 else [m.vx, m.vy, m.vz]
         if not mask & 1024:
             self.target_yaw = m.yaw
@@ -230,7 +230,7 @@ class SimulatedVehicle:
         if self.mode == self.flavour.land:
             want = [0.0, 0.0, min(1.0, lim.v_z)]
         elif self.target_pos is None:
-            want = [0.0, 0.0, 0.0]
+            want = list(self.target_vel)  # velocity control (zero when nothing was asked)
         else:
             want = [self.target_vel[k] + lim.kp * (self.target_pos[k] - self.pos[k]) for k in range(3)]
         # speed limits, then acceleration limit

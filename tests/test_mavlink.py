@@ -237,3 +237,29 @@ def test_lost_vehicle_holds_the_robots_in_the_stack():
     finally:
         rt.close()
         stack.close()
+
+
+def test_velocity_targets_respect_the_speed_and_acceleration_limits():
+    link = RawLink("ardupilot")
+    v = link.vehicle
+    try:
+        assert link.command(mav.MAV_CMD_DO_SET_MODE, *ARDUPILOT_FLAVOUR.set_mode_params("GUIDED")) == \
+            mav.MAV_RESULT_ACCEPTED
+        assert link.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+        v.pos[2] = -10.0  # already airborne: skip the climb
+        velocity_only = 0b110111000111  # ignore position, acceleration, yaw, yaw rate
+        speeds = []
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 3.0:
+            link.conn.mav.set_position_target_local_ned_send(0, 1, 1, mav.MAV_FRAME_LOCAL_NED, velocity_only,
+                                                              0, 0, 0, 20.0, 0, 0, 0, 0, 0, 0, 0)
+            speeds.append((time.monotonic() - t0, v.vel[0]))
+            time.sleep(0.05)
+        assert max(s for _, s in speeds) <= v.limits.v_xy + 1e-9  # asked 20 m/s, capped at 5
+        early = [s for t, s in speeds if t < 0.5]
+        assert max(early) <= v.limits.accel * 0.6  # ramps at the acceleration limit
+        assert speeds[-1][1] == pytest.approx(v.limits.v_xy, rel=0.05)
+        time.sleep(v.setpoint_timeout_s + 0.3)  # stream stops: the vehicle holds
+        assert v.mode == "LOITER"
+    finally:
+        link.close()

@@ -8,7 +8,6 @@ import signal
 import time
 
 import msgspec
-import numpy as np
 import pytest
 import zenoh
 
