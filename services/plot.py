@@ -8,19 +8,10 @@ import numpy as np
 
 from skyherd.sim.camera import CameraPose, footprint_in_view
 
+from .core.homography import rigid_placement
 from .simulation import SimResult
 
 _ENTRIES = ("h11", "h12", "h13", "h23")
-
-
-def _placed_target(result: SimResult) -> np.ndarray:
-    """The target shape rigidly placed onto the final robot positions (for the top view)."""
-    a = result.trace.pose[-1][:, :2]
-    b = result.world.target_shape_m
-    A, B = a - a.mean(axis=0), b - b.mean(axis=0)
-    ang = np.arctan2(float(B[:, 0] @ A[:, 1] - B[:, 1] @ A[:, 0]), float(np.einsum("ij,ij->", A, B)))
-    c, s = np.cos(ang), np.sin(ang)
-    return B @ np.array([[c, s], [-s, c]]) + a.mean(axis=0)
 
 
 def plot_run(result: SimResult, path: str | Path, compare: SimResult | None = None) -> Path:
@@ -60,7 +51,7 @@ def plot_run(result: SimResult, path: str | Path, compare: SimResult | None = No
                         color="k", lw=1)
         if n <= 8:  # beyond, the polygon through the ids is only clutter
             ax.plot(*np.vstack([p[0, :, :2], p[0, :1, :2]]).T, "--", color="0.4", lw=0.8, label="initial")
-        goal = _placed_target(res)
+        goal = rigid_placement(res.trace.pose[-1][:, :2], res.world.target_shape_m)
         ax.plot(goal[:, 0], goal[:, 1], "x", color="k", ms=8, label="target (placed)")
         pts = np.vstack([p[:, :, :2].reshape(-1, 2), c[:, :2]])
         lo, hi = pts.min(axis=0) - 1.5, pts.max(axis=0) + 1.5

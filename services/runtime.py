@@ -138,9 +138,6 @@ class Publisher:
         self._rt.counters["published"] += 1
         self._rate.tick()
 
-    def put_bytes(self, data: bytes) -> None:
-        self._pub.put(data)
-
 
 class Runtime:
     """One service's Zenoh session and bookkeeping. Use as a context manager."""

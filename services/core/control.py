@@ -105,15 +105,6 @@ def control_law(rho: np.ndarray, beta: np.ndarray, height_m: float, gains: Gains
     return v, omega
 
 
-def saturate(v: np.ndarray, omega: np.ndarray, gains: Gains) -> tuple[np.ndarray, np.ndarray]:
-    """Clip ``v`` to [-v_max, v_max] and ``omega`` to [-omega_max, omega_max], in place."""
-    np.minimum(v, gains.v_max, out=v)
-    np.maximum(v, -gains.v_max, out=v)
-    np.minimum(omega, gains.omega_max, out=omega)
-    np.maximum(omega, -gains.omega_max, out=omega)
-    return v, omega
-
-
 def heading_from_motion(p_prev: np.ndarray, p_now: np.ndarray, min_step: float) -> np.ndarray:
     """Image heading ``arg(p_now - p_prev)`` from the incremental image motion (Sec. III-A's
     ``phi_m = atan2(-dx, dy)``, which is the same direction in the plan frame).

@@ -154,20 +154,22 @@ def pairwise_homographies(p: np.ndarray, p_target: np.ndarray) -> tuple[np.ndarr
     return np.column_stack([A.real, -A.imag, t.real, t.imag]), np.column_stack([i, j])
 
 
-def rigid_alignment_rms(a: np.ndarray, b: np.ndarray) -> float:
-    """RMS distance between point sets a and b (N, 2) after the best rotation + translation of b
-    onto a, scale fixed (2-D Procrustes). Units are those of the inputs.
-
-    About the centroids the optimal rotation is ``e^{i theta}`` with ``theta = arg(sum conj(B) A)``.
-    Both sets must have the same handedness (world and plan frame do; image and world do not).
-    """
-    A = as_complex(a)
-    B = as_complex(b)
-    A = A - A.mean()
-    B = B - B.mean()
-    rot = np.vdot(B, A)
+def rigid_placement(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Point set b (N, 2) moved by the rotation + translation (scale fixed) that brings it
+    closest to a in the least-squares sense (2-D Procrustes): about the centroids the rotation is
+    ``e^{i theta}`` with ``theta = arg(sum conj(B) A)``. Both sets must have the same handedness
+    (world and plan frame do; image and world do not)."""
+    za, zb = as_complex(a), as_complex(b)
+    ca, cb = za.mean(), zb.mean()
+    rot = np.vdot(zb - cb, za - ca)
     rot = rot / abs(rot) if abs(rot) > 0 else 1.0
-    return float(np.sqrt(np.mean(np.abs(A - rot * B) ** 2)))
+    return as_real(rot * (zb - cb) + ca)
+
+
+def rigid_alignment_rms(a: np.ndarray, b: np.ndarray) -> float:
+    """RMS distance between a and b (N, 2) after :func:`rigid_placement` of b onto a, in the
+    units of the inputs: the formation error when b is the target shape."""
+    return float(np.sqrt(np.mean(np.sum((np.asarray(a, dtype=float) - rigid_placement(a, b)) ** 2, axis=1))))
 
 
 def rigidity(p: np.ndarray, p_target: np.ndarray, scale: float = 1.0) -> float:
