@@ -114,13 +114,31 @@ def up(scenario: str, run_dir: str = DEFAULT_RUN_DIR, port: int = DEFAULT_PORT, 
     pid = run.supervisord_pid()
     if pid is not None:
         raise StackError(f"a stack is already up in {run.path} (supervisord pid {pid}); `skyherd down` first")
+    if not _port_free(port):
+        raise StackError(f"tcp port {port} on 127.0.0.1 is already in use (another stack?); pass --port")
     run.path.mkdir(parents=True, exist_ok=True)
     write_config(run, scenario, port, fleet, speed, drone, autopilot)
     cmd = [sys.executable, "-m", "supervisor.supervisord", "-c", str(run.conf)]
     if foreground:
         os.execv(sys.executable, cmd + ["-n"])  # Ctrl-C stops supervisord and, with it, every service
     subprocess.run(cmd, check=True)
-    return wait_running(run, wait_s)
+    try:
+        return wait_running(run, wait_s)
+    except StackError:
+        down(str(run.path))  # do not leave a half-started stack behind
+        raise
+
+
+def _port_free(port: int) -> bool:
+    import socket
+
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
 
 
 def processes(run: RunDir) -> list[dict]:

@@ -82,6 +82,8 @@ def test_up_status_down_through_the_cli(tmp_path):
         assert up.returncode == 0, up.stderr
         assert "controller" in up.stdout and "RUNNING" in up.stdout
         assert run("up", "fig5", "--run-dir", rd, "--port", port, check=False).returncode == 2  # already up
+        busy = run("up", "fig5", "--run-dir", str(tmp_path / "other"), "--port", port, check=False)
+        assert busy.returncode == 2 and f"port {port}" in busy.stderr and "in use" in busy.stderr
         status = json.loads(run("status", "--run-dir", rd, "--json").stdout)
         assert status["ok"] and {s["service"] for s in status["services"]} >= {"controller", "bridge"}
         run("estop", "--fleet", "cli", "--connect", f"tcp/127.0.0.1:{port}")
