@@ -272,7 +272,12 @@ class DroneAdapter:
                     if held:
                         self._estop(False, "vehicle back, flight resumed")
                         held = False
-                    last = time.monotonic()
+                    last = mission_since = time.monotonic()
+                if self.phase == "paused":
+                    stop.wait(0.1)
+                    continue
+                if self.last_heartbeat > mission_since + 0.1 and self._taken_over():
+                    continue
                 now = time.monotonic()
                 self.mission_t += now - last
                 last = now
@@ -284,9 +289,24 @@ class DroneAdapter:
             link.join(2.0)
             self.conn.close()
 
+    def _taken_over(self) -> bool:
+        """On mission, a heartbeat shows the vehicle disarmed or in another mode: a pilot or the
+        autopilot's own failsafe has taken control. Never fight it: pause (no frames, so the
+        robots stop) until restarted."""
+        if not self.armed:
+            self._set_phase("paused", "vehicle disarmed")
+        elif self.vehicle_mode != self.flavour.offboard:
+            self._set_phase("paused", f"vehicle switched to {self.vehicle_mode}: pilot or failsafe in control")
+        else:
+            return False
+        self.setpoint = None
+        return True
+
     def _finish(self) -> None:
         if self.flavour is None or not self._alive():
             return
+        if self.phase == "paused":
+            return  # somebody else flies it now
         self.setpoint = None
         mode = self.flavour.land if self.on_exit == "land" else self.flavour.hold
         ok = self.set_mode(mode)

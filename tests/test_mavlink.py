@@ -263,3 +263,13 @@ def test_velocity_targets_respect_the_speed_and_acceleration_limits():
         assert v.mode == "LOITER"
     finally:
         link.close()
+
+
+def test_adapter_never_fights_a_pilot_taking_over(flight):
+    v, a = flight.vehicle, flight.adapter
+    assert flight.wait(lambda: a.phase == "mission", 25)
+    v._set_mode(v.flavour.hold)  # as a pilot's mode switch on the RC would
+    assert flight.wait(lambda: a.phase == "paused", 3)
+    time.sleep(1.5)
+    assert v.mode == v.flavour.hold  # not switched back
+    assert a.setpoint is None

@@ -209,6 +209,8 @@ class FormationController:
         goals_all = goal_points_c(Ad, td, target)  # NaN for robots absent from the target
         goals = goals_all if idx is None else goals_all[idx]
 
+        if heading_img is not None and np.shape(heading_img) != (n,):
+            raise ValueError(f"heading_img must have shape ({n},), got {np.shape(heading_img)}")
         if (idx is None and heading_img is not None and self.params.heading == "measured"
                 and math.isfinite((heading := np.asarray(heading_img, dtype=np.float64)).sum())):
             # Fast path of _headings: every heading measured. Remember them (copies: the caller
