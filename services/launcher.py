@@ -58,8 +58,8 @@ def router_config(endpoint: str):
 
 @dataclass
 class _Running:
-    thread: threading.Thread
     stop: threading.Event
+    thread: threading.Thread | None = None
     runtime: Runtime | None = None
     service: object | None = None
 
@@ -95,13 +95,13 @@ class ThreadStack:
                                         home_ned=(y, x))
         stop = threading.Event()
         thread = threading.Thread(target=self.vehicle.run, args=(stop,), name="skyherd-vehicle", daemon=True)
-        self.running["vehicle"] = _Running(thread, stop)
+        self.running["vehicle"] = _Running(stop, thread)
         thread.start()
 
     def _spawn(self, name: str, make) -> None:
         stop = threading.Event()
         ready = threading.Event()
-        slot = _Running(threading.Thread(name=name, daemon=True, target=lambda: None), stop)
+        slot = _Running(stop)
 
         def body() -> None:
             conf = router_config(self.endpoint) if name == "router" else client_config(self.endpoint)

@@ -26,7 +26,6 @@ class Observations:
     sim_t: list[float] = field(default_factory=list)
     error: list[float] = field(default_factory=list)
     min_distance: list[float] = field(default_factory=list)
-    speed_max: list[float] = field(default_factory=list)
     latency_ms: list[float] = field(default_factory=list)
     compute_ms: list[float] = field(default_factory=list)
     ack_seqs: list[int] = field(default_factory=list)
@@ -63,7 +62,6 @@ class Monitor:
             o.sim_t.append(msg.sim_time_s)
             o.error.append(rigid_alignment_rms(xy, self.target_shape_m))
             o.min_distance.append(pairwise_min_distance(xy))
-            o.speed_max.append(float(np.max(np.abs(msg.v))) if msg.v else 0.0)
 
     def _on_ack(self, msg: CommandAck, _key: str) -> None:
         with self._lock:

@@ -130,9 +130,6 @@ class Publisher:
         self._rt = rt
         self._rate = rt._rate(f"out:{key}")
 
-    def encode(self, msg) -> bytes:
-        return self._codec.encode(msg)
-
     def put(self, msg) -> None:
         self._pub.put(self._codec.encode(msg))
         self._rt.counters["published"] += 1

@@ -52,9 +52,6 @@ class Trace:
     formation_error: list[float] = field(default_factory=list)
     held: list[int] = field(default_factory=list)  # robots held (not ACTIVE/AT_GOAL/PROBING)
 
-    def arrays(self) -> dict[str, np.ndarray]:
-        return {k: np.asarray(getattr(self, k)) for k in self.__dataclass_fields__ if getattr(self, k)}
-
 
 @dataclass
 class SimResult:

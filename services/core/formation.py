@@ -211,16 +211,7 @@ class FormationController:
 
         if heading_img is not None and np.shape(heading_img) != (n,):
             raise ValueError(f"heading_img must have shape ({n},), got {np.shape(heading_img)}")
-        if (idx is None and heading_img is not None and self.params.heading == "measured"
-                and math.isfinite((heading := np.asarray(heading_img, dtype=np.float64)).sum())):
-            # Fast path of _headings: every heading measured. Remember them (copies: the caller
-            # may reuse its buffers) for a later frame that lacks some.
-            self._heading = heading.copy()
-            self._anchor = z.copy()
-            self._turn = None
-            all_known = True
-        else:
-            heading, all_known = self._headings(z, heading_img, idx, height_m)
+        heading, all_known = self._headings(z, heading_img, idx, height_m)
         u_conj = np.exp(-1j * heading)
         rho, beta = goal_offset(z, goals, heading, u_conj)
         if not all_known:
@@ -271,7 +262,8 @@ class FormationController:
             if idx is not None:
                 h = h[idx]
             if math.isfinite(h.sum()):
-                # Remember it: a later frame without a heading starts from here.
+                # Remember them (copies: the caller may reuse its buffers) for a later frame
+                # that lacks some.
                 if idx is None:
                     self._heading = h.copy()
                     self._anchor = z.copy()
