@@ -25,6 +25,9 @@ from .runtime import Runtime, add_common_args, serve, setup_logging, zenoh_confi
 from .simulation import PAIRWISE_RECORD_MAX, controller_params
 
 
+SEQ_RESTART_GAP: int = 300  # frames; a larger step back in sequence means the camera restarted
+
+
 class ControllerService:
     name = "controller"
 
@@ -32,7 +35,9 @@ class ControllerService:
                  telemetry_every: int = 1):
         self.rt = rt
         self.ids = list(target_ids)
-        self.index = {rid: k for k, rid in enumerate(self.ids)}
+        order = np.argsort(self.ids)
+        self._sorted_ids = np.asarray(self.ids, dtype=np.int64)[order]  # for id -> target index
+        self._sorted_order = order
         self.ctl = FormationController(target, target_height_m, params)
         self.telemetry_every = telemetry_every
         self._last_seq = -1
@@ -50,20 +55,17 @@ class ControllerService:
     def on_detections(self, det: Detections, key: str) -> None:
         t0 = self.rt.arrived_ns()
         with self._lock:  # one frame at a time, in order
-            if det.header.seq <= self._last_seq:
-                self.rt.reject(key, f"frame {det.header.seq} arrived after frame {self._last_seq}", "stale")
-                return
+            seq = det.header.seq
+            if seq <= self._last_seq:
+                if self._last_seq - seq <= SEQ_RESTART_GAP:
+                    self.rt.reject(key, f"frame {seq} arrived after frame {self._last_seq}", "stale")
+                    return
+                # A big step back is a restarted camera (or one bogus frame from the future that
+                # must not lock out every real one): start counting again from here.
+                self.rt.reject(key, f"frame sequence restarted at {seq} (was {self._last_seq})", "seq_restarts")
+                self._last_time = None
             self._last_seq = det.header.seq
-            n = len(self.ids)
-            points = np.full((n, 2), np.nan)
-            heading = np.full(n, np.nan)
-            for rid, x, y, h in zip(det.ids, det.x, det.y, det.heading):
-                k = self.index.get(rid)
-                if k is None:
-                    self.rt.reject(key, f"unknown robot id {rid}: not in the target", "unknown_id")
-                    continue
-                points[k] = (x, y)
-                heading[k] = h
+            points, heading = self._by_target_index(det, key)
             dt = 0.0 if self._last_time is None else max(det.header.frame_time_s - self._last_time, 0.0)
             self._last_time = det.header.frame_time_s
             motion = None
@@ -81,6 +83,26 @@ class ControllerService:
             self.rt.counters["batches"] += 1
             if hdr.seq % self.telemetry_every == 0:
                 self._telemetry(header, res, det.height_m, points)
+
+    def _by_target_index(self, det: Detections, key: str) -> tuple[np.ndarray, np.ndarray]:
+        """Detections scattered into target order (NaN rows for robots not seen); ids that are not
+        in the target are ignored and counted."""
+        n = len(self.ids)
+        points = np.full((n, 2), np.nan)
+        heading = np.full(n, np.nan)
+        ids = np.asarray(det.ids, dtype=np.int64)
+        pos = np.searchsorted(self._sorted_ids, ids)
+        pos = np.minimum(pos, n - 1)
+        known = self._sorted_ids[pos] == ids
+        if not known.all():
+            unknown = ids[~known].tolist()
+            self.rt.reject(key, f"unknown robot id(s) {unknown}: not in the target", "unknown_id")
+            self.rt.counters["unknown_id"] += len(unknown) - 1  # one count per id
+        k = self._sorted_order[pos[known]]
+        points[k, 0] = np.asarray(det.x)[known]
+        points[k, 1] = np.asarray(det.y)[known]
+        heading[k] = np.asarray(det.heading)[known]
+        return points, heading
 
     def _telemetry(self, header: FrameHeader, res, height_m: float, points: np.ndarray) -> None:
         """Off the command path: published after the batch."""

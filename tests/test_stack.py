@@ -89,6 +89,11 @@ def test_garbage_on_every_subscribed_key_is_dropped_and_counted(fig5_stack):
         hdr = FrameHeader(seq=10**9, stamp_ns=time.time_ns())
         session.put(stack.keys.commands, Codec(CommandBatch).encode(
             CommandBatch(header=hdr, ids=[99], v=[0.1], omega=[0.0], status=[0])))
+        from skyherd.protocol.messages import Detections
+
+        stray = Detections(header=FrameHeader(seq=10**9, stamp_ns=time.time_ns()), height_m=20.0, ids=[0, 99],
+                           x=[0.0, 0.1], y=[0.0, 0.1], heading=[0.0, 0.0])
+        session.put(stack.keys.detections, Codec(Detections).encode(stray))
         old = FrameHeader(seq=10**9 + 1, stamp_ns=time.time_ns() - 10**9)
         session.put(stack.keys.commands, Codec(CommandBatch).encode(
             CommandBatch(header=old, ids=[0], v=[0.1], omega=[0.0], status=[0])))
@@ -98,6 +103,7 @@ def test_garbage_on_every_subscribed_key_is_dropped_and_counted(fig5_stack):
         assert counters["rejected"] >= len(junk) * len(stack.running[svc].runtime.subscribed), (svc, counters)
     bridge = stack.running["bridge"].runtime.counters
     assert bridge["unknown_robot"] >= 1 and bridge["stale_batch"] >= 1
+    assert stack.running["controller"].runtime.counters["unknown_id"] == 1
     # Valid traffic went on, and the formation still converges.
     n_acks = len(mon.obs.ack_seqs)
     tol = stack.scenario.metrics.tolerance_m
