@@ -75,6 +75,21 @@ class Keys:
     def controller_telemetry(self) -> str:
         return f"{self.base}/controller/telemetry"
 
+    @property
+    def camera_image(self) -> str:
+        """camera -> observers: :class:`~skyherd.protocol.messages.Image`, JPEG, at a display rate."""
+        return f"{self.base}/camera/image"
+
+    @property
+    def target(self) -> str:
+        """The controller's queryable: the :class:`~skyherd.protocol.messages.Target` in use."""
+        return f"{self.base}/controller/target"
+
+    @property
+    def target_set(self) -> str:
+        """anyone -> controller: a new :class:`~skyherd.protocol.messages.Target` to drive to."""
+        return f"{self.base}/controller/target/set"
+
     # --- health -----------------------------------------------------------------------------
     def liveliness(self, service: str) -> str:
         return f"{self.base}/alive/{_check(service, 'service name')}"

@@ -14,6 +14,7 @@ calibrated (normalised) image coordinates, OpenCV axes.
 
 from __future__ import annotations
 
+import math
 from typing import Annotated
 
 import msgspec
@@ -157,8 +158,41 @@ class ServiceHealth(_Msg, tag=_tag("ServiceHealth")):
     counters: dict[str, int] = {}  # received, published, rejected, errors, dropped, ...
 
 
+class Image(_Msg, tag=_tag("Image")):
+    """A camera frame, compressed: telemetry (never on the control path), or frames a camera
+    process publishes for a vision process elsewhere (``skyherd camera --source zenoh:KEY``)."""
+
+    header: FrameHeader
+    width: Annotated[int, msgspec.Meta(gt=0)]
+    height: Annotated[int, msgspec.Meta(gt=0)]
+    data: bytes
+    encoding: str = "jpeg"  # "jpeg" | "png" (anything cv2.imdecode reads)
+    height_m: Annotated[float, msgspec.Meta(gt=0)] | None = None  # camera height when known
+
+
+class Target(_Msg, tag=_tag("Target")):
+    """The desired formation as one image shows it: robot ids and their calibrated image points,
+    and the camera height the image was taken from. Also the target file's content (JSON)."""
+
+    ids: list[int]
+    x: list[float]  # calibrated image coordinates
+    y: list[float]
+    height_m: Annotated[float, msgspec.Meta(gt=0)]
+    source: str = ""  # where it came from: a photo's path, a scenario, "snapshot of frame N"
+    image_width: int | None = None  # the image it was detected in, for drawing
+    image_height: int | None = None
+    pixels: list[tuple[float, float]] = []  # the detected marker centres, pixels
+
+    def __post_init__(self) -> None:
+        _same_length(self, "ids", "x", "y")
+        if len(self.ids) < 2:
+            raise ValueError(f"a formation needs at least 2 robots, got {len(self.ids)}")
+        if not all(math.isfinite(v) for v in (*self.x, *self.y)):
+            raise ValueError("target points must be finite")
+
+
 MESSAGE_TYPES = (Detections, CommandBatch, VelocityCommand, CommandAck, EStop, RobotStates, DronePose,
-                 ControllerTelemetry, ServiceHealth)
+                 ControllerTelemetry, ServiceHealth, Image, Target)
 
 
 class Codec:

@@ -14,6 +14,7 @@ import numpy as np
 
 from .core.avoidance import AvoidanceParams
 from .core.formation import ControllerParams, FormationController
+from .core.gating import DetectionGate
 
 SIZES: tuple[int, ...] = (4, 20, 100, 1000)
 SPACING_M: float = 2.0  # target grid spacing; avoidance influence 2 m, so neighbours interact
@@ -64,7 +65,8 @@ def _paired(a: Callable[[], object], b: Callable[[], object], budget_s: float, r
 
 
 def bench_controller(sizes: tuple[int, ...] = SIZES, seed: int = 0, budget_s: float = 0.6) -> list[dict]:
-    """Rows ``{robots, tick_us, cv2_us, ratio, pairs_in_range}``; ``ratio = tick / cv2``."""
+    """Rows ``{robots, tick_us, cv2_us, ratio, pairs_in_range, gate_us}``; ``ratio = tick / cv2``.
+    ``gate_us`` is the outlier gate's cost on a clean frame (the stage before the tick)."""
     import cv2
     from scipy.spatial import cKDTree
 
@@ -77,6 +79,10 @@ def bench_controller(sizes: tuple[int, ...] = SIZES, seed: int = 0, budget_s: fl
         tick, ref, ratio = _paired(lambda: ctl.tick(points, height, heading, 1 / 30),
                                    lambda: cv2.estimateAffinePartial2D(src, dst, method=cv2.LMEDS), budget_s)
         pairs = len(cKDTree(points * height).query_pairs(ctl.params.avoidance.influence_m))
+        gate = DetectionGate(n)
+        gate.filter(points, height, 1 / 30, heading)
+        reps = max(10, int(budget_s * 20_000 / n))
+        gate_s = min(_per_call(lambda: gate.filter(points, height, 1 / 30, heading), reps) for _ in range(3))
         rows.append({"robots": n, "tick_us": round(tick * 1e6, 2), "cv2_us": round(ref * 1e6, 2),
-                     "ratio": round(ratio, 3), "pairs_in_range": pairs})
+                     "ratio": round(ratio, 3), "pairs_in_range": pairs, "gate_us": round(gate_s * 1e6, 2)})
     return rows

@@ -1,12 +1,17 @@
 """``skyherd camera``: frames in, detections out.
 
-The frame source is an interface (:class:`FrameSource`): until the pixel pipeline lands, the
-simulated camera is a :class:`ProjectionSource` -- the ground truth projected through the camera
-model from the drone's pose, with the scenario's detector faults. The controller sees only the
-:class:`~skyherd.protocol.messages.Detections` either produces.
+The frame source is an interface (:class:`FrameSource`, ``capture(seq) -> Detections``):
 
-Until the MAVLink drone exists the camera also flies the scenario's trajectory itself and
-publishes the drone pose.
+* ``--source projection`` (default): the ground truth projected through the camera model from
+  the drone's pose, with the scenario's detector faults -- no pixels, fastest;
+* ``--source render``: the simulated camera's frames (:mod:`skyherd.sim.render`), ArUco markers
+  found in the pixels (:mod:`.vision`) -- the controller sees only what is detected;
+* ``--source video:PATH_OR_URL`` or ``--source device:N``: frames from ``cv2.VideoCapture``;
+* ``--source zenoh:KEY``: frames published as :class:`~skyherd.protocol.messages.Image`.
+
+Pixel sources publish their frames JPEG-compressed on ``skyherd/<fleet>/camera/image`` at
+``--jpeg-rate``, from a thread of their own: never on the control path. The camera height comes
+from the drone's pose (``--pose-from-drone``), else from ``--height-m``.
 """
 
 from __future__ import annotations
@@ -20,9 +25,9 @@ from typing import Protocol
 import numpy as np
 
 from skyherd.protocol.keys import Keys
-from skyherd.protocol.messages import Detections, DronePose, FrameHeader, RobotStates
+from skyherd.protocol.messages import Detections, DronePose, FrameHeader, Image, RobotStates
 from skyherd.sim.camera import CameraPose
-from skyherd.sim.detection import detect
+from skyherd.sim.detection import detect, frame_dropped
 from skyherd.sim.scenario import World, load
 
 from .runtime import Runtime, add_common_args, log, serve, setup_logging, zenoh_config
@@ -30,13 +35,21 @@ from .simulation import frame_motion
 
 
 class FrameSource(Protocol):
-    """Anything that turns "now" into one frame's detections (or None: no frame yet)."""
+    """Anything that turns "now" into one frame's detections (or None: no frame now; then
+    ``waiting_for`` says why, or ``lost`` is set for a frame that was taken but lost)."""
 
     def capture(self, seq: int) -> Detections | None: ...
 
 
+class SourceError(RuntimeError):
+    """A frame source that cannot start (no such device or file, wrong frame size, ...)."""
+
+
 class ProjectionSource:
     """The simulated camera: latest ground truth through the camera model, with faults."""
+
+    frame: np.ndarray | None = None  # no pixels here
+    markers = None
 
     def __init__(self, world: World, seed: int | None = None, report_motion: bool = False,
                  pose_from_drone: bool = False, pose_max_age_s: float = 0.5):
@@ -50,6 +63,7 @@ class ProjectionSource:
         self.pose: CameraPose | None = None
         self._prev_pose: CameraPose | None = None
         self.waiting_for = "ground truth"
+        self.lost = False
 
     def on_truth(self, msg: RobotStates, _key: str = "") -> None:
         self.truth = msg
@@ -68,84 +82,406 @@ class ProjectionSource:
             return None
         return CameraPose(d.x, d.y, d.yaw, d.height_m)
 
-    def capture(self, seq: int) -> Detections | None:
+    def _scene(self) -> tuple[RobotStates, CameraPose] | None:
+        """This frame's ground truth and camera pose, or None (``waiting_for`` / ``lost`` set)."""
+        self.lost = False
         truth = self.truth
         if truth is None:
             self.waiting_for = "ground truth"
             return None
-        stamp = time.time_ns()  # "capture"
-        t0 = time.perf_counter_ns()
         cam = self._camera_pose(truth.sim_time_s)
         if cam is None:
             return None
-        pose = np.column_stack([truth.x, truth.y, truth.phi])
-        points, heading = detect(pose, cam, self.world.intrinsics, self.world.noise, self.rng)
-        seen = np.isfinite(points[:, 0])
+        if frame_dropped(self.world.noise, self.rng):
+            self.lost = True
+            return None
+        return truth, cam
+
+    def _motion(self, cam: CameraPose):
         motion = None
         if self.report_motion and self._prev_pose is not None:
             A, t = frame_motion(self._prev_pose, cam)
             motion = (A.real, A.imag, t.real, t.imag)
         self._prev_pose, self.pose = cam, cam
+        return motion
+
+    def capture(self, seq: int) -> Detections | None:
+        stamp = time.time_ns()  # "capture"
+        t0 = time.perf_counter_ns()
+        scene = self._scene()
+        if scene is None:
+            return None
+        truth, cam = scene
+        pose = np.column_stack([truth.x, truth.y, truth.phi])
+        points, heading = detect(pose, cam, self.world.intrinsics, self.world.noise, self.rng)
+        seen = np.isfinite(points[:, 0])
         ids = np.asarray(truth.ids)[seen]
         det = Detections(header=FrameHeader(seq=seq, stamp_ns=stamp, frame_time_s=truth.sim_time_s),
                          height_m=cam.height, ids=ids.tolist(), x=points[seen, 0].tolist(),
-                         y=points[seen, 1].tolist(), heading=heading[seen].tolist(), frame_motion=motion)
+                         y=points[seen, 1].tolist(), heading=heading[seen].tolist(), frame_motion=self._motion(cam))
         det.header.compute_ns = time.perf_counter_ns() - t0  # the simulated detector's work
         return det
+
+
+def markers_to_detections(markers, seq: int, stamp_ns: int, frame_time_s: float, height_m: float,
+                          motion=None) -> Detections:
+    return Detections(header=FrameHeader(seq=seq, stamp_ns=stamp_ns, frame_time_s=frame_time_s), height_m=height_m,
+                      ids=markers.ids.tolist(), x=markers.points[:, 0].tolist(), y=markers.points[:, 1].tolist(),
+                      heading=markers.heading.tolist(), frame_motion=motion)
+
+
+class RenderSource(ProjectionSource):
+    """The simulated camera with pixels: the frame is rendered from the ground truth and the
+    drone's pose, and the robots are whatever markers the detector finds in it."""
+
+    def __init__(self, world: World, detector, renderer, **kw):
+        super().__init__(world, **kw)
+        self.detector = detector
+        self.renderer = renderer
+
+    def capture(self, seq: int) -> Detections | None:
+        scene = self._scene()
+        if scene is None:
+            return None
+        truth, cam = scene
+        pose = np.column_stack([truth.x, truth.y, truth.phi])
+        self.frame = self.renderer.render(pose, cam, truth.sim_time_s)
+        stamp = time.time_ns()  # the frame exists now: a real camera's capture stamp
+        t0 = time.perf_counter_ns()  # the camera's exposure is not the detector's work
+        self.markers = self.detector.detect(self.frame)
+        det = markers_to_detections(self.markers, seq, stamp, truth.sim_time_s, cam.height, self._motion(cam))
+        det.header.compute_ns = time.perf_counter_ns() - t0
+        return det
+
+
+class HeightFromDrone:
+    """The camera height: the drone's reported height when fresh, else a fixed one."""
+
+    def __init__(self, fixed_m: float | None, max_age_s: float = 0.5):
+        self.fixed_m = fixed_m
+        self.max_age_s = max_age_s
+        self.drone: DronePose | None = None
+
+    def on_drone_pose(self, msg: DronePose, _key: str = "") -> None:
+        self.drone = msg
+
+    def height(self) -> float | None:
+        d = self.drone
+        if d is not None and time.time_ns() - d.stamp_ns <= self.max_age_s * 1e9:
+            return d.height_m
+        return self.fixed_m
+
+
+class VideoSource:
+    """Frames from ``cv2.VideoCapture``: a device number, a file, or a stream URL. A stream
+    that stops is reopened once a second (counted); a file that ends is reported and, with
+    ``loop``, rewound."""
+
+    frame: np.ndarray | None = None
+    markers = None
+
+    def __init__(self, spec: str, detector, height: HeightFromDrone, loop: bool = False):
+        import cv2
+
+        self._cv2 = cv2
+        kind, _, where = spec.partition(":")
+        self.is_device = kind == "device"
+        self.target = int(where) if self.is_device else where
+        self.is_file = not self.is_device and "://" not in where
+        if self.is_file and not __import__("pathlib").Path(where).is_file():
+            raise SourceError(f"--source {spec}: no such video file")
+        self.spec = spec
+        self.detector = detector
+        self.heights = height
+        self.loop = loop
+        self.waiting_for = "frames"
+        self.lost = False
+        self.reopens = 0
+        self._cap = self._open()
+        self._t0 = time.monotonic()
+        self._next_reopen = 0.0
+
+    def _open(self):
+        cap = self._cv2.VideoCapture(self.target)
+        if not cap.isOpened():
+            raise SourceError(f"--source {self.spec}: OpenCV cannot open it (no such device or stream, or no codec)")
+        return cap
+
+    def capture(self, seq: int) -> Detections | None:
+        self.lost = False
+        ok, frame = self._cap.read()
+        stamp = time.time_ns()
+        if not ok:
+            if self.is_file:
+                if self.loop:
+                    self._cap.set(self._cv2.CAP_PROP_POS_FRAMES, 0)
+                self.waiting_for = "more video (end of file)"
+                return None
+            self.waiting_for = f"the stream to come back ({self.reopens} reopens)"
+            now = time.monotonic()
+            if now >= self._next_reopen:  # a lost link: try again, gently
+                self._next_reopen = now + 1.0
+                self.reopens += 1
+                self._cap.release()
+                self._cap = self._cv2.VideoCapture(self.target)
+            return None
+        cam = self.detector.camera
+        if frame.shape[1] != cam.width or frame.shape[0] != cam.height:
+            # Wrong calibration for these frames: detecting anyway would give wrong geometry.
+            self.waiting_for = (f"frames the camera file describes ({cam.width}x{cam.height}); {self.spec} gives "
+                                f"{frame.shape[1]}x{frame.shape[0]}")
+            self.mismatched = getattr(self, "mismatched", 0) + 1
+            return None
+        height_m = self.heights.height()
+        if height_m is None:
+            self.waiting_for = "the camera height (a drone pose, or --height-m)"
+            return None
+        self.frame = frame
+        t0 = time.perf_counter_ns()
+        self.markers = self.detector.detect(frame)
+        det = markers_to_detections(self.markers, seq, stamp, time.monotonic() - self._t0, height_m)
+        det.header.compute_ns = time.perf_counter_ns() - t0
+        return det
+
+
+class ZenohImageSource:
+    """Frames published on a Zenoh key as :class:`~skyherd.protocol.messages.Image`: each new
+    one is decoded and detected once; a frame that does not decode is counted and skipped."""
+
+    frame: np.ndarray | None = None
+    markers = None
+
+    def __init__(self, key: str, detector, height: HeightFromDrone):
+        import cv2
+
+        self._cv2 = cv2
+        self.key = key
+        self.detector = detector
+        self.heights = height
+        self.latest: Image | None = None
+        self._lock = threading.Lock()
+        self._done_seq = -1
+        self.waiting_for = f"images on {key}"
+        self.lost = False
+        self.undecodable = 0
+
+    def on_image(self, msg: Image, _key: str = "") -> None:
+        with self._lock:
+            self.latest = msg
+
+    def capture(self, seq: int) -> Detections | None:
+        self.lost = False
+        with self._lock:
+            img = self.latest
+        if img is None or img.header.seq == self._done_seq:
+            self.waiting_for = f"a new image on {self.key}"
+            return None
+        self._done_seq = img.header.seq
+        frame = self._cv2.imdecode(np.frombuffer(img.data, np.uint8), self._cv2.IMREAD_COLOR)
+        if frame is None:
+            self.undecodable += 1
+            self.lost = True
+            return None
+        height_m = img.height_m or self.heights.height()
+        if height_m is None:
+            self.waiting_for = "the camera height (in the image message, a drone pose, or --height-m)"
+            return None
+        self.frame = frame
+        t0 = time.perf_counter_ns()
+        self.markers = self.detector.detect(frame)
+        det = markers_to_detections(self.markers, seq, img.header.stamp_ns, img.header.frame_time_s, height_m)
+        det.header.compute_ns = time.perf_counter_ns() - t0
+        return det
+
+
+class JpegStream:
+    """Frames for people, not for the controller: the latest frame is JPEG-encoded and published
+    from this thread at most ``rate_hz`` times a second; frames offered in between are skipped."""
+
+    def __init__(self, rt: Runtime, rate_hz: float, quality: int = 80):
+        import cv2
+
+        self._cv2 = cv2
+        self.rt = rt
+        self.period_s = 1.0 / rate_hz
+        self.quality = int(quality)
+        self._pub = rt.publisher(rt.keys.camera_image, Image)
+        self._slot: tuple | None = None
+        self._cond = threading.Condition()
+        self._next = 0.0
+        self._stop = False
+        self._thread = threading.Thread(target=self._loop, name="camera-jpeg", daemon=True)
+        self._thread.start()
+
+    def offer(self, frame: np.ndarray, header: FrameHeader, height_m: float) -> None:
+        now = time.monotonic()
+        if now < self._next:
+            return
+        self._next = now + self.period_s
+        with self._cond:
+            self._slot = (frame, header, height_m)
+            self._cond.notify()
+
+    def _loop(self) -> None:
+        while True:
+            with self._cond:
+                while self._slot is None and not self._stop:
+                    self._cond.wait()
+                if self._stop:
+                    return
+                frame, header, height_m = self._slot
+                self._slot = None
+            try:
+                ok, buf = self._cv2.imencode(".jpg", frame, [self._cv2.IMWRITE_JPEG_QUALITY, self.quality])
+                if ok:
+                    self._pub.put(Image(header=header, width=frame.shape[1], height=frame.shape[0],
+                                        data=buf.tobytes(), height_m=height_m))
+                    self.rt.counters["jpeg_frames"] += 1
+            except Exception:  # telemetry must never take the camera down
+                self.rt.counters["jpeg_errors"] += 1
+                log.exception("camera: could not publish a JPEG frame")
+
+    def close(self) -> None:
+        with self._cond:
+            self._stop = True
+            self._cond.notify()
+        self._thread.join(2.0)
 
 
 class CameraService:
     name = "camera"
 
-    def __init__(self, rt: Runtime, source: FrameSource, rate_hz: float):
+    def __init__(self, rt: Runtime, source: FrameSource, rate_hz: float, jpeg_rate_hz: float = 0.0):
         self.rt = rt
         self.source = source
         self.rate_hz = rate_hz
         self._det = rt.publisher(rt.keys.detections, Detections)
         self._pose = None
+        self._jpeg = JpegStream(rt, jpeg_rate_hz) if jpeg_rate_hz > 0 and hasattr(source, "frame") else None
         if isinstance(source, ProjectionSource):
             rt.subscribe(rt.keys.truth, RobotStates, source.on_truth)
             if source.pose_from_drone:
                 rt.subscribe(rt.keys.drone_pose, DronePose, source.on_drone_pose)
             else:  # the camera flies the trajectory itself and says where it is
                 self._pose = rt.publisher(rt.keys.drone_pose, DronePose)
+        else:
+            heights = getattr(source, "heights", None)
+            if heights is not None:
+                rt.subscribe(rt.keys.drone_pose, DronePose, heights.on_drone_pose)
+            if isinstance(source, ZenohImageSource):
+                rt.subscribe(source.key, Image, source.on_image)
+
+    def _count_markers(self) -> None:
+        m = getattr(self.source, "markers", None)
+        if m is None:
+            return
+        if m.unknown:
+            self.rt.reject(self.rt.keys.detections, f"marker id(s) {m.unknown} seen but not in the fleet: ignored",
+                           "unknown_id")
+            self.rt.counters["unknown_id"] += len(m.unknown) - 1
+        if m.duplicates:
+            self.rt.reject(self.rt.keys.detections, f"marker id(s) {m.duplicates} seen twice in one frame: both "
+                           "dropped", "duplicate_id")
+        self.rt.counters["full_frame_searches" if m.full_frame else "roi_searches"] += 1
 
     def run(self, stop: threading.Event) -> None:
         period = 1.0 / self.rate_hz
         next_t = time.monotonic()
         seq = 0
         waiting_logged = False
-        while not stop.is_set():
-            next_t += period
-            det = self.source.capture(seq)
-            if det is None:
-                waiting = getattr(self.source, "waiting_for", "frames")
-                self.rt.detail = f"waiting for {waiting}"
-                if waiting_logged != waiting:
-                    log.info("camera: no frame: waiting for %s", waiting)
-                    waiting_logged = waiting
-            else:
-                waiting_logged = False
-                self.rt.detail = ""
-                self._det.put(det)
-                seq += 1
-                self.rt.counters["frames"] += 1
-                pose = getattr(self.source, "pose", None)
-                if pose is not None and self._pose is not None:
-                    self._pose.put(DronePose(stamp_ns=det.header.stamp_ns, frame_time_s=det.header.frame_time_s,
-                                             x=pose.x, y=pose.y, yaw=pose.yaw, height_m=pose.height))
-            delay = next_t - time.monotonic()
-            if delay > 0:
-                stop.wait(delay)
-            else:
-                self.rt.counters["late_frames"] += 1
-                if delay < -0.25:
-                    next_t = time.monotonic()
+        try:
+            while not stop.is_set():
+                next_t += period
+                try:
+                    det = self.source.capture(seq)
+                except Exception:  # one bad frame must not stop the camera
+                    self.rt.counters["errors"] += 1
+                    log.exception("camera: error capturing frame %d", seq)
+                    det = None
+                if det is None and getattr(self.source, "lost", False):
+                    self.rt.counters["frames_lost"] += 1
+                    seq += 1  # the frame was taken: the controller sees the gap
+                elif det is None:
+                    waiting = getattr(self.source, "waiting_for", "frames")
+                    self.rt.detail = f"waiting for {waiting}"
+                    if waiting_logged != waiting:
+                        log.info("camera: no frame: waiting for %s", waiting)
+                        waiting_logged = waiting
+                else:
+                    waiting_logged = False
+                    self.rt.detail = ""
+                    self._det.put(det)
+                    seq += 1
+                    self.rt.counters["frames"] += 1
+                    self._count_markers()
+                    if self._jpeg is not None and self.source.frame is not None:
+                        self._jpeg.offer(self.source.frame, det.header, det.height_m)
+                    pose = getattr(self.source, "pose", None)
+                    if pose is not None and self._pose is not None:
+                        self._pose.put(DronePose(stamp_ns=det.header.stamp_ns, frame_time_s=det.header.frame_time_s,
+                                                 x=pose.x, y=pose.y, yaw=pose.yaw, height_m=pose.height))
+                delay = next_t - time.monotonic()
+                if delay > 0:
+                    stop.wait(delay)
+                else:
+                    self.rt.counters["late_frames"] += 1
+                    if delay < -0.25:
+                        next_t = time.monotonic()
+        finally:
+            if self._jpeg is not None:
+                self._jpeg.close()
+
+
+def make_source(kind: str, sc, world: World, pose_from_drone: bool = False, camera_file: str | None = None,
+                roi: bool | None = None, height_m: float | None = None, loop: bool = False) -> FrameSource:
+    """The frame source ``--source`` names, with its detector; SourceError when it cannot be."""
+    from skyherd.sim.render import RenderEffects, Renderer
+
+    from .vision import CameraFileError, CameraModel, MarkerDetector
+
+    name = kind.partition(":")[0]
+    if name not in ("projection", "render", "video", "device", "zenoh"):
+        raise SourceError(f"--source {kind}: expected projection, render, video:PATH_OR_URL, device:N or zenoh:KEY")
+    motion = sc.controller.camera_motion == "known"
+    if name == "projection":
+        return ProjectionSource(world, report_motion=motion, pose_from_drone=pose_from_drone)
+    v = sc.vision
+    try:
+        camera = CameraModel.load(camera_file) if camera_file else CameraModel.from_intrinsics(world.intrinsics)
+    except CameraFileError as exc:
+        raise SourceError(str(exc)) from None
+    detector = MarkerDetector(camera, range(world.n), v.dictionary, roi=v.roi if roi is None else roi)
+    if name == "render":
+        effects = RenderEffects(v.blur_px, v.noise_std, v.lighting, v.occluders, v.occluder_m)
+        renderer = Renderer(world.intrinsics, np.arange(world.n), v.dictionary, v.marker_size_m,
+                            sc.robots.footprint_radius_m, effects, seed=sc.seed)
+        return RenderSource(world, detector, renderer, report_motion=motion, pose_from_drone=pose_from_drone)
+    heights = HeightFromDrone(height_m)
+    if name == "zenoh":
+        key = kind.partition(":")[2]
+        if not key:
+            raise SourceError("--source zenoh:KEY needs the key the images are published on")
+        return ZenohImageSource(key, detector, heights)
+    return VideoSource(kind, detector, heights, loop=loop)
 
 
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
     parser = parser or argparse.ArgumentParser(prog="skyherd camera", description=__doc__.splitlines()[0])
     add_common_args(parser)
+    parser.add_argument("--source", default="projection", metavar="SOURCE",
+                        help="projection (default: no pixels), render (simulated frames + marker detection), "
+                             "video:PATH_OR_URL, device:N, zenoh:KEY")
+    parser.add_argument("--camera-file", default=None, metavar="CAMERA.yaml",
+                        help="intrinsics and distortion, OpenCV YAML (default: the scenario's ideal camera)")
+    parser.add_argument("--height-m", type=float, default=None,
+                        help="camera height above the robots when no drone pose tells it (video/zenoh sources)")
+    roi = parser.add_mutually_exclusive_group()
+    roi.add_argument("--roi", dest="roi", action="store_true", default=None,
+                     help="search windows round predicted positions (default: the scenario's vision.roi)")
+    roi.add_argument("--no-roi", dest="roi", action="store_false", help="search every full frame")
+    parser.add_argument("--jpeg-rate", type=float, default=None, metavar="HZ",
+                        help="telemetry JPEG frames per second, 0 for none (default: the scenario's vision.jpeg_rate_hz)")
+    parser.add_argument("--loop", action="store_true", help="rewind a video file at its end")
     parser.add_argument("--rate", type=float, default=None, metavar="HZ",
                         help="frames per second (default: the scenario's controller.rate_hz)")
     parser.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
@@ -159,12 +495,17 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
     setup_logging(args.log_level)
     sc = load(args.scenario)
     world = World.from_scenario(sc, args.seed)
-    source = ProjectionSource(world, report_motion=sc.controller.camera_motion == "known",
-                              pose_from_drone=args.pose_from_drone)
+    try:
+        source = make_source(args.source, sc, world, args.pose_from_drone, args.camera_file, args.roi, args.height_m,
+                             args.loop)
+    except SourceError as exc:
+        print(f"skyherd camera: {exc}", file=sys.stderr)
+        return 2
+    jpeg = sc.vision.jpeg_rate_hz if args.jpeg_rate is None else args.jpeg_rate
 
     def run(stop: threading.Event) -> None:
         with Runtime("camera", Keys(args.fleet), zenoh_config(args)) as rt:
-            CameraService(rt, source, args.rate or sc.controller.rate_hz).run(stop)
+            CameraService(rt, source, args.rate or sc.controller.rate_hz, jpeg).run(stop)
 
     return serve(run)
 

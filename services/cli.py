@@ -12,7 +12,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
     from .simulation import simulate
 
-    sc = load(args.scenario)
+    sc = with_faults(load(args.scenario), args)
     avoidance = False if args.no_avoidance else None
     progress = not args.json and sys.stderr.isatty()
     result = simulate(sc, avoidance=avoidance, seed=args.seed, progress=progress)
@@ -32,6 +32,42 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+FAULTS: tuple[tuple[str, str], ...] = (
+    ("dropout", "per robot and frame: probability that its marker is missed"),
+    ("frame_drop", "probability that a whole frame is lost"),
+    ("outlier", "per robot and frame: probability of a detection at a random place"),
+    ("swap", "per frame: probability that two robots' ids are exchanged"),
+    ("pixel_std", "detection noise, pixels"),
+)
+
+
+def add_fault_args(p: argparse.ArgumentParser) -> None:
+    """``--dropout P`` etc.: override the scenario's [noise] table from the command line."""
+    g = p.add_argument_group("detector faults (override the scenario's [noise] table)")
+    for name, text in FAULTS:
+        g.add_argument(f"--{name.replace('_', '-')}", type=float, default=None, metavar="P", help=text)
+    g.add_argument("--keep-outliers", action="store_true",
+                   help="switch the frame-to-frame outlier gate off (to see what it does)")
+
+
+def with_faults(sc, args: argparse.Namespace):
+    """The scenario with the fault flags applied (validated like the file would be)."""
+    import msgspec
+
+    from skyherd.sim.scenario import ScenarioError, revalidate
+
+    changes = {k: getattr(args, k) for k, _ in FAULTS if getattr(args, k, None) is not None}
+    if not changes and not getattr(args, "keep_outliers", False):
+        return sc
+    noise = msgspec.structs.replace(sc.noise, **changes)
+    ctl = msgspec.structs.replace(sc.controller, reject_outliers=not args.keep_outliers)
+    sc = msgspec.structs.replace(sc, noise=noise, controller=ctl)
+    try:  # re-validate: a probability of 1.5 gets the same message a file would
+        return revalidate(sc, "command line")
+    except ScenarioError as exc:
+        raise SystemExit(f"skyherd: {exc}") from None
+
+
 def _format_summary(s: dict) -> str:
     conv = "never" if s["converged_s"] is None else f"{s['converged_s']:.2f} s"
     lines = [
@@ -41,6 +77,8 @@ def _format_summary(s: dict) -> str:
         f"converged         {conv} (error <= {s['tolerance_m']} m from then on)",
         f"min distance      {s['min_distance_m']:.3f} m (safety radius {s['safety_radius_m']} m)",
         f"collisions        {s['collisions']}",
+        f"faults            {s['frames_dropped']} frames lost, {s['detections_rejected']} detections rejected "
+        f"by the outlier gate",
         f"path length       {', '.join(f'{x:.1f}' for x in s['path_length_m'])} m",
         f"time              {s['sim_s']:.1f} s simulated in {s['wall_s']:.2f} s wall "
         f"({s['speedup']:.0f}x real time)",
@@ -54,7 +92,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
         rows = bench_controller()
         title = "one controller tick (fit + goals + control + avoidance) vs cv2.estimateAffinePartial2D(LMEDS)"
-        cols = [("robots", "d"), ("tick_us", ".1f"), ("cv2_us", ".1f"), ("ratio", ".2f"), ("pairs_in_range", "d")]
+        cols = [("robots", "d"), ("tick_us", ".1f"), ("cv2_us", ".1f"), ("ratio", ".2f"), ("pairs_in_range", "d"),
+                ("gate_us", ".1f")]
     elif args.what == "latency":
         from .bench_latency import bench_latency
 
@@ -86,14 +125,34 @@ def _cmd_service(args: argparse.Namespace) -> int:
     return importlib.import_module(f"skyherd.services.{args.command}").main(args=args)
 
 
+def _stack_extra(args: argparse.Namespace) -> dict[str, list[str]]:
+    """Per-service flags from ``up``/``run``: the camera's source, the controller's target."""
+    from pathlib import Path
+
+    extra: dict[str, list[str]] = {}
+    if args.vision:
+        extra["camera"] = ["--source", "render"]
+    if args.target:
+        path = Path(args.target)
+        if not path.is_file():
+            raise SystemExit(f"skyherd: --target {args.target}: no such target file")
+        extra["controller"] = ["--target", str(path.resolve())]
+    return extra
+
+
 def _cmd_up(args: argparse.Namespace) -> int:
     from . import supervisor
 
     supervisor.up(args.scenario, args.run_dir, args.port, args.fleet, args.speed, args.foreground,
-                  drone=not args.no_drone, autopilot=args.autopilot)
+                  drone=not args.no_drone, autopilot=args.autopilot, extra=_stack_extra(args))
     print(f"skyherd: {args.scenario} is up (run dir {args.run_dir}); `skyherd status` watches it, "
           "`skyherd down` stops it", file=sys.stderr)
-    ok, rows = supervisor.status(args.run_dir)
+    import time
+
+    end = time.monotonic() + 10.0  # processes are RUNNING; give them a moment to join Zenoh
+    while not (ok_rows := supervisor.status(args.run_dir))[0] and time.monotonic() < end:
+        time.sleep(0.5)
+    ok, rows = ok_rows
     print(_format_status(rows))
     return 0 if ok else 1
 
@@ -152,7 +211,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     report = run_stack(args.scenario, args.duration, speed=args.speed, fleet=args.fleet,
                        progress=not args.json and sys.stderr.isatty(), drone=not args.no_drone,
-                       autopilot=args.autopilot)
+                       autopilot=args.autopilot, extra=_stack_extra(args))
     if args.json:
         print(json.dumps(report))
     else:
@@ -219,6 +278,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     p.add_argument("--plot", metavar="FILE.png", help="write a figure like the paper's Figs. 5-6")
+    add_fault_args(p)
     p.set_defaults(func=_cmd_simulate)
 
     p = sub.add_parser("bench", help="benchmarks")
@@ -227,6 +287,13 @@ def build_parser() -> argparse.ArgumentParser:
                         "raw Zenoh; codec: the wire encoding")
     p.add_argument("--json", action="store_true", help="print a JSON list of rows")
     p.set_defaults(func=_cmd_bench)
+
+    from . import target
+
+    p = sub.add_parser("target", help="the target formation from an image: from-image, render, snapshot",
+                       description=target.__doc__.splitlines()[0])
+    target.build_parser(p)
+    p.set_defaults(func=lambda a: target.main(args=a))
 
     p = sub.add_parser("scenarios", help="list the built-in scenarios")
     p.set_defaults(func=_cmd_scenarios)
@@ -258,6 +325,13 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--run-dir", default=DEFAULT_RUN_DIR, help=f"where config, socket, pid and logs live "
                        f"(default {DEFAULT_RUN_DIR})")
 
+    def vision_args(p) -> None:
+        p.add_argument("--vision", action="store_true",
+                       help="the camera renders frames and detects the ArUco markers in them (default: the simulated "
+                            "detector, no pixels)")
+        p.add_argument("--target", default=None, metavar="FILE.json",
+                       help="drive to this target file (`skyherd target ...`) instead of the scenario's")
+
     def drone_args(p) -> None:
         p.add_argument("--no-drone", action="store_true",
                        help="no MAVLink vehicle and adapter: the simulated camera flies the trajectory itself")
@@ -271,6 +345,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
     p.add_argument("--foreground", action="store_true", help="keep supervisord in the foreground (Ctrl-C stops all)")
     drone_args(p)
+    vision_args(p)
     p.set_defaults(func=_cmd_up)
     p = sub.add_parser("status", help="each service's state, health and message rates; exit 0 only if all run")
     stack_args(p, scenario=False)
@@ -287,6 +362,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fleet", default="run", help="fleet name (key prefix)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     drone_args(p)
+    vision_args(p)
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("estop", help="engage (or --release) the emergency stop of a fleet")

@@ -2,8 +2,13 @@
 
 Wraps the pure core (:class:`~skyherd.services.core.formation.FormationController`). Matches
 detections to the target by robot id (unknown ids are ignored and counted), drops frames that
-arrive out of order, and publishes the commands, then H^d, the goals and (for small fleets) the
-pairwise homographies for telemetry.
+arrive out of order, drops detections that disagree with the frame-to-frame image motion
+(:mod:`.core.gating`), and publishes the commands, then H^d, the goals and (for small fleets)
+the pairwise homographies for telemetry.
+
+The target is the scenario's, or a target file (``--target FILE``, made by ``skyherd target``).
+The controller serves the target in use on a Zenoh queryable for late joiners, and takes a new
+one on ``.../controller/target/set`` (``skyherd target snapshot --apply``).
 """
 
 from __future__ import annotations
@@ -16,13 +21,15 @@ import time
 import numpy as np
 
 from skyherd.protocol.keys import Keys
-from skyherd.protocol.messages import CommandBatch, ControllerTelemetry, Detections, FrameHeader
+from skyherd.protocol.messages import Codec, CommandBatch, ControllerTelemetry, Detections, FrameHeader, Target
 from skyherd.sim.scenario import World, load
 
 from .core.formation import FormationController
+from .core.gating import DetectionGate, GateParams
 from .core.homography import as_real, pairwise_homographies
-from .runtime import Runtime, add_common_args, serve, setup_logging, zenoh_config
-from .simulation import PAIRWISE_RECORD_MAX, controller_params
+from .runtime import Runtime, add_common_args, log, serve, setup_logging, zenoh_config
+from .simulation import PAIRWISE_RECORD_MAX, controller_params, gate_params
+from .target import TargetError, load_target
 
 
 SEQ_RESTART_GAP: int = 300  # frames; a larger step back in sequence means the camera restarted
@@ -31,26 +38,73 @@ SEQ_RESTART_GAP: int = 300  # frames; a larger step back in sequence means the c
 class ControllerService:
     name = "controller"
 
-    def __init__(self, rt: Runtime, target_ids: list[int], target: np.ndarray, target_height_m: float, params,
-                 telemetry_every: int = 1):
+    def __init__(self, rt: Runtime, target: Target, params, telemetry_every: int = 1, gate: GateParams | None = None,
+                 fleet_ids=None):
         self.rt = rt
-        self.ids = list(target_ids)
-        order = np.argsort(self.ids)
-        self._sorted_ids = np.asarray(self.ids, dtype=np.int64)[order]  # for id -> target index
-        self._sorted_order = order
-        self.ctl = FormationController(target, target_height_m, params)
+        self.params = params
+        self.gate_params = gate or GateParams(v_max=params.gains.v_max)
+        self.fleet_ids = None if fleet_ids is None else frozenset(int(i) for i in fleet_ids)
         self.telemetry_every = telemetry_every
         self._last_seq = -1
         self._last_time: float | None = None
         self._lock = threading.Lock()
+        self._use(target)
         self._cmd = rt.publisher(rt.keys.commands, CommandBatch)
         self._tel = rt.publisher(rt.keys.controller_telemetry, ControllerTelemetry)
+        self._target_codec = Codec(Target)
         rt.subscribe(rt.keys.detections, Detections, self.on_detections)
+        rt.subscribe(rt.keys.target_set, Target, self.on_target)
+        self._queryable = rt.session.declare_queryable(rt.keys.target, self._on_target_query)
+
+    def _use(self, target: Target) -> None:
+        """Switch to ``target`` (under the lock or before any frame): fresh controller state."""
+        self.target = target
+        self.ids = list(target.ids)
+        order = np.argsort(self.ids)
+        self._sorted_ids = np.asarray(self.ids, dtype=np.int64)[order]  # for id -> target index
+        self._sorted_order = order
+        points = np.column_stack([target.x, target.y])
+        self.ctl = FormationController(points, target.height_m, self.params)
+        self.gate = DetectionGate(len(self.ids), self.gate_params)
+
+    def check_target(self, target: Target) -> None:
+        """ValueError unless every robot of ``target`` is in the fleet."""
+        if self.fleet_ids is not None:
+            stray = sorted(set(target.ids) - self.fleet_ids)
+            if stray:
+                raise ValueError(f"target robot id(s) {stray} are not in the fleet ({len(self.fleet_ids)} robots)")
+
+    def on_target(self, target: Target, key: str) -> None:
+        try:
+            self.check_target(target)
+        except ValueError as exc:
+            self.rt.reject(key, f"new target refused: {exc}", "targets_refused")
+            return
+        with self._lock:
+            self._use(target)
+        self.rt.counters["targets_set"] += 1
+        log.info("controller: new target from %s: %d robots", target.source or key, len(target.ids))
+
+    def _on_target_query(self, query) -> None:
+        try:
+            query.reply(self.rt.keys.target, self._target_codec.encode(self.target))
+        except Exception:
+            self.rt.counters["errors"] += 1
+            log.exception("controller: could not answer a target query")
+
+    @staticmethod
+    def scenario_target(world: World) -> Target:
+        return Target(ids=list(range(world.n)), x=world.target_image[:, 0].tolist(),
+                      y=world.target_image[:, 1].tolist(), height_m=world.target_height_m,
+                      source=f"scenario {world.scenario.name}")
 
     @classmethod
-    def from_world(cls, rt: Runtime, world: World, avoidance: bool | None = None) -> "ControllerService":
-        return cls(rt, list(range(world.n)), world.target_image, world.target_height_m,
-                   controller_params(world.scenario, avoidance))
+    def from_world(cls, rt: Runtime, world: World, avoidance: bool | None = None,
+                   target: Target | None = None) -> "ControllerService":
+        svc = cls(rt, target or cls.scenario_target(world), controller_params(world.scenario, avoidance),
+                  gate=gate_params(world.scenario), fleet_ids=range(world.n))
+        svc.check_target(svc.target)
+        return svc
 
     def on_detections(self, det: Detections, key: str) -> None:
         t0 = self.rt.arrived_ns()
@@ -64,6 +118,7 @@ class ControllerService:
                 # must not lock out every real one): start counting again from here.
                 self.rt.reject(key, f"frame sequence restarted at {seq} (was {self._last_seq})", "seq_restarts")
                 self._last_time = None
+                self.gate.reset()
             self._last_seq = det.header.seq
             points, heading = self._by_target_index(det, key)
             dt = 0.0 if self._last_time is None else max(det.header.frame_time_s - self._last_time, 0.0)
@@ -72,7 +127,12 @@ class ControllerService:
             if det.frame_motion is not None:
                 a, b, c, d = det.frame_motion
                 motion = (complex(a, b), complex(c, d))
-            res = self.ctl.tick(points, det.height_m, heading, dt, motion)
+            g = self.gate.filter(points, det.height_m, dt, heading)
+            if g.rejected.any():
+                self.rt.counters["outliers_rejected"] += int(g.rejected.sum())
+            if g.coasted.any():
+                self.rt.counters["coasted"] += int(g.coasted.sum())
+            res = self.ctl.tick(g.points, det.height_m, g.heading, dt, motion)
             hdr = det.header
             header = FrameHeader(seq=hdr.seq, stamp_ns=hdr.stamp_ns, frame_time_s=hdr.frame_time_s,
                                  compute_ns=hdr.compute_ns)
@@ -117,13 +177,18 @@ class ControllerService:
                                           pairwise=pairwise))
 
     def run(self, stop: threading.Event) -> None:
-        stop.wait()  # all work happens in the subscriber callback, as frames arrive
+        try:
+            stop.wait()  # all work happens in the subscriber callback, as frames arrive
+        finally:
+            self._queryable.undeclare()
 
 
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
     parser = parser or argparse.ArgumentParser(prog="skyherd controller", description=__doc__.splitlines()[0])
     add_common_args(parser)
     parser.add_argument("--no-avoidance", action="store_true", help="switch the collision-avoidance term off")
+    parser.add_argument("--target", default=None, metavar="FILE.json",
+                        help="drive to this target file (from `skyherd target ...`) instead of the scenario's target")
     return parser
 
 
@@ -131,10 +196,20 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
     args = args or build_parser().parse_args(argv)
     setup_logging(args.log_level)
     world = World.from_scenario(load(args.scenario))
+    target = None
+    if args.target:
+        try:
+            target = load_target(args.target)
+            stray = sorted(set(target.ids) - set(range(world.n)))
+            if stray:
+                raise TargetError(f"{args.target}: robot id(s) {stray} are not in the fleet of {world.n}")
+        except TargetError as exc:
+            print(f"skyherd controller: {exc}", file=sys.stderr)
+            return 2
 
     def run(stop: threading.Event) -> None:
         with Runtime("controller", Keys(args.fleet), zenoh_config(args)) as rt:
-            ControllerService.from_world(rt, world, False if args.no_avoidance else None).run(stop)
+            ControllerService.from_world(rt, world, False if args.no_avoidance else None, target).run(stop)
 
     return serve(run)
 

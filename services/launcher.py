@@ -16,7 +16,7 @@ from skyherd.protocol.keys import Keys
 from skyherd.sim.scenario import Scenario, World
 
 from .bridge import BridgeService
-from .camera import CameraService, ProjectionSource
+from .camera import CameraService, make_source
 from .controller import ControllerService
 from .fleet import FleetService
 from .runtime import Runtime, client_config, log
@@ -78,6 +78,9 @@ class ThreadStack:
     avoidance: bool | None = None
     drone: bool = False  # fly the camera with the MAVLink adapter and a simulated vehicle
     autopilot: str = "ardupilot"
+    source: str = "projection"  # the camera's frame source: "render" sees pixels
+    target: object | None = None  # a Target for the controller instead of the scenario's
+    jpeg_rate_hz: float = 0.0
     running: dict[str, _Running] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -125,7 +128,7 @@ class ThreadStack:
         self._spawn("router", lambda rt: None)
         self._spawn("bridge", lambda rt: BridgeService(rt, list(range(w.n)), sc.controller.v_max_mps,
                                                         sc.controller.omega_max_rps, self.bridge_timeout_s))
-        self._spawn("controller", lambda rt: ControllerService.from_world(rt, w, self.avoidance))
+        self._spawn("controller", lambda rt: ControllerService.from_world(rt, w, self.avoidance, self.target))
         self._spawn("fleet", lambda rt: FleetService(rt, w, self.speed))
         if self.drone:
             from .drone import DroneAdapter
@@ -133,8 +136,8 @@ class ThreadStack:
             self._spawn_vehicle()
             self._spawn("drone", lambda rt: DroneAdapter(rt, f"udpin:127.0.0.1:{self.mavlink_port}", w.trajectory,
                                                          sc.camera.height_m, self.autopilot))
-        source = ProjectionSource(w, report_motion=sc.controller.camera_motion == "known", pose_from_drone=self.drone)
-        self._spawn("camera", lambda rt: CameraService(rt, source, sc.controller.rate_hz))
+        source = make_source(self.source, sc, w, pose_from_drone=self.drone)
+        self._spawn("camera", lambda rt: CameraService(rt, source, sc.controller.rate_hz, self.jpeg_rate_hz))
         return self
 
     def stop(self, name: str, timeout_s: float = 5.0) -> None:

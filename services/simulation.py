@@ -13,17 +13,25 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from skyherd.sim.camera import CameraPose, project
-from skyherd.sim.detection import detect
+from skyherd.sim.detection import detect, frame_dropped
 from skyherd.sim.kinematics import pairwise_min_distance, step_unicycle
 from skyherd.sim.scenario import Scenario, World
 
 from .core.avoidance import AvoidanceParams
 from .core.control import Gains
 from .core.formation import ControllerParams, FormationController, Hold
+from .core.gating import DetectionGate, GateParams
 from .core.homography import as_complex, as_real, fit_similarity_c, pairwise_homographies, rigid_alignment_rms
 
 # Pairwise homographies are recorded (for plots) only up to this many robots: N(N-1)/2 grows fast.
 PAIRWISE_RECORD_MAX: int = 20
+# A lost frame leaves the robots on their last command until the bridge's watchdog stops them.
+WATCHDOG_S: float = 0.2
+
+
+def gate_params(sc: Scenario) -> GateParams:
+    """The outlier gate's parameters: robots move at most the controller's speed limit."""
+    return GateParams(enabled=sc.controller.reject_outliers, v_max=sc.controller.v_max_mps)
 
 
 def controller_params(sc: Scenario, avoidance: bool | None = None) -> ControllerParams:
@@ -51,6 +59,8 @@ class Trace:
     min_distance: list[float] = field(default_factory=list)
     formation_error: list[float] = field(default_factory=list)
     held: list[int] = field(default_factory=list)  # robots held (not ACTIVE/AT_GOAL/PROBING)
+    rejected: list[int] = field(default_factory=list)  # detections the outlier gate dropped
+    dropped: list[bool] = field(default_factory=list)  # the frame was lost: last command kept
 
 
 @dataclass
@@ -70,6 +80,8 @@ class SimResult:
     path_length_m: list[float]
     trace: Trace
     world: World
+    frames_dropped: int = 0
+    detections_rejected: int = 0
 
     def summary(self) -> dict:
         """The JSON report (``skyherd simulate --json``)."""
@@ -78,7 +90,8 @@ class SimResult:
             "formation_error_m": self.formation_error_m, "converged_s": self.converged_s,
             "tolerance_m": self.tolerance_m, "min_distance_m": self.min_distance_m,
             "safety_radius_m": self.safety_radius_m, "collisions": self.collisions,
-            "path_length_m": self.path_length_m, "sim_s": self.sim_s, "wall_s": self.wall_s,
+            "path_length_m": self.path_length_m, "frames_dropped": self.frames_dropped,
+            "detections_rejected": self.detections_rejected, "sim_s": self.sim_s, "wall_s": self.wall_s,
             "speedup": self.sim_s / self.wall_s if self.wall_s > 0 else None,
         }
 
@@ -141,30 +154,49 @@ def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = Non
         bar = tqdm(total=steps, unit="step", desc=f"simulate {sc.name}", leave=False, mininterval=0.25)
     t0 = time.perf_counter()
     known_motion = sc.controller.camera_motion == "known"
+    gate = DetectionGate(n, gate_params(sc), seed=run_seed)
     prev_cam: CameraPose | None = None
+    v, omega = np.zeros(n), np.zeros(n)
+    since_tick = 0.0  # seconds since the controller last saw a frame
+    res = None
     for k in range(steps):
         t = k * dt
         cam: CameraPose = world.camera_pose(t)
-        points, heading = detect(pose, cam, world.intrinsics, world.noise, rng)
-        motion = frame_motion(prev_cam, cam) if known_motion and prev_cam is not None else None
-        res = ctl.tick(points, cam.height, heading, dt, motion)
-        prev_cam = cam
+        since_tick += dt
+        dropped = frame_dropped(world.noise, rng)
+        if dropped:
+            if since_tick > WATCHDOG_S + 1e-9:
+                v, omega = np.zeros(n), np.zeros(n)
+            points = np.full((n, 2), np.nan)
+            rejected = 0
+        else:
+            points, heading = detect(pose, cam, world.intrinsics, world.noise, rng)
+            g = gate.filter(points, cam.height, since_tick, heading)
+            motion = frame_motion(prev_cam, cam) if known_motion and prev_cam is not None else None
+            res = ctl.tick(g.points, cam.height, g.heading, since_tick, motion)
+            v, omega = res.v, res.omega
+            prev_cam = cam
+            since_tick = 0.0
+            rejected = int(g.rejected.sum())
         tr.t.append(t)
         tr.pose.append(pose)
         tr.camera.append((cam.x, cam.y, cam.yaw))
         tr.image.append(points)
-        tr.goals.append(res.goals)
-        tr.v.append(res.v)
-        tr.omega.append(res.omega)
-        Ad, td = res.desired
+        tr.dropped.append(dropped)
+        tr.rejected.append(rejected)
+        goals = res.goals if res is not None else np.full((n, 2), np.nan)
+        tr.goals.append(goals)
+        tr.v.append(v)
+        tr.omega.append(omega)
+        Ad, td = res.desired if res is not None else (complex("nan"), complex("nan"))
         tr.hd.append(np.array([Ad.real, -Ad.imag, td.real, td.imag]))
         if record_pairwise:
             entries, _ = pairwise_homographies(points, as_real(ctl.target_at(cam.height)))
             tr.pairwise.append(entries)
         tr.min_distance.append(pairwise_min_distance(pose[:, :2]))
         tr.formation_error.append(rigid_alignment_rms(pose[:, :2], world.target_shape_m))
-        tr.held.append(int(np.count_nonzero(res.status >= Hold.NOT_DETECTED)))
-        pose = step_unicycle(pose, res.v, res.omega, dt)
+        tr.held.append(n if res is None else int(np.count_nonzero(res.status >= Hold.NOT_DETECTED)))
+        pose = step_unicycle(pose, v, omega, dt)
         if bar is not None:
             bar.update(1)
             if k % 30 == 0:
@@ -189,4 +221,5 @@ def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = Non
         tolerance_m=sc.metrics.tolerance_m, min_distance_m=float(np.min(tr.min_distance)),
         safety_radius_m=sc.avoidance.safety_radius_m,
         collisions=count_collisions(poses, sc.robots.footprint_radius_m),
-        path_length_m=[round(float(x), 3) for x in path], trace=tr, world=world)
+        path_length_m=[round(float(x), 3) for x in path], trace=tr, world=world,
+        frames_dropped=int(np.sum(tr.dropped)), detections_rejected=int(np.sum(tr.rejected)))

@@ -82,7 +82,8 @@ def rpc(run: RunDir):
 
 
 def write_config(run: RunDir, scenario: str, port: int, fleet: str, speed: float, drone: bool = True,
-                 autopilot: str = "ardupilot", mavlink_port: int | None = None) -> dict:
+                 autopilot: str = "ardupilot", mavlink_port: int | None = None,
+                 extra: dict[str, list[str]] | None = None) -> dict:
     """Fill deploy/supervisord.conf.in for this run; returns what was started (stack.json)."""
     endpoint = f"tcp/127.0.0.1:{port}"
     services = stack_services(drone)
@@ -93,11 +94,12 @@ def write_config(run: RunDir, scenario: str, port: int, fleet: str, speed: float
     (run.path / "logs").mkdir(parents=True, exist_ok=True)
     programs = []
     for priority, name in enumerate(services, start=1):
-        cmd = service_command(name, scenario, endpoint, fleet, speed, mavlink_port, autopilot)
+        cmd = service_command(name, scenario, endpoint, fleet, speed, mavlink_port, autopilot, extra)
         programs.append(prog_tpl.format(name=name, command=shlex.join(cmd).replace("%", "%%"),
                                         priority=priority * 10, run_dir=run.path))
     run.conf.write_text(main_tpl.format(run_dir=run.path, cwd=Path.cwd(), fleet=fleet, programs="\n".join(programs)))
     info = {"scenario": scenario, "endpoint": endpoint, "fleet": fleet, "speed": speed, "services": list(services),
+            "extra": extra or {},
             "mavlink": None if mavlink_port is None else f"udp 127.0.0.1:{mavlink_port} ({autopilot})"}
     run.stack.write_text(json.dumps(info, indent=2))
     return info
@@ -105,7 +107,7 @@ def write_config(run: RunDir, scenario: str, port: int, fleet: str, speed: float
 
 def up(scenario: str, run_dir: str = DEFAULT_RUN_DIR, port: int = DEFAULT_PORT, fleet: str = "default",
        speed: float = 1.0, foreground: bool = False, wait_s: float = 20.0, drone: bool = True,
-       autopilot: str = "ardupilot") -> dict:
+       autopilot: str = "ardupilot", extra: dict[str, list[str]] | None = None) -> dict:
     """Start the stack under supervisord; returns the process table once all are RUNNING."""
     from skyherd.sim.scenario import load
 
@@ -117,7 +119,7 @@ def up(scenario: str, run_dir: str = DEFAULT_RUN_DIR, port: int = DEFAULT_PORT, 
     if not _port_free(port):
         raise StackError(f"tcp port {port} on 127.0.0.1 is already in use (another stack?); pass --port")
     run.path.mkdir(parents=True, exist_ok=True)
-    write_config(run, scenario, port, fleet, speed, drone, autopilot)
+    write_config(run, scenario, port, fleet, speed, drone, autopilot, extra=extra)
     cmd = [sys.executable, "-m", "supervisor.supervisord", "-c", str(run.conf)]
     if foreground:
         os.execv(sys.executable, cmd + ["-n"])  # Ctrl-C stops supervisord and, with it, every service

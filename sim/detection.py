@@ -20,7 +20,8 @@ class DetectionNoise:
     ``dropout``: per-robot probability of a missed detection; ``outlier``: probability that a
     detection lands at a uniformly random place in the image; ``swap``: per-frame probability
     that two random robots' ids are exchanged; ``margin_px``: robots nearer the border than this
-    (their marker cut off) are not detected."""
+    (their marker cut off) are not detected; ``frame_drop``: probability that a whole frame is
+    lost (the caller asks :func:`frame_dropped`)."""
 
     pixel_std: float = 0.0
     heading_std_deg: float = 0.0
@@ -28,6 +29,12 @@ class DetectionNoise:
     outlier: float = 0.0
     swap: float = 0.0
     margin_px: float = 10.0
+    frame_drop: float = 0.0
+
+
+def frame_dropped(noise: DetectionNoise, rng: np.random.Generator) -> bool:
+    """Whether this frame never reaches the controller (a lost or corrupt frame)."""
+    return noise.frame_drop > 0 and rng.random() < noise.frame_drop
 
 
 def detect(world_pose: np.ndarray, cam: CameraPose, intr: Intrinsics, noise: DetectionNoise,

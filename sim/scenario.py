@@ -89,6 +89,7 @@ class ControllerSpec(_Spec):
     heading: Literal["measured", "motion"] = "measured"
     camera_motion: Literal["unknown", "known"] = "unknown"
     rate_hz: Annotated[float, msgspec.Meta(gt=0, le=1000)] = 30.0
+    reject_outliers: bool = True
 
 
 class AvoidanceSpec(_Spec):
@@ -106,6 +107,21 @@ class NoiseSpec(_Spec):
     outlier: Prob = 0.0
     swap: Annotated[float, msgspec.Meta(ge=0, le=1)] = 0.0
     margin_px: NonNeg = 10.0
+    frame_drop: Prob = 0.0
+
+
+class VisionSpec(_Spec):
+    """The pixel pipeline (``skyherd camera --source render``): markers, image faults, search."""
+
+    dictionary: str = "DICT_4X4_250"
+    marker_size_m: Pos = 0.5  # side of the black square; a white margin of one cell goes round it
+    blur_px: NonNeg = 0.0
+    noise_std: NonNeg = 0.0
+    lighting: Annotated[float, msgspec.Meta(ge=0, le=0.9)] = 0.0
+    occluders: Annotated[int, msgspec.Meta(ge=0)] = 0
+    occluder_m: Pos = 1.0
+    roi: bool = True  # search windows round predicted positions, full frame as fallback
+    jpeg_rate_hz: NonNeg = 5.0  # telemetry frames per second (0: none)
 
 
 class MetricsSpec(_Spec):
@@ -124,6 +140,7 @@ class Scenario(_Spec, kw_only=True):
     controller: ControllerSpec = msgspec.field(default_factory=ControllerSpec)
     avoidance: AvoidanceSpec = msgspec.field(default_factory=AvoidanceSpec)
     noise: NoiseSpec = msgspec.field(default_factory=NoiseSpec)
+    vision: VisionSpec = msgspec.field(default_factory=VisionSpec)
     metrics: MetricsSpec = msgspec.field(default_factory=MetricsSpec)
 
 
@@ -160,6 +177,16 @@ def parse(data: bytes, source: str) -> Scenario:
         raise ScenarioError(f"{source}: {_explain(str(exc))}") from None
     except msgspec.DecodeError as exc:
         raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
+    _check(sc, source)
+    return sc
+
+
+def revalidate(sc: Scenario, source: str) -> Scenario:
+    """Validate a scenario changed in code (command-line overrides) exactly as a file would be."""
+    try:
+        sc = msgspec.json.decode(msgspec.json.encode(sc), type=Scenario)
+    except msgspec.ValidationError as exc:
+        raise ScenarioError(f"{source}: {_explain(str(exc))}") from None
     _check(sc, source)
     return sc
 
@@ -236,6 +263,13 @@ def _check(sc: Scenario, src: str) -> None:
     a = sc.avoidance
     if not a.influence_m > a.safety_radius_m:
         fail("avoidance.influence_m", f"must exceed avoidance.safety_radius_m ({a.safety_radius_m}), got {a.influence_m}")
+    v = sc.vision
+    size = aruco_dictionary_size(v.dictionary)
+    if size is None:
+        fail("vision.dictionary", f"unknown ArUco dictionary {v.dictionary!r}; e.g. DICT_4X4_50, DICT_4X4_250, "
+                                  f"DICT_5X5_1000, DICT_APRILTAG_36h11")
+    if size < n:
+        fail("vision.dictionary", f"{v.dictionary} has {size} ids but there are {n} robots; pick a larger one")
     tr = sc.trajectory
     if tr.kind in ("circle", "spiral") and not tr.radius_m > 0:
         fail("trajectory.radius_m", f"a {tr.kind} needs radius_m > 0")
@@ -256,6 +290,17 @@ def _check(sc: Scenario, src: str) -> None:
     tgt_pix = world.intrinsics.to_pixels(world.target_image)
     if not world.intrinsics.in_view(tgt_pix).all():
         fail(key, "some target points fall outside the target image")
+
+
+_ARUCO_FIXED: dict[str, int] = {"DICT_ARUCO_ORIGINAL": 1024, "DICT_APRILTAG_16h5": 30, "DICT_APRILTAG_25h9": 35,
+                                "DICT_APRILTAG_36h10": 2320, "DICT_APRILTAG_36h11": 587, "DICT_ARUCO_MIP_36h12": 250}
+
+
+def aruco_dictionary_size(name: str) -> int | None:
+    """Ids in OpenCV's predefined dictionary ``name`` (None: no such dictionary), without
+    importing OpenCV: every service loads a scenario, and most never look at a pixel."""
+    m = re.fullmatch(r"DICT_([4-7])X\1_(50|100|250|1000)", name)
+    return int(m[2]) if m else _ARUCO_FIXED.get(name)
 
 
 @dataclass(frozen=True)
@@ -307,7 +352,8 @@ class World:
             height = float(t.height_m)
         shape = np.column_stack([target[:, 0], -target[:, 1]]) * height  # plan frame, metres
         nz = sc.noise
-        noise = DetectionNoise(nz.pixel_std, nz.heading_std_deg, nz.dropout, nz.outlier, nz.swap, nz.margin_px)
+        noise = DetectionNoise(nz.pixel_std, nz.heading_std_deg, nz.dropout, nz.outlier, nz.swap, nz.margin_px,
+                               nz.frame_drop)
         return cls(sc, intr, traj, pose, target, height, shape, noise)
 
 

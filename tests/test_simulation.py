@@ -77,3 +77,18 @@ def test_convergence_time_and_collision_counting():
     poses[:, 2, 0] = 10
     assert count_collisions(poses, radius=0.3) == 2
 
+
+
+@pytest.mark.parametrize("name", ["fig5", "square20"])
+def test_converges_with_lost_frames_missed_markers_and_outliers(name):
+    """The issue's robustness case: 10 % frames lost, 10 % markers missed, 5 % outliers."""
+    sc = load(name)
+    faulty = msgspec.structs.replace(sc, noise=msgspec.structs.replace(sc.noise, dropout=0.1, frame_drop=0.1,
+                                                                       outlier=0.05))
+    res = simulate(faulty, record_pairwise=False)
+    assert res.frames_dropped > 0 and res.detections_rejected > 0
+    assert res.formation_error_m < sc.metrics.tolerance_m and res.converged_s is not None
+    assert res.collisions == 0 and res.min_distance_m > 0.8
+    # And without the gate the outliers do throw the formation off.
+    off = msgspec.structs.replace(faulty, controller=msgspec.structs.replace(faulty.controller, reject_outliers=False))
+    assert simulate(off, record_pairwise=False).formation_error_m > res.formation_error_m * 2

@@ -38,7 +38,7 @@ def test_fig5_converges_through_zenoh(fig5_stack):
     assert rep["formation_error_m"] < tol and rep["min_distance_m"] > stack.scenario.avoidance.safety_radius_m
     assert rep["frames_commanded"] > 50 and rep["latency_p50_ms"] < 50
     # The controller never sees the ground truth: it subscribes to the detections only.
-    assert stack.running["controller"].runtime.subscribed == [stack.keys.detections]
+    assert stack.running["controller"].runtime.subscribed == [stack.keys.detections, stack.keys.target_set]
 
 
 def _moving(o) -> bool:
