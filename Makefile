@@ -1,5 +1,6 @@
 # Two commands do all the set-up on a fresh machine (Python >= 3.11 with venv and pip):
 #   make run    the main job: the whole stack as processes over an embedded Zenoh router,
+#               the camera rendering frames and finding the robots' markers in the pixels,
 #               driving the paper's Fig. 5 fleet into formation, then a report
 #   make test   the test suite
 # Both create ./.venv and install skyherd into it (editable) on first use.
@@ -18,7 +19,7 @@ $(STAMP): pyproject.toml
 	touch $@
 
 run: $(STAMP)
-	$(BIN)/skyherd run fig5 --duration 40
+	$(BIN)/skyherd run fig5 --duration 40 --vision
 
 up: $(STAMP)
 	$(BIN)/skyherd up fig5
@@ -38,6 +39,7 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/skyherd bench controller
 	$(BIN)/skyherd bench codec
+	$(BIN)/skyherd bench vision
 	$(BIN)/skyherd bench latency
 
 clean:

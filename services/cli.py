@@ -24,12 +24,52 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         path = plot_run(result, args.plot, compare=other)
         if not args.json:
             print(f"plot written to {path}", file=sys.stderr)
+    if args.frame:
+        path = _camera_frame(result, args.frame)
+        if not args.json:
+            print(f"camera frame written to {path}", file=sys.stderr)
     summary = result.summary()
     if args.json:
         print(json.dumps(summary))
     else:
         print(_format_summary(summary))
     return 0
+
+
+def _camera_frame(result, spec: str) -> str:
+    """``T:FILE.png``: the camera's view at simulated time T, rendered, with the markers found in
+    it and each robot's goal p^d drawn over them."""
+    import cv2
+    import numpy as np
+
+    from skyherd.sim.render import RenderEffects, Renderer
+
+    from .vision import CameraModel, MarkerDetector, annotate
+
+    t_text, _, path = spec.partition(":")
+    try:
+        t = float(t_text)
+    except ValueError:
+        raise SystemExit(f"skyherd: --frame {spec!r}: expected T:FILE.png, e.g. 6:out/frame.png") from None
+    tr, world = result.trace, result.world
+    k = int(np.clip(np.searchsorted(tr.t, t), 0, len(tr.goals) - 1))
+    sc = world.scenario
+    v = sc.vision
+    cam = world.camera_pose(tr.t[k])
+    effects = RenderEffects(v.blur_px, v.noise_std, v.lighting, v.occluders, v.occluder_m)
+    frame = Renderer(world.intrinsics, np.arange(world.n), v.dictionary, v.marker_size_m,
+                     sc.robots.footprint_radius_m, effects, seed=sc.seed).render(tr.pose[k], cam, tr.t[k])
+    markers = MarkerDetector(CameraModel.from_intrinsics(world.intrinsics), range(world.n), v.dictionary).detect(frame)
+    goals_px = world.intrinsics.to_pixels(tr.goals[k])[markers.ids]
+    img = annotate(frame, markers, goals_px)
+    cv2.putText(img, f"{sc.name}  t = {tr.t[k]:.1f} s  ({markers.ids.size}/{world.n} markers)", (16, 32),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.8, (255, 255, 255), 2, cv2.LINE_AA)
+    from pathlib import Path
+
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(path, img):
+        raise SystemExit(f"skyherd: --frame: could not write {path}")
+    return path
 
 
 FAULTS: tuple[tuple[str, str], ...] = (
@@ -102,6 +142,14 @@ def _cmd_bench(args: argparse.Namespace) -> int:
                  "same hops; ratio = (p50 - compute) / floor p50")
         cols = [("robots", "d"), ("p50_ms", ".3f"), ("p99_ms", ".3f"), ("compute_p50_ms", ".3f"),
                 ("floor_p50_ms", ".3f"), ("ratio", ".2f"), ("frames", "d"), ("dropped", "d")]
+    elif args.what == "vision":
+        from .bench_vision import bench_vision
+
+        rows = bench_vision(progress=not args.json and sys.stderr.isatty())
+        title = ("marker detection per frame on one core: the pipeline (full frame) vs bare "
+                 "cv2.aruco.ArucoDetector.detectMarkers on the same frames; roi = window search with fallback")
+        cols = [("resolution", "s"), ("robots", "d"), ("ms", ".2f"), ("bare_ms", ".2f"), ("ratio", ".3f"),
+                ("roi_ms", ".2f"), ("roi_fps", ".0f"), ("full_fps", ".0f"), ("roi_full_frames", ".2f"), ("found", ".3f")]
     else:
         from .bench_latency import bench_codec
 
@@ -233,6 +281,7 @@ def _format_run(r: dict) -> str:
         f"(frame capture -> accepted by the bridge; compute p50 {f(r['compute_p50_ms'], '.2f')} ms)",
         f"frames            {r['frames_commanded']} commanded, {r['frames_missing']} missing",
         f"drone             {r['drone']}, tracking error {f(r['drone_tracking_error_m'], '.3f')} m RMS",
+        f"camera            {r.get('camera', '-')}",
         f"rejected          {', '.join(f'{k}={v}' for k, v in r['rejected'].items())}",
     ])
 
@@ -278,13 +327,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     p.add_argument("--plot", metavar="FILE.png", help="write a figure like the paper's Figs. 5-6")
+    p.add_argument("--frame", metavar="T:FILE.png",
+                   help="also write the camera's view at simulated time T: rendered, markers found, goals drawn")
     add_fault_args(p)
     p.set_defaults(func=_cmd_simulate)
 
     p = sub.add_parser("bench", help="benchmarks")
-    p.add_argument("what", choices=["controller", "latency", "codec"],
+    p.add_argument("what", choices=["controller", "latency", "codec", "vision"],
                    help="controller: one tick vs OpenCV's estimator; latency: end to end through the processes vs "
-                        "raw Zenoh; codec: the wire encoding")
+                        "raw Zenoh; codec: the wire encoding; vision: marker detection vs the bare ArUco detector")
     p.add_argument("--json", action="store_true", help="print a JSON list of rows")
     p.set_defaults(func=_cmd_bench)
 

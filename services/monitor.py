@@ -41,6 +41,9 @@ class Monitor:
     def __init__(self, rt: Runtime, target_shape_m: np.ndarray):
         self.rt = rt
         self.target_shape_m = target_shape_m
+        # Robots absent from the target (NaN rows) are not part of the formation error.
+        finite = np.isfinite(target_shape_m).all(axis=1)
+        self._rows = None if finite.all() else np.flatnonzero(finite)
         self.obs = Observations()
         self._lock = threading.Lock()
         rt.subscribe(rt.keys.truth, RobotStates, self._on_truth)
@@ -60,7 +63,10 @@ class Monitor:
             o = self.obs
             o.last_truth = msg
             o.sim_t.append(msg.sim_time_s)
-            o.error.append(rigid_alignment_rms(xy, self.target_shape_m))
+            if self._rows is None:
+                o.error.append(rigid_alignment_rms(xy, self.target_shape_m))
+            else:
+                o.error.append(rigid_alignment_rms(xy[self._rows], self.target_shape_m[self._rows]))
             o.min_distance.append(pairwise_min_distance(xy))
 
     def _on_ack(self, msg: CommandAck, _key: str) -> None:

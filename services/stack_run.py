@@ -16,8 +16,14 @@ def run_stack(scenario: str, duration_s: float, speed: float = 1.0, fleet: str =
     seconds, stop them, and report (see :meth:`Monitor.report`)."""
     sc = load(scenario)
     world = World.from_scenario(sc)
+    shape = world.target_shape_m
+    ctl_flags = (extra or {}).get("controller", [])
+    if "--target" in ctl_flags:  # the formation error is measured against what the controller drives to
+        from .target import load_target, target_shape_m
+
+        shape = target_shape_m(load_target(ctl_flags[ctl_flags.index("--target") + 1]), world.n)
     stack = ProcessStack(scenario, fleet=fleet, speed=speed, extra=extra, drone=drone, autopilot=autopilot).start()
-    rt, mon = observe(stack.endpoint, fleet, world.target_shape_m)
+    rt, mon = observe(stack.endpoint, fleet, shape)
     try:
         bar = None
         if progress:
@@ -38,6 +44,8 @@ def run_stack(scenario: str, duration_s: float, speed: float = 1.0, fleet: str =
         time.sleep(0.3)
         report = mon.report(sc.metrics.tolerance_m)
         rt.close()
+    camera_flags = (extra or {}).get("camera", [])
     report.update({"scenario": sc.name, "duration_s": duration_s, "speed": speed,
-                   "drone": f"mavlink ({autopilot})" if drone else "trajectory"})
+                   "drone": f"mavlink ({autopilot})" if drone else "trajectory",
+                   "camera": "pixels (rendered, ArUco)" if "render" in camera_flags else "projection (no pixels)"})
     return report

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -49,6 +50,17 @@ def load_target(path: str | Path) -> Target:
         raise TargetError(f"{path}: not a valid target file: {exc}") from None
 
 
+def target_shape_m(target: Target, fleet_size: int) -> np.ndarray:
+    """The formation in metres (plan frame, y up), one row per fleet robot id 0..N-1, NaN rows
+    for robots absent from the target: what formation errors are measured against."""
+    shape = np.full((fleet_size, 2), np.nan)
+    ids = np.asarray(target.ids)
+    ok = (ids >= 0) & (ids < fleet_size)
+    shape[ids[ok], 0] = np.asarray(target.x)[ok] * target.height_m
+    shape[ids[ok], 1] = -np.asarray(target.y)[ok] * target.height_m
+    return shape
+
+
 def target_from_markers(markers, height_m: float, source: str, size: tuple[int, int] | None = None,
                         min_markers: int = 2) -> Target:
     """A :class:`~skyherd.services.vision.Markers` frame -> Target, or a clear TargetError."""
@@ -73,8 +85,9 @@ def target_from_markers(markers, height_m: float, source: str, size: tuple[int, 
 
 
 def target_from_image(path: str | Path, camera, height_m: float, dictionary: str = DEFAULT_DICTIONARY,
-                      fleet_ids=None, min_markers: int = 2) -> Target:
-    """Detect the markers of a photo of the desired formation."""
+                      fleet_ids=None, min_markers: int = 2, annotated: str | Path | None = None) -> Target:
+    """Detect the markers of a photo of the desired formation; ``annotated``: also write the
+    photo with what was found drawn on it (before any error, so a failed photo can be seen)."""
     import cv2
 
     from skyherd.sim.render import aruco_dictionary, dictionary_size
@@ -93,6 +106,10 @@ def target_from_image(path: str | Path, camera, height_m: float, dictionary: str
                           f"{camera.height}; use the camera that took it")
     ids = range(dictionary_size(aruco_dictionary(dictionary))) if fleet_ids is None else fleet_ids
     markers = MarkerDetector(camera, ids, dictionary).detect(img)
+    if annotated is not None:
+        from .vision import annotate
+
+        cv2.imwrite(str(annotated), annotate(img, markers))
     return target_from_markers(markers, height_m, str(path), (w, h), min_markers)
 
 
@@ -124,7 +141,10 @@ def _cmd_from_image(args: argparse.Namespace) -> int:
 
     camera = CameraModel.load(args.camera_file)
     ids = None if args.ids is None else _parse_ids(args.ids)
-    target = target_from_image(args.photo, camera, args.height_m, args.dictionary, ids, args.min_markers)
+    annotated = Path(args.photo).with_suffix(".annotated.png") if args.annotate else None
+    target = target_from_image(args.photo, camera, args.height_m, args.dictionary, ids, args.min_markers, annotated)
+    if annotated is not None:
+        print(f"{annotated}: what was detected")
     out = save_target(target, args.output or Path(args.photo).with_suffix(".target.json"))
     print(f"{out}: {len(target.ids)} robots (ids {_ids_text(target.ids)}), photographed from {target.height_m} m")
     return 0
@@ -154,17 +174,42 @@ def _cmd_snapshot(args: argparse.Namespace) -> int:
 
     from .runtime import Runtime, zenoh_config
 
-    got: dict[str, object] = {}
-    with Runtime("target-snapshot", Keys(args.fleet), zenoh_config(args)) as rt:
-        rt.subscribe(rt.keys.detections, Detections, lambda m, _k: got.setdefault("det", m))
-        rt.subscribe(rt.keys.camera_image, Image, lambda m, _k: got.setdefault("img", m))
+    dets: dict[int, object] = {}  # recent frames by sequence number
+    images: list = []
+    try:
+        rt = Runtime("target-snapshot", Keys(args.fleet), zenoh_config(args))
+    except Exception as exc:  # zenoh raises its own error type when no router answers
+        raise TargetError(f"cannot reach the Zenoh router ({exc}); is the stack up (`skyherd status`)?") from None
+
+    lock = threading.Lock()
+
+    def on_det(m, _k) -> None:
+        with lock:
+            dets[m.header.seq] = m
+            if len(dets) > 300:
+                dets.pop(min(dets))
+
+    with rt:
+        rt.subscribe(rt.keys.detections, Detections, on_det)
+        rt.subscribe(rt.keys.camera_image, Image, lambda m, _k: images.append(m))
         end = time.monotonic() + args.timeout
-        while "det" not in got and time.monotonic() < end:
+        while not dets and time.monotonic() < end:
             time.sleep(0.02)
-        det = got.get("det")
-        if det is None:
+        if not dets:
             raise TargetError(f"no camera frame on {rt.keys.detections} within {args.timeout} s: is the stack up "
                               f"(`skyherd status`), and is --fleet right?")
+        # Prefer a frame whose picture we also have (pixel sources publish a JPEG every few
+        # frames); a camera without pixels gives the detections alone.
+        img = None
+        image_end = time.monotonic() + 1.0
+        while time.monotonic() < image_end:
+            with lock:
+                img = next((i for i in reversed(images) if i.header.seq in dets), None)
+            if img is not None:
+                break
+            time.sleep(0.02)
+        with lock:
+            det = dets[img.header.seq] if img is not None else dets[max(dets)]
         if len(det.ids) < 2:
             raise TargetError(f"the live frame {det.header.seq} shows {len(det.ids)} robot(s); a formation needs "
                               f"at least 2")
@@ -173,7 +218,6 @@ def _cmd_snapshot(args: argparse.Namespace) -> int:
         out = save_target(target, args.output)
         print(f"{out}: {len(target.ids)} robots (ids {_ids_text(target.ids)}) from frame {det.header.seq}, "
               f"{det.height_m:.1f} m")
-        img = got.get("img")
         if img is not None:
             png = Path(args.output).with_suffix(f".{img.encoding}")
             png.write_bytes(img.data)
@@ -216,6 +260,7 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument("--ids", default=None, help="only these marker ids are robots, e.g. 0-19 (default: any)")
     p.add_argument("--min-markers", type=int, default=2, help="fewer markers than this is an error (default 2)")
     p.add_argument("-o", "--output", default=None, help="target file (default PHOTO.target.json)")
+    p.add_argument("--annotate", action="store_true", help="also write PHOTO.annotated.png showing what was found")
     p.set_defaults(target_func=_cmd_from_image)
     p = sub.add_parser("render", help="render a scenario's target formation as a photo, and its target file")
     p.add_argument("scenario", help="built-in name or .toml path")

@@ -287,3 +287,23 @@ class MarkerDetector:
         gone = self._missed > 30
         self._pos[gone] = np.nan
         self._vel[gone] = 0.0
+
+
+def annotate(frame: np.ndarray, markers: Markers, goals_px: np.ndarray | None = None) -> np.ndarray:
+    """A copy of ``frame`` with each detected marker outlined, its id, and an arrow along its
+    heading; ``goals_px`` (M, 2), in ``markers`` order, adds each robot's goal and a line to it."""
+    img = frame.copy() if frame.ndim == 3 else cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
+    for k, (c, mid) in enumerate(zip(markers.corners_px, markers.ids)):
+        centre = c.mean(axis=0)
+        side = float(marker_side(c[None])[0])
+        tip = centre + 0.5 * ((c[0] + c[1]) - (c[2] + c[3])) * 1.2  # forward, past the top edge
+        cv2.polylines(img, [np.round(c).astype(np.int32)], True, (0, 215, 255), 2, cv2.LINE_AA)
+        cv2.arrowedLine(img, tuple(np.round(centre).astype(int)), tuple(np.round(tip).astype(int)), (0, 0, 255), 2,
+                        cv2.LINE_AA, tipLength=0.3)
+        cv2.putText(img, str(int(mid)), tuple(np.round(centre + (0.7 * side, -0.7 * side)).astype(int)),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 2, cv2.LINE_AA)
+        if goals_px is not None and np.isfinite(goals_px[k]).all():
+            g = tuple(np.round(goals_px[k]).astype(int))
+            cv2.line(img, tuple(np.round(centre).astype(int)), g, (255, 200, 0), 1, cv2.LINE_AA)
+            cv2.drawMarker(img, g, (255, 200, 0), cv2.MARKER_CROSS, 14, 2, cv2.LINE_AA)
+    return img
