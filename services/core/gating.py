@@ -44,10 +44,11 @@ class GateParams:
     track_timeout_s: float = 1.0
     hypotheses: int = 64  # random two-point hypotheses when there are more pairs than this
     # How fast the image itself may turn and zoom (the camera's yaw rate, its climb rate over
-    # its height): two points always fit *some* similarity, so a hypothesis must also be a
-    # motion the drone can make in dt. Without this, one outlier among three ties the vote.
-    max_turn_rps: float = 2.0
-    max_zoom_per_s: float = 0.5
+    # its height): two points always fit *some* similarity, so a two-point hypothesis must also
+    # be a motion the drone can make in dt. Without this, one outlier among three ties the vote.
+    # (A least-squares fit that every robot agrees with needs no such bound.)
+    max_turn_rps: float = 4.0
+    max_zoom_per_s: float = 1.0
     camera_speed_mps: float = 5.0  # the drone's horizontal speed limit
 
 
@@ -160,7 +161,7 @@ class DetectionGate:
             return None
         last = self._last
         A, t, _ = fit_similarity_c(last, z, complex(self._last_sum) / self.n, complex(total) / self.n)
-        if A != A or not self._plausible(A, dt):
+        if A != A:
             return None
         tol = (self.params.v_max * dt + self.params.margin_m) / height_m
         if np.abs(A * last + t - z).max() > tol:
@@ -190,7 +191,7 @@ class DetectionGate:
         the plausible ones; returns ``(A, t, indices that agree)``. Least squares first: when
         everything agrees, as on almost every frame, that is the answer and nothing is drawn."""
         A, t, _ = fit_similarity_c(a, b)
-        if A == A and self._plausible(A, span_s):
+        if A == A:  # everyone agreeing on one motion is evidence enough, however fast it is
             r = np.abs(A * a + t - b)
             if (r <= tol).all():
                 return A, t, np.arange(a.size)
