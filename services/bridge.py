@@ -20,6 +20,7 @@ from skyherd.protocol.keys import Keys
 from skyherd.protocol.messages import CommandAck, CommandBatch, EStop, VelocityCommand
 from skyherd.sim.scenario import load
 
+from .telemetry import Telemetry, log_ack
 from .runtime import Publisher, Runtime, add_common_args, log, serve, setup_logging, zenoh_config
 
 WATCHDOG_HZ: float = 50.0
@@ -100,7 +101,10 @@ class BridgeService:
                 sent += 1
             hdr = batch.header
             hdr.compute_ns += decode_ns
-            self._ack.put(CommandAck(header=hdr, accepted_ns=now_ns, robots=sent))
+            ack = CommandAck(header=hdr, accepted_ns=now_ns, robots=sent)
+            self._ack.put(ack)
+            if self.rt.telemetry.wants(hdr.seq):
+                self.rt.telemetry.submit(log_ack, ack)
 
     @property
     def estop_engaged(self) -> bool:
@@ -169,7 +173,8 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
     n = len(sc.robots.poses) if sc.robots.poses is not None else sc.robots.random.count
 
     def run(stop: threading.Event) -> None:
-        with Runtime("bridge", Keys(args.fleet), zenoh_config(args)) as rt:
+        telemetry = Telemetry.from_args("bridge", args)
+        with Runtime("bridge", Keys(args.fleet), zenoh_config(args), telemetry=telemetry) as rt:
             BridgeService(rt, list(range(n)), args.v_max or sc.controller.v_max_mps,
                           args.omega_max or sc.controller.omega_max_rps, args.timeout).run(stop)
 

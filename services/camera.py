@@ -30,6 +30,7 @@ from skyherd.sim.camera import CameraPose
 from skyherd.sim.detection import detect, frame_dropped
 from skyherd.sim.scenario import World, load
 
+from .telemetry import Telemetry, log_camera_model, log_detections, log_image
 from .runtime import Runtime, add_common_args, log, serve, setup_logging, zenoh_config
 from .simulation import frame_motion
 
@@ -295,29 +296,26 @@ class ZenohImageSource:
 
 
 class JpegStream:
-    """Frames for people, not for the controller: the latest frame is JPEG-encoded and published
-    from this thread at most ``rate_hz`` times a second; frames offered in between are skipped."""
+    """Frames for people, not for the controller: every ``every``-th frame is JPEG-encoded and
+    published from this thread; a frame still waiting when the next arrives is replaced."""
 
-    def __init__(self, rt: Runtime, rate_hz: float, quality: int = 80):
+    def __init__(self, rt: Runtime, every: int, quality: int = 80):
         import cv2
 
         self._cv2 = cv2
         self.rt = rt
-        self.period_s = 1.0 / rate_hz
+        self.every = max(1, int(every))  # every n-th frame: the same frames telemetry draws overlays on
         self.quality = int(quality)
         self._pub = rt.publisher(rt.keys.camera_image, Image)
         self._slot: tuple | None = None
         self._cond = threading.Condition()
-        self._next = 0.0
         self._stop = False
         self._thread = threading.Thread(target=self._loop, name="camera-jpeg", daemon=True)
         self._thread.start()
 
     def offer(self, frame: np.ndarray, header: FrameHeader, height_m: float) -> None:
-        now = time.monotonic()
-        if now < self._next:
+        if header.seq % self.every:
             return
-        self._next = now + self.period_s
         with self._cond:
             self._slot = (frame, header, height_m)
             self._cond.notify()
@@ -334,9 +332,11 @@ class JpegStream:
             try:
                 ok, buf = self._cv2.imencode(".jpg", frame, [self._cv2.IMWRITE_JPEG_QUALITY, self.quality])
                 if ok:
-                    self._pub.put(Image(header=header, width=frame.shape[1], height=frame.shape[0],
-                                        data=buf.tobytes(), height_m=height_m))
+                    img = Image(header=header, width=frame.shape[1], height=frame.shape[0], data=buf.tobytes(),
+                                height_m=height_m)
+                    self._pub.put(img)
                     self.rt.counters["jpeg_frames"] += 1
+                    self.rt.telemetry.submit(log_image, img)
             except Exception:  # telemetry must never take the camera down
                 self.rt.counters["jpeg_errors"] += 1
                 log.exception("camera: could not publish a JPEG frame")
@@ -357,7 +357,11 @@ class CameraService:
         self.rate_hz = rate_hz
         self._det = rt.publisher(rt.keys.detections, Detections)
         self._pose = None
-        self._jpeg = JpegStream(rt, jpeg_rate_hz) if jpeg_rate_hz > 0 and hasattr(source, "frame") else None
+        every = max(1, round(rate_hz / jpeg_rate_hz)) if jpeg_rate_hz > 0 else 0
+        self._jpeg = JpegStream(rt, every) if every and hasattr(source, "frame") else None
+        camera = self._camera_model()
+        if camera is not None:
+            rt.telemetry.submit(log_camera_model, camera.K, camera.width, camera.height)
         if isinstance(source, ProjectionSource):
             rt.subscribe(rt.keys.truth, RobotStates, source.on_truth)
             if source.pose_from_drone:
@@ -370,6 +374,16 @@ class CameraService:
                 rt.subscribe(rt.keys.drone_pose, DronePose, heights.on_drone_pose)
             if isinstance(source, ZenohImageSource):
                 rt.subscribe(source.key, Image, source.on_image)
+
+    def _camera_model(self):
+        """The intrinsics overlays are drawn with: the detector's, or the simulated camera's."""
+        from .vision import CameraModel
+
+        detector = getattr(self.source, "detector", None)
+        if detector is not None:
+            return detector.camera
+        world = getattr(self.source, "world", None)
+        return CameraModel.from_intrinsics(world.intrinsics) if world is not None else None
 
     def _count_markers(self) -> None:
         m = getattr(self.source, "markers", None)
@@ -414,6 +428,8 @@ class CameraService:
                     seq += 1
                     self.rt.counters["frames"] += 1
                     self._count_markers()
+                    if self.rt.telemetry.wants(det.header.seq):
+                        self.rt.telemetry.submit(log_detections, det)
                     if self._jpeg is not None and self.source.frame is not None:
                         self._jpeg.offer(self.source.frame, det.header, det.height_m)
                     pose = getattr(self.source, "pose", None)
@@ -504,7 +520,8 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
     jpeg = sc.vision.jpeg_rate_hz if args.jpeg_rate is None else args.jpeg_rate
 
     def run(stop: threading.Event) -> None:
-        with Runtime("camera", Keys(args.fleet), zenoh_config(args)) as rt:
+        telemetry = Telemetry.from_args("camera", args)
+        with Runtime("camera", Keys(args.fleet), zenoh_config(args), telemetry=telemetry) as rt:
             CameraService(rt, source, args.rate or sc.controller.rate_hz, jpeg).run(stop)
 
     return serve(run)

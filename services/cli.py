@@ -142,6 +142,14 @@ def _cmd_bench(args: argparse.Namespace) -> int:
                  "same hops; ratio = (p50 - compute) / floor p50")
         cols = [("robots", "d"), ("p50_ms", ".3f"), ("p99_ms", ".3f"), ("compute_p50_ms", ".3f"),
                 ("floor_p50_ms", ".3f"), ("ratio", ".2f"), ("frames", "d"), ("dropped", "d")]
+    elif args.what == "telemetry":
+        from .bench_telemetry import bench_telemetry
+
+        rows = bench_telemetry(progress=not args.json and sys.stderr.isatty())
+        title = ("CPU per commanded frame of the control processes (all threads), Rerun telemetry off vs on "
+                 "(recording to .rrd); same run, alternating")
+        cols = [("robots", "d"), ("process", "s"), ("off_us", ".0f"), ("on_us", ".0f"), ("ratio", ".3f"),
+                ("frames", "d")]
     elif args.what == "vision":
         from .bench_vision import bench_vision
 
@@ -188,13 +196,42 @@ def _stack_extra(args: argparse.Namespace) -> dict[str, list[str]]:
     return extra
 
 
+def _telemetry_plan(args: argparse.Namespace, save_dir: str | None):
+    """``--viewer/--web/--save/--rerun-connect`` -> (TelemetryPlan or None, viewer command, viewer URL)."""
+    from pathlib import Path
+
+    from .telemetry import TelemetryPlan, proxy_url, viewer_command, web_viewer_url
+
+    viewer = url = None
+    connect = args.rerun_connect
+    if args.web or args.viewer:
+        viewer = viewer_command("web" if args.web else "native", args.rerun_port, args.web_port)
+        connect = proxy_url(args.rerun_port)
+        url = web_viewer_url(args.rerun_port, args.web_port) if args.web else connect
+    save_to = str(Path(args.save).resolve()) if args.save else None
+    if not (connect or save_to):
+        return None, None, None
+    return TelemetryPlan(connect=connect, save_to=save_to, save_dir=save_dir if save_to else None), viewer, url
+
+
 def _cmd_up(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
     from . import supervisor
 
+    plan, viewer, url = _telemetry_plan(args, str(Path(args.run_dir).resolve() / "rrd"))
+    if viewer and not supervisor._port_free(args.rerun_port):
+        raise SystemExit(f"skyherd: tcp port {args.rerun_port} is in use (a Rerun viewer already running?): pass "
+                         f"--rerun-connect {plan.connect} instead of --viewer/--web, or another --rerun-port")
     supervisor.up(args.scenario, args.run_dir, args.port, args.fleet, args.speed, args.foreground,
-                  drone=not args.no_drone, autopilot=args.autopilot, extra=_stack_extra(args))
+                  drone=not args.no_drone, autopilot=args.autopilot, extra=_stack_extra(args), telemetry=plan,
+                  viewer=viewer, viewer_url=url)
     print(f"skyherd: {args.scenario} is up (run dir {args.run_dir}); `skyherd status` watches it, "
           "`skyherd down` stops it", file=sys.stderr)
+    if url:
+        print(f"skyherd: Rerun {'web viewer: open ' if args.web else 'viewer on '}{url}", file=sys.stderr)
+    if plan is not None and plan.save_to:
+        print(f"skyherd: recording {plan.recording_id}; `skyherd down` writes it to {plan.save_to}", file=sys.stderr)
     import time
 
     end = time.monotonic() + 10.0  # processes are RUNNING; give them a moment to join Zenoh
@@ -251,15 +288,32 @@ def _cmd_down(args: argparse.Namespace) -> int:
 
     pids = supervisor.down(args.run_dir)
     print(f"skyherd: stopped {len(pids)} service(s)" if pids else "skyherd: nothing was running", file=sys.stderr)
+    if pids:
+        from .telemetry import TelemetryError
+
+        try:
+            path = supervisor.recording_of(args.run_dir)
+        except TelemetryError as exc:
+            print(f"skyherd: {exc}", file=sys.stderr)
+            return 1
+        if path:
+            print(f"skyherd: recording written to {path} (`rerun {path}` replays it)", file=sys.stderr)
     return 0
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from .stack_run import run_stack
 
+    from .telemetry import TelemetryPlan
+
+    plan = None
+    if args.save or args.rerun_connect:
+        from pathlib import Path
+
+        plan = TelemetryPlan(connect=args.rerun_connect, save_to=str(Path(args.save).resolve()) if args.save else None)
     report = run_stack(args.scenario, args.duration, speed=args.speed, fleet=args.fleet,
                        progress=not args.json and sys.stderr.isatty(), drone=not args.no_drone,
-                       autopilot=args.autopilot, extra=_stack_extra(args))
+                       autopilot=args.autopilot, extra=_stack_extra(args), telemetry=plan)
     if args.json:
         print(json.dumps(report))
     else:
@@ -282,6 +336,7 @@ def _format_run(r: dict) -> str:
         f"frames            {r['frames_commanded']} commanded, {r['frames_missing']} missing",
         f"drone             {r['drone']}, tracking error {f(r['drone_tracking_error_m'], '.3f')} m RMS",
         f"camera            {r.get('camera', '-')}",
+        *([f"recording         {r['recording']} (`rerun {r['recording']}` replays it)"] if r.get("recording") else []),
         f"rejected          {', '.join(f'{k}={v}' for k, v in r['rejected'].items())}",
     ])
 
@@ -333,9 +388,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_simulate)
 
     p = sub.add_parser("bench", help="benchmarks")
-    p.add_argument("what", choices=["controller", "latency", "codec", "vision"],
+    p.add_argument("what", choices=["controller", "latency", "codec", "vision", "telemetry"],
                    help="controller: one tick vs OpenCV's estimator; latency: end to end through the processes vs "
-                        "raw Zenoh; codec: the wire encoding; vision: marker detection vs the bare ArUco detector")
+                        "raw Zenoh; codec: the wire encoding; vision: marker detection vs the bare ArUco detector; "
+                        "telemetry: the control processes' CPU with Rerun telemetry on vs off")
     p.add_argument("--json", action="store_true", help="print a JSON list of rows")
     p.set_defaults(func=_cmd_bench)
 
@@ -383,6 +439,20 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--target", default=None, metavar="FILE.json",
                        help="drive to this target file (`skyherd target ...`) instead of the scenario's")
 
+    def viewer_args(p, live: bool = True) -> None:
+        from .telemetry import GRPC_PORT, WEB_PORT
+
+        g = p.add_argument_group("telemetry (Rerun)")
+        if live:
+            g.add_argument("--viewer", action="store_true", help="start the native Rerun viewer (needs a display)")
+            g.add_argument("--web", action="store_true",
+                           help="serve the Rerun web viewer on localhost (headless machines): open the URL it prints")
+            g.add_argument("--rerun-port", type=int, default=GRPC_PORT, help=f"viewer's gRPC port (default {GRPC_PORT})")
+            g.add_argument("--web-port", type=int, default=WEB_PORT, help=f"web viewer's HTTP port (default {WEB_PORT})")
+        g.add_argument("--rerun-connect", default=None, metavar="URL",
+                       help="stream to a Rerun viewer already running, e.g. rerun+http://127.0.0.1:9876/proxy")
+        g.add_argument("--save", default=None, metavar="RUN.rrd", help="record every service into this one file")
+
     def drone_args(p) -> None:
         p.add_argument("--no-drone", action="store_true",
                        help="no MAVLink vehicle and adapter: the simulated camera flies the trajectory itself")
@@ -397,6 +467,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--foreground", action="store_true", help="keep supervisord in the foreground (Ctrl-C stops all)")
     drone_args(p)
     vision_args(p)
+    viewer_args(p)
     p.set_defaults(func=_cmd_up)
     p = sub.add_parser("status", help="each service's state, health and message rates; exit 0 only if all run")
     stack_args(p, scenario=False)
@@ -414,6 +485,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     drone_args(p)
     vision_args(p)
+    viewer_args(p, live=False)
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("estop", help="engage (or --release) the emergency stop of a fleet")

@@ -27,6 +27,7 @@ from skyherd.sim.scenario import World, load
 from .core.formation import FormationController
 from .core.gating import DetectionGate, GateParams
 from .core.homography import as_real, pairwise_homographies
+from .telemetry import Telemetry, log_controller, log_series_names
 from .runtime import Runtime, add_common_args, log, serve, setup_logging, zenoh_config
 from .simulation import PAIRWISE_RECORD_MAX, controller_params, gate_params
 from .target import TargetError, load_target
@@ -60,12 +61,14 @@ class ControllerService:
         """Switch to ``target`` (under the lock or before any frame): fresh controller state."""
         self.target = target
         self.ids = list(target.ids)
+        self._ids_array = np.asarray(self.ids)
         order = np.argsort(self.ids)
         self._sorted_ids = np.asarray(self.ids, dtype=np.int64)[order]  # for id -> target index
         self._sorted_order = order
         points = np.column_stack([target.x, target.y])
         self.ctl = FormationController(points, target.height_m, self.params)
         self.gate = DetectionGate(len(self.ids), self.gate_params)
+        self.rt.telemetry.submit(log_series_names, self.ids)
 
     def check_target(self, target: Target) -> None:
         """ValueError unless every robot of ``target`` is in the fleet."""
@@ -108,6 +111,7 @@ class ControllerService:
 
     def on_detections(self, det: Detections, key: str) -> None:
         t0 = self.rt.arrived_ns()
+        arrival_wall_ns = time.time_ns()
         with self._lock:  # one frame at a time, in order
             seq = det.header.seq
             if seq <= self._last_seq:
@@ -142,7 +146,12 @@ class ControllerService:
             self._cmd.put(batch)
             self.rt.counters["batches"] += 1
             if hdr.seq % self.telemetry_every == 0:
-                self._telemetry(header, res, det.height_m, points)
+                tel, entries = self._telemetry(header, res, det.height_m, points)
+                if self.rt.telemetry.wants(hdr.seq):  # arrays the tick made fresh: safe to hand over
+                    self.rt.telemetry.submit(log_controller, hdr.seq, hdr.frame_time_s, tel.hd, entries,
+                                             self._ids_array, res.v, res.omega, res.goals,
+                                             (arrival_wall_ns - hdr.stamp_ns) * 1e-6,
+                                             (header.compute_ns - hdr.compute_ns) * 1e-6)
 
     def _by_target_index(self, det: Detections, key: str) -> tuple[np.ndarray, np.ndarray]:
         """Detections scattered into target order (NaN rows for robots not seen); ids that are not
@@ -164,17 +173,21 @@ class ControllerService:
         heading[k] = np.asarray(det.heading)[known]
         return points, heading
 
-    def _telemetry(self, header: FrameHeader, res, height_m: float, points: np.ndarray) -> None:
-        """Off the command path: published after the batch."""
+    def _telemetry(self, header: FrameHeader, res, height_m: float,
+                   points: np.ndarray) -> tuple[ControllerTelemetry, np.ndarray | None]:
+        """Off the command path: published after the batch. Also returns the pairwise entries
+        (M, 4) as an array, for Rerun."""
         Ad, td = res.desired
         goals = res.goals
         pairwise = []
+        entries = None
         if len(self.ids) <= PAIRWISE_RECORD_MAX:
             entries, _ = pairwise_homographies(points, as_real(self.ctl.target_at(height_m)))
             pairwise = [tuple(map(float, e)) for e in entries]
-        self._tel.put(ControllerTelemetry(header=header, hd=(Ad.real, -Ad.imag, td.real, td.imag), scale=res.scale,
-                                          goals_x=goals[:, 0].tolist(), goals_y=goals[:, 1].tolist(),
-                                          pairwise=pairwise))
+        tel = ControllerTelemetry(header=header, hd=(Ad.real, -Ad.imag, td.real, td.imag), scale=res.scale,
+                                  goals_x=goals[:, 0].tolist(), goals_y=goals[:, 1].tolist(), pairwise=pairwise)
+        self._tel.put(tel)
+        return tel, entries
 
     def run(self, stop: threading.Event) -> None:
         try:
@@ -208,7 +221,8 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
             return 2
 
     def run(stop: threading.Event) -> None:
-        with Runtime("controller", Keys(args.fleet), zenoh_config(args)) as rt:
+        telemetry = Telemetry.from_args("controller", args)
+        with Runtime("controller", Keys(args.fleet), zenoh_config(args), telemetry=telemetry) as rt:
             ControllerService.from_world(rt, world, False if args.no_avoidance else None, target).run(stop)
 
     return serve(run)

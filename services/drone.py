@@ -34,6 +34,9 @@ from skyherd.sim.mavlink_vehicle import load_signing_key  # noqa: E402
 from skyherd.sim.scenario import World, load  # noqa: E402
 from skyherd.sim.trajectory import Trajectory  # noqa: E402
 
+from .telemetry import Telemetry, log_drone
+
+TELEMETRY_EVERY: int = 5  # poses go out at 50 Hz; the world view needs 10
 from .runtime import Runtime, add_common_args, log, serve, setup_logging, zenoh_config  # noqa: E402
 
 COMPANION_COMPONENT = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
@@ -57,8 +60,11 @@ class DroneAdapter:
 
     def __init__(self, rt: Runtime | None, connection: str, trajectory: Trajectory, height_m: float,
                  autopilot: str = "auto", target_system: int = 1, signing_key: bytes | None = None,
-                 on_exit: str = "hold", lost_after_s: float = LOST_AFTER_S, source_system: int | None = None):
+                 on_exit: str = "hold", lost_after_s: float = LOST_AFTER_S, source_system: int | None = None,
+                 intrinsics=None):
         self.rt = rt
+        self.intrinsics = intrinsics  # only to draw the camera's field of view in telemetry
+        self._poses = 0
         self.trajectory = trajectory
         self.height_m = height_m
         self.forced_flavour: Flavour | None = None if autopilot == "auto" else FLAVOURS[autopilot]
@@ -156,9 +162,12 @@ class DroneAdapter:
             target = (tx, ty)
             self.tracking_errors.append(math.hypot(x - tx, y - ty))
         if self._pose_pub is not None:
-            self._pose_pub.put(DronePose(stamp_ns=time.time_ns(), frame_time_s=self.mission_t, x=x, y=y,
-                                         yaw=-self.yaw_ned, height_m=h, source="mavlink", phase=self.phase,
-                                         setpoint=target))
+            pose = DronePose(stamp_ns=time.time_ns(), frame_time_s=self.mission_t, x=x, y=y, yaw=-self.yaw_ned,
+                             height_m=h, source="mavlink", phase=self.phase, setpoint=target)
+            self._pose_pub.put(pose)
+            self._poses += 1
+            if self.rt is not None and self._poses % TELEMETRY_EVERY == 0:
+                self.rt.telemetry.submit(log_drone, pose, self.intrinsics)
 
     # ------------------------------------------------------------------ commands
     def command(self, command: int, *params: float, timeout_s: float = 1.0, tries: int = 3) -> int | None:
@@ -339,9 +348,11 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
     key = load_signing_key(args.signing_key) if args.signing_key else None
 
     def run(stop: threading.Event) -> None:
-        with Runtime("drone", Keys(args.fleet), zenoh_config(args)) as rt:
+        telemetry = Telemetry.from_args("drone", args)
+        with Runtime("drone", Keys(args.fleet), zenoh_config(args), telemetry=telemetry) as rt:
             DroneAdapter(rt, args.mavlink, world.trajectory, sc.camera.height_m, args.autopilot,
-                         args.target_system, key, args.on_exit, source_system=args.source_system).run(stop)
+                         args.target_system, key, args.on_exit, source_system=args.source_system,
+                         intrinsics=world.intrinsics).run(stop)
 
     return serve(run)
 

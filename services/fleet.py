@@ -20,6 +20,9 @@ from skyherd.protocol.messages import RobotStates, VelocityCommand
 from skyherd.sim.kinematics import step_unicycle
 from skyherd.sim.scenario import World, load
 
+from .telemetry import Telemetry, log_truth
+
+TELEMETRY_EVERY: int = 5  # truth goes out at 50 Hz; the world view needs 10
 from .runtime import Runtime, add_common_args, log, serve, setup_logging, zenoh_config
 
 STEP_HZ: float = 100.0
@@ -32,6 +35,7 @@ class FleetService:
     def __init__(self, rt: Runtime, world: World, speed: float = 1.0, firmware_timeout_s: float = 0.5,
                  step_hz: float = STEP_HZ, truth_hz: float = TRUTH_HZ):
         self.rt = rt
+        self.world = world
         self.speed = speed
         self.firmware_timeout_s = firmware_timeout_s
         self.step_hz = step_hz
@@ -89,7 +93,11 @@ class FleetService:
             self.step(period)
             k += 1
             if k % self.truth_every == 0:
-                self._truth.put(self.state())
+                state = self.state()
+                self._truth.put(state)
+                if k % (self.truth_every * TELEMETRY_EVERY) == 0:
+                    self.rt.telemetry.submit(log_truth, state, self.world.target_shape_m,
+                                             self.world.scenario.robots.footprint_radius_m)
             delay = next_t - time.monotonic()
             if delay > 0:
                 stop.wait(delay)
@@ -114,7 +122,8 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
     world = World.from_scenario(load(args.scenario), args.seed)
 
     def run(stop: threading.Event) -> None:
-        with Runtime("fleet", Keys(args.fleet), zenoh_config(args)) as rt:
+        telemetry = Telemetry.from_args("fleet", args)
+        with Runtime("fleet", Keys(args.fleet), zenoh_config(args), telemetry=telemetry) as rt:
             log.info("fleet: %d robots, speed x%g", world.n, args.speed)
             FleetService(rt, world, args.speed, args.firmware_timeout).run(stop)
 

@@ -23,7 +23,7 @@ from .runtime import Runtime, client_config, log
 
 SERVICES: tuple[str, ...] = ("router", "fleet", "camera", "controller", "bridge")
 DRONE_SERVICES: tuple[str, ...] = ("vehicle", "drone")  # the simulated autopilot and the MAVLink adapter
-ZENOH_LESS: frozenset[str] = frozenset({"vehicle"})  # speaks MAVLink only, like a real autopilot
+ZENOH_LESS: frozenset[str] = frozenset({"vehicle", "viewer"})  # MAVLink only, like a real autopilot; Rerun
 
 
 def stack_services(drone: bool) -> tuple[str, ...]:
@@ -81,6 +81,7 @@ class ThreadStack:
     source: str = "projection"  # the camera's frame source: "render" sees pixels
     target: object | None = None  # a Target for the controller instead of the scenario's
     jpeg_rate_hz: float = 0.0
+    telemetry: object | None = None  # a TelemetryPlan: every service logs to Rerun
     running: dict[str, _Running] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -108,7 +109,8 @@ class ThreadStack:
 
         def body() -> None:
             conf = router_config(self.endpoint) if name == "router" else client_config(self.endpoint)
-            with Runtime(name, self.keys, conf) as rt:
+            tel = self.telemetry.telemetry(name) if self.telemetry is not None else None
+            with Runtime(name, self.keys, conf, telemetry=tel) as rt:
                 slot.runtime = rt
                 slot.service = make(rt)
                 ready.set()
@@ -135,7 +137,8 @@ class ThreadStack:
 
             self._spawn_vehicle()
             self._spawn("drone", lambda rt: DroneAdapter(rt, f"udpin:127.0.0.1:{self.mavlink_port}", w.trajectory,
-                                                         sc.camera.height_m, self.autopilot))
+                                                         sc.camera.height_m, self.autopilot,
+                                                         intrinsics=w.intrinsics))
         source = make_source(self.source, sc, w, pose_from_drone=self.drone)
         self._spawn("camera", lambda rt: CameraService(rt, source, sc.controller.rate_hz, self.jpeg_rate_hz))
         return self
@@ -159,9 +162,10 @@ class ThreadStack:
 
 def service_command(service: str, scenario: str, endpoint: str, fleet: str, speed: float = 1.0,
                     mavlink_port: int | None = None, autopilot: str = "ardupilot",
-                    extra: dict[str, list[str]] | None = None) -> list[str]:
+                    extra: dict[str, list[str]] | None = None, telemetry=None) -> list[str]:
     """The command line of one service process (also what the supervisor config runs).
-    ``mavlink_port`` set: the drone is flown over MAVLink on that UDP port of the loopback."""
+    ``mavlink_port`` set: the drone is flown over MAVLink on that UDP port of the loopback;
+    ``telemetry`` a TelemetryPlan: the service's Rerun flags."""
     if service == "vehicle":
         cmd = [sys.executable, "-m", "skyherd.sim.mavlink_vehicle", "--mavlink", f"udpout:127.0.0.1:{mavlink_port}",
                "--scenario", scenario, "--autopilot", autopilot]
@@ -177,6 +181,8 @@ def service_command(service: str, scenario: str, endpoint: str, fleet: str, spee
         cmd += ["--mavlink", f"udpin:127.0.0.1:{mavlink_port}"]
     if service == "camera" and mavlink_port is not None:
         cmd += ["--pose-from-drone"]
+    if telemetry is not None:
+        cmd += telemetry.service_flags(service)
     return cmd + list((extra or {}).get(service, []))
 
 
@@ -185,7 +191,7 @@ class ProcessStack:
 
     def __init__(self, scenario: str, fleet: str = "run", speed: float = 1.0, endpoint: str | None = None,
                  extra: dict[str, list[str]] | None = None, log_dir=None, drone: bool = False,
-                 autopilot: str = "ardupilot"):
+                 autopilot: str = "ardupilot", telemetry=None):
         self.scenario = scenario
         self.fleet = fleet
         self.speed = speed
@@ -195,20 +201,41 @@ class ProcessStack:
         self.services = stack_services(drone)
         self.mavlink_port = free_udp_port() if drone else None
         self.autopilot = autopilot
+        self.telemetry = telemetry
         self.procs: dict[str, subprocess.Popen] = {}
 
     def start(self) -> "ProcessStack":
+        try:
+            self._start()
+        except BaseException:
+            self.close()  # never leave half a stack running
+            raise
+        return self
+
+    def _start(self) -> None:
         for name in self.services:
             out = subprocess.DEVNULL
             if self.log_dir is not None:
                 out = open(f"{self.log_dir}/{name}.log", "wb")  # noqa: SIM115 (closed with the process)
             self.procs[name] = subprocess.Popen(
                 service_command(name, self.scenario, self.endpoint, self.fleet, self.speed, self.mavlink_port,
-                                self.autopilot, self.extra),
+                                self.autopilot, self.extra, self.telemetry),
                 stdout=out, stderr=subprocess.STDOUT)
             if name == "router":
-                time.sleep(0.3)  # let it listen before the clients dial
-        return self
+                self._wait_listening(10.0)  # clients dial once, at start
+
+    def _wait_listening(self, timeout_s: float) -> None:
+        host, port = self.endpoint.split("/", 1)[1].rsplit(":", 1)
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            if self.procs["router"].poll() is not None:
+                raise RuntimeError(f"the router exited at start (code {self.procs['router'].returncode})")
+            with socket.socket() as s:
+                s.settimeout(0.2)
+                if s.connect_ex((host, int(port))) == 0:
+                    return
+            time.sleep(0.05)
+        raise RuntimeError(f"the router did not listen on {self.endpoint} within {timeout_s:.0f} s")
 
     def close(self, timeout_s: float = 5.0) -> None:
         """SIGTERM the services, then the router: their last health reports still get out."""

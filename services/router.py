@@ -16,8 +16,8 @@ from skyherd.protocol.keys import Keys
 from .runtime import DEFAULT_ROUTER, Runtime, add_common_args, log, serve, setup_logging, zenoh_config
 
 
-def run_router(conf, keys: Keys, stop: threading.Event) -> None:
-    with Runtime("router", keys, conf):
+def run_router(conf, keys: Keys, stop: threading.Event, telemetry=None) -> None:
+    with Runtime("router", keys, conf, telemetry=telemetry):
         log.info("router: up")
         stop.wait()
 
@@ -36,7 +36,9 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
     if not args.listen:
         args.listen = [DEFAULT_ROUTER]
     conf = zenoh_config(args)
-    return serve(lambda stop: run_router(conf, Keys(args.fleet), stop))
+    from .telemetry import Telemetry
+
+    return serve(lambda stop: run_router(conf, Keys(args.fleet), stop, Telemetry.from_args("router", args)))
 
 
 if __name__ == "__main__":

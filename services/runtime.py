@@ -14,6 +14,7 @@ process (``skyherd <service>``) or as a thread beside the others (the integratio
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import logging
 import os
@@ -50,6 +51,9 @@ def add_common_args(parser: argparse.ArgumentParser, scenario: bool = True) -> N
     if scenario:
         parser.add_argument("--scenario", default="fig5", help="built-in scenario name or .toml path (default fig5)")
     parser.add_argument("--log-level", default=os.environ.get("SKYHERD_LOG", "INFO"), help="logging level")
+    from .telemetry import add_telemetry_args
+
+    add_telemetry_args(parser)
 
 
 def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
@@ -139,9 +143,13 @@ class Publisher:
 class Runtime:
     """One service's Zenoh session and bookkeeping. Use as a context manager."""
 
-    def __init__(self, name: str, keys: Keys, conf: zenoh.Config, health_period: float = HEALTH_PERIOD_S):
+    def __init__(self, name: str, keys: Keys, conf: zenoh.Config, health_period: float = HEALTH_PERIOD_S,
+                 telemetry=None):
+        from .telemetry import Telemetry
+
         self.name = name
         self.keys = keys
+        self.telemetry = telemetry if telemetry is not None else Telemetry(name)  # disabled without a sink
         self.session = zenoh.open(conf)
         self.counters: Counter = Counter()
         self.detail = ""
@@ -158,6 +166,10 @@ class Runtime:
         self._health_pub = Publisher(self, keys.status(name), Codec(ServiceHealth))
         self._health_thread = threading.Thread(target=self._health_loop, name=f"{name}-health", daemon=True)
         self._health_thread.start()
+        # Start-up is over: everything allocated so far (modules, numpy, zenoh, rerun) lives as
+        # long as the process. Moving it out of the collector's sight stops every full
+        # collection from re-scanning it; measured a third off a decode-and-compute loop.
+        gc.freeze()
 
     def __enter__(self) -> "Runtime":
         return self
@@ -212,17 +224,23 @@ class Runtime:
         self._rejects(key, reason)
 
     def health(self) -> ServiceHealth:
+        counters = dict(self.counters)
+        counters.update(self.telemetry.counters)
         return ServiceHealth(
             service=self.name, pid=os.getpid(), stamp_ns=time.time_ns(),
             uptime_s=round(time.monotonic() - self._started, 3),
             state="degraded" if self.degraded else "ok", detail=self.detail,
             rates={k: round(r.per_s(), 2) for k, r in list(self._rates.items())},
-            counters=dict(self.counters))
+            counters=counters)
 
     def _health_loop(self) -> None:
+        from .telemetry import log_health
+
         while not self._health_stop.wait(self._health_period):
             try:
-                self._health_pub.put(self.health())
+                health = self.health()
+                self._health_pub.put(health)
+                self.telemetry.submit(log_health, health)
             except Exception:  # the session may be closing
                 if not self._health_stop.is_set():
                     log.exception("%s: could not publish health", self.name)
@@ -232,7 +250,11 @@ class Runtime:
             return
         self._health_stop.set()
         try:
-            self._health_pub.put(self.health())  # a last report: final counters are not lost
+            health = self.health()
+            self._health_pub.put(health)  # a last report: final counters are not lost
+            from .telemetry import log_health
+
+            self.telemetry.submit(log_health, health)
         except Exception:
             pass
         for sub in self._subscribers:
@@ -245,6 +267,7 @@ class Runtime:
         except Exception:
             pass
         self.session.close()
+        self.telemetry.close()  # after the last health report: it is in the recording too
 
 
 def setup_logging(level: str) -> None:

@@ -11,9 +11,17 @@ from .monitor import observe
 
 
 def run_stack(scenario: str, duration_s: float, speed: float = 1.0, fleet: str = "run", progress: bool = False,
-              extra: dict[str, list[str]] | None = None, drone: bool = True, autopilot: str = "ardupilot") -> dict:
+              extra: dict[str, list[str]] | None = None, drone: bool = True, autopilot: str = "ardupilot",
+              telemetry=None) -> dict:
     """Start every service as a process on a private port, observe for ``duration_s`` wall
-    seconds, stop them, and report (see :meth:`Monitor.report`)."""
+    seconds, stop them, and report (see :meth:`Monitor.report`). ``telemetry``: a
+    TelemetryPlan; with ``save_to`` the services' recordings end up merged there."""
+    import tempfile
+
+    tmp = None
+    if telemetry is not None and telemetry.save_to and not telemetry.save_dir:
+        tmp = tempfile.TemporaryDirectory(prefix="skyherd-rrd-")
+        telemetry.save_dir = tmp.name
     sc = load(scenario)
     world = World.from_scenario(sc)
     shape = world.target_shape_m
@@ -22,8 +30,13 @@ def run_stack(scenario: str, duration_s: float, speed: float = 1.0, fleet: str =
         from .target import load_target, target_shape_m
 
         shape = target_shape_m(load_target(ctl_flags[ctl_flags.index("--target") + 1]), world.n)
-    stack = ProcessStack(scenario, fleet=fleet, speed=speed, extra=extra, drone=drone, autopilot=autopilot).start()
-    rt, mon = observe(stack.endpoint, fleet, shape)
+    stack = ProcessStack(scenario, fleet=fleet, speed=speed, extra=extra, drone=drone, autopilot=autopilot,
+                         telemetry=telemetry).start()
+    try:
+        rt, mon = observe(stack.endpoint, fleet, shape)
+    except BaseException:
+        stack.close()
+        raise
     try:
         bar = None
         if progress:
@@ -44,6 +57,12 @@ def run_stack(scenario: str, duration_s: float, speed: float = 1.0, fleet: str =
         time.sleep(0.3)
         report = mon.report(sc.metrics.tolerance_m)
         rt.close()
+    if telemetry is not None and telemetry.save_to:
+        try:
+            report["recording"] = telemetry.finish()
+        finally:
+            if tmp is not None:
+                tmp.cleanup()
     camera_flags = (extra or {}).get("camera", [])
     report.update({"scenario": sc.name, "duration_s": duration_s, "speed": speed,
                    "drone": f"mavlink ({autopilot})" if drone else "trajectory",

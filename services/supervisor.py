@@ -83,10 +83,12 @@ def rpc(run: RunDir):
 
 def write_config(run: RunDir, scenario: str, port: int, fleet: str, speed: float, drone: bool = True,
                  autopilot: str = "ardupilot", mavlink_port: int | None = None,
-                 extra: dict[str, list[str]] | None = None) -> dict:
-    """Fill deploy/supervisord.conf.in for this run; returns what was started (stack.json)."""
+                 extra: dict[str, list[str]] | None = None, telemetry=None,
+                 viewer: list[str] | None = None, viewer_url: str | None = None) -> dict:
+    """Fill deploy/supervisord.conf.in for this run; returns what was started (stack.json).
+    ``telemetry``: a TelemetryPlan; ``viewer``: the Rerun viewer's command, started first."""
     endpoint = f"tcp/127.0.0.1:{port}"
-    services = stack_services(drone)
+    services = (("viewer",) if viewer else ()) + stack_services(drone)
     mavlink_port = (mavlink_port or free_udp_port()) if drone else None
     deploy = resources.files("skyherd.deploy")
     main_tpl = (deploy / "supervisord.conf.in").read_text()
@@ -94,12 +96,16 @@ def write_config(run: RunDir, scenario: str, port: int, fleet: str, speed: float
     (run.path / "logs").mkdir(parents=True, exist_ok=True)
     programs = []
     for priority, name in enumerate(services, start=1):
-        cmd = service_command(name, scenario, endpoint, fleet, speed, mavlink_port, autopilot, extra)
+        if name == "viewer":
+            cmd = viewer
+        else:
+            cmd = service_command(name, scenario, endpoint, fleet, speed, mavlink_port, autopilot, extra, telemetry)
         programs.append(prog_tpl.format(name=name, command=shlex.join(cmd).replace("%", "%%"),
                                         priority=priority * 10, run_dir=run.path))
     run.conf.write_text(main_tpl.format(run_dir=run.path, cwd=Path.cwd(), fleet=fleet, programs="\n".join(programs)))
     info = {"scenario": scenario, "endpoint": endpoint, "fleet": fleet, "speed": speed, "services": list(services),
-            "extra": extra or {},
+            "extra": extra or {}, "telemetry": telemetry.to_dict() if telemetry is not None else None,
+            "viewer": viewer_url,
             "mavlink": None if mavlink_port is None else f"udp 127.0.0.1:{mavlink_port} ({autopilot})"}
     run.stack.write_text(json.dumps(info, indent=2))
     return info
@@ -107,7 +113,8 @@ def write_config(run: RunDir, scenario: str, port: int, fleet: str, speed: float
 
 def up(scenario: str, run_dir: str = DEFAULT_RUN_DIR, port: int = DEFAULT_PORT, fleet: str = "default",
        speed: float = 1.0, foreground: bool = False, wait_s: float = 20.0, drone: bool = True,
-       autopilot: str = "ardupilot", extra: dict[str, list[str]] | None = None) -> dict:
+       autopilot: str = "ardupilot", extra: dict[str, list[str]] | None = None, telemetry=None,
+       viewer: list[str] | None = None, viewer_url: str | None = None) -> dict:
     """Start the stack under supervisord; returns the process table once all are RUNNING."""
     from skyherd.sim.scenario import load
 
@@ -119,7 +126,8 @@ def up(scenario: str, run_dir: str = DEFAULT_RUN_DIR, port: int = DEFAULT_PORT, 
     if not _port_free(port):
         raise StackError(f"tcp port {port} on 127.0.0.1 is already in use (another stack?); pass --port")
     run.path.mkdir(parents=True, exist_ok=True)
-    write_config(run, scenario, port, fleet, speed, drone, autopilot, extra=extra)
+    write_config(run, scenario, port, fleet, speed, drone, autopilot, extra=extra, telemetry=telemetry, viewer=viewer,
+                 viewer_url=viewer_url)
     cmd = [sys.executable, "-m", "supervisor.supervisord", "-c", str(run.conf)]
     if foreground:
         os.execv(sys.executable, cmd + ["-n"])  # Ctrl-C stops supervisord and, with it, every service
@@ -160,6 +168,18 @@ def wait_running(run: RunDir, wait_s: float) -> dict:
         time.sleep(0.2)
     states = ", ".join(f"{p['name']}={p['statename']}" for p in last) or "no answer from supervisord"
     raise StackError(f"the stack did not come up within {wait_s:.0f} s ({states}); logs in {run.path / 'logs'}")
+
+
+def recording_of(run_dir: str = DEFAULT_RUN_DIR) -> str | None:
+    """After ``down``: merge the services' telemetry files into the recording ``up --save``
+    asked for; its path, or None when nothing was to be saved."""
+    from .telemetry import TelemetryPlan
+
+    run = RunDir(Path(run_dir).resolve())
+    if not run.stack.is_file():
+        return None
+    plan = TelemetryPlan.from_dict(json.loads(run.stack.read_text()).get("telemetry"))
+    return plan.finish()
 
 
 def down(run_dir: str = DEFAULT_RUN_DIR, wait_s: float = 20.0) -> list[int]:
