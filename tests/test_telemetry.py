@@ -217,7 +217,8 @@ def test_up_web_serves_the_viewer_and_down_writes_the_recording(tmp_path):
             shot_reason = ""
             shot = tmp_path / "viewer.png"
             console = _screenshot(url, shot)
-            shutil.copy(shot, os.environ.get("SKYHERD_SCREENSHOT", str(shot)))  # to look at when it fails
+            if os.environ.get("SKYHERD_SCREENSHOT"):  # somewhere to look at it, when it fails
+                shutil.copy(shot, os.environ["SKYHERD_SCREENSHOT"])
             img = cv2.imread(str(shot))
             assert img is not None and img.shape[:2] == (1000, 1600)
             h, w = img.shape[:2]
