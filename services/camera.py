@@ -49,7 +49,8 @@ class SourceError(RuntimeError):
 class ProjectionSource:
     """The simulated camera: latest ground truth through the camera model, with faults."""
 
-    frame: np.ndarray | None = None  # no pixels here
+    pixels = False  # no frames to show
+    frame: np.ndarray | None = None
     markers = None
 
     def __init__(self, world: World, seed: int | None = None, report_motion: bool = False,
@@ -135,6 +136,8 @@ class RenderSource(ProjectionSource):
     """The simulated camera with pixels: the frame is rendered from the ground truth and the
     drone's pose, and the robots are whatever markers the detector finds in it."""
 
+    pixels = True
+
     def __init__(self, world: World, detector, renderer, **kw):
         super().__init__(world, **kw)
         self.detector = detector
@@ -178,6 +181,7 @@ class VideoSource:
     that stops is reopened once a second (counted); a file that ends is reported and, with
     ``loop``, rewound."""
 
+    pixels = True
     frame: np.ndarray | None = None
     markers = None
 
@@ -249,6 +253,7 @@ class ZenohImageSource:
     """Frames published on a Zenoh key as :class:`~skyherd.protocol.messages.Image`: each new
     one is decoded and detected once; a frame that does not decode is counted and skipped."""
 
+    pixels = True
     frame: np.ndarray | None = None
     markers = None
 
@@ -358,7 +363,7 @@ class CameraService:
         self._det = rt.publisher(rt.keys.detections, Detections)
         self._pose = None
         every = max(1, round(rate_hz / jpeg_rate_hz)) if jpeg_rate_hz > 0 else 0
-        self._jpeg = JpegStream(rt, every) if every and hasattr(source, "frame") else None
+        self._jpeg = JpegStream(rt, every) if every and getattr(source, "pixels", False) else None
         camera = self._camera_model()
         if camera is not None:
             rt.telemetry.submit(log_camera_model, camera.K, camera.width, camera.height)
