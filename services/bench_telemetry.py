@@ -1,8 +1,9 @@
 """``skyherd bench telemetry``: what Rerun telemetry costs the control processes.
 
 For N robots the whole stack runs as processes (static camera, 30 Hz, the latency benchmark's
-scenario), twice per round: telemetry off, and telemetry on (every service recording to an
-``.rrd``, the heaviest sink: everything is encoded and written). Over the same wall-clock
+scenario), three times per round: telemetry off; on, as a stack runs it (the recorder process
+logs the control stages from Zenoh, the other services log themselves, everything recorded to
+``.rrd``, the heaviest sink); and ``inline`` (the control processes log themselves too). Over the same wall-clock
 window the CPU time of each control process -- camera, controller, bridge -- is read from
 ``/proc/<pid>/task/*/schedstat`` (all its threads: the telemetry thread and Rerun's own
 included) and divided by the frames commanded. Threads that end within the window are missed:
@@ -52,43 +53,54 @@ def _measure(path: Path, n: int, plan: TelemetryPlan | None, seconds: float) -> 
             time.sleep(1.0)  # warm: imports done, first chunks written
             with mon._lock:
                 start = len(set(mon.obs.ack_seqs))
-            cpu0 = {s: _cpu_s(stack.procs[s].pid) for s in CONTROL}
+            watched = CONTROL + (("recorder",) if "recorder" in stack.procs else ())
+            cpu0 = {s: _cpu_s(stack.procs[s].pid) for s in watched}
             time.sleep(seconds)
-            cpu1 = {s: _cpu_s(stack.procs[s].pid) for s in CONTROL}
+            cpu1 = {s: _cpu_s(stack.procs[s].pid) for s in watched}
             with mon._lock:
                 frames = len(set(mon.obs.ack_seqs)) - start
         finally:
             rt.close()
-    return {s: (cpu1[s] - cpu0[s]) / max(frames, 1) * 1e6 for s in CONTROL} | {"frames": frames}
+    return {s: (cpu1[s] - cpu0[s]) / max(frames, 1) * 1e6 for s in watched} | {"frames": frames}
+
+
+MODES: tuple[str, ...] = ("off", "on", "inline")
 
 
 def bench_telemetry(sizes: tuple[int, ...] = SIZES, seconds: float = 8.0, rounds: int = 3,
                     progress: bool = False) -> list[dict]:
-    """Rows ``{robots, process, off_us, on_us, ratio}``: CPU microseconds per commanded frame."""
+    """Rows ``{robots, process, off_us, on_us, ratio, inline_us, inline_ratio}``: CPU microseconds
+    per commanded frame."""
     if not Path("/proc/self/stat").exists():
         raise SystemExit("skyherd bench telemetry: needs /proc (Linux) to read per-process CPU time")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for n in sizes:
             path = _scenario_file(n, Path(tmp))
-            runs: dict[str, list[dict]] = {"off": [], "on": []}
+            runs: dict[str, list[dict]] = {m: [] for m in MODES}
             for r in range(rounds):
-                for mode in (("off", "on") if r % 2 == 0 else ("on", "off")):  # drift hits both alike
+                order = MODES if r % 2 == 0 else MODES[::-1]  # drift hits every mode alike
+                for mode in order:
                     if progress:
                         print(f"bench telemetry: {n} robots, round {r + 1}/{rounds}, telemetry {mode} ...",
                               file=sys.stderr)
                     plan = None
-                    if mode == "on":
-                        save_dir = Path(tmp) / f"rrd{n}-{r}"
-                        plan = TelemetryPlan(save_dir=str(save_dir))
+                    if mode != "off":
+                        plan = TelemetryPlan(save_dir=str(Path(tmp) / f"rrd{n}-{r}-{mode}"), inline=mode == "inline")
                     runs[mode].append(_measure(path, n, plan, seconds))
-            for s in CONTROL + ("all",):
-                def per_frame(m: dict) -> float:
-                    return sum(m[p] for p in CONTROL) if s == "all" else m[s]
 
-                off = float(np.median([per_frame(m) for m in runs["off"]]))
-                on = float(np.median([per_frame(m) for m in runs["on"]]))
-                rows.append({"robots": n, "process": s if s != "all" else "camera+controller+bridge",
+            def med(mode: str, proc: str) -> float:
+                if proc == "all":
+                    return float(np.median([sum(m[p] for p in CONTROL) for m in runs[mode]]))
+                return float(np.median([m.get(proc, 0.0) for m in runs[mode]]))
+
+            for proc in CONTROL + ("all",):
+                off, on, inline = med("off", proc), med("on", proc), med("inline", proc)
+                rows.append({"robots": n, "process": proc if proc != "all" else "camera+controller+bridge",
                              "off_us": round(off, 1), "on_us": round(on, 1), "ratio": round(on / off, 3),
+                             "inline_us": round(inline, 1), "inline_ratio": round(inline / off, 3),
                              "frames": int(np.median([m["frames"] for m in runs["on"]]))})
+            rows.append({"robots": n, "process": "recorder (its own CPU)", "off_us": 0.0,
+                         "on_us": round(med("on", "recorder"), 1), "ratio": float("nan"), "inline_us": 0.0,
+                         "inline_ratio": float("nan"), "frames": int(np.median([m["frames"] for m in runs["on"]]))})
     return rows

@@ -146,10 +146,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from .bench_telemetry import bench_telemetry
 
         rows = bench_telemetry(progress=not args.json and sys.stderr.isatty())
-        title = ("CPU per commanded frame of the control processes (all threads), Rerun telemetry off vs on "
-                 "(recording to .rrd); same run, alternating")
+        title = ("CPU per commanded frame of the control processes (all threads): Rerun telemetry off, on (the "
+                 "recorder logs the control stages), inline (they log themselves); recording to .rrd; same run")
         cols = [("robots", "d"), ("process", "s"), ("off_us", ".0f"), ("on_us", ".0f"), ("ratio", ".3f"),
-                ("frames", "d")]
+                ("inline_us", ".0f"), ("inline_ratio", ".3f"), ("frames", "d")]
     elif args.what == "vision":
         from .bench_vision import bench_vision
 
@@ -405,7 +405,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("scenarios", help="list the built-in scenarios")
     p.set_defaults(func=_cmd_scenarios)
 
-    from . import bridge, camera, controller, fleet, router
+    from . import bridge, camera, controller, fleet, recorder, router
 
     from skyherd.sim import mavlink_vehicle
 
@@ -414,7 +414,8 @@ def build_parser() -> argparse.ArgumentParser:
     for mod, text in ((router, "the embedded Zenoh router"), (fleet, "the simulated robots"),
                       (drone, "the MAVLink adapter flying the camera drone"),
                       (camera, "frames in, detections out"), (controller, "detections in, command batches out"),
-                      (bridge, "command batches in, per-robot velocities out: limits, watchdog, e-stop")):
+                      (bridge, "command batches in, per-robot velocities out: limits, watchdog, e-stop"),
+                      (recorder, "logs the control stages into the Rerun recording, from Zenoh")):
         name = mod.__name__.rsplit(".", 1)[-1]
         p = sub.add_parser(name, help=f"run one service: {text}", description=mod.__doc__.splitlines()[0])
         mod.build_parser(p)

@@ -26,9 +26,9 @@ DRONE_SERVICES: tuple[str, ...] = ("vehicle", "drone")  # the simulated autopilo
 ZENOH_LESS: frozenset[str] = frozenset({"vehicle", "viewer"})  # MAVLink only, like a real autopilot; Rerun
 
 
-def stack_services(drone: bool) -> tuple[str, ...]:
-    """The processes of a stack, in start order."""
-    return SERVICES[:1] + (DRONE_SERVICES if drone else ()) + SERVICES[1:]
+def stack_services(drone: bool, recorder: bool = False) -> tuple[str, ...]:
+    """The processes of a stack, in start order (the recorder before anything it records)."""
+    return SERVICES[:1] + (("recorder",) if recorder else ()) + (DRONE_SERVICES if drone else ()) + SERVICES[1:]
 
 
 def free_port() -> int:
@@ -128,6 +128,10 @@ class ThreadStack:
     def start(self) -> "ThreadStack":
         w, sc = self.world, self.scenario
         self._spawn("router", lambda rt: None)
+        if self.telemetry is not None and self.telemetry.recorder:
+            from .recorder import RecorderService
+
+            self._spawn("recorder", lambda rt: RecorderService(rt, w))
         self._spawn("bridge", lambda rt: BridgeService(rt, list(range(w.n)), sc.controller.v_max_mps,
                                                         sc.controller.omega_max_rps, self.bridge_timeout_s))
         self._spawn("controller", lambda rt: ControllerService.from_world(rt, w, self.avoidance, self.target))
@@ -150,7 +154,7 @@ class ThreadStack:
             slot.thread.join(timeout_s)
 
     def close(self) -> None:
-        for name in ("camera", "controller", "drone", "vehicle", "fleet", "bridge", "router"):
+        for name in ("camera", "controller", "drone", "vehicle", "fleet", "bridge", "recorder", "router"):
             self.stop(name)
 
     def __enter__(self) -> "ThreadStack":
@@ -198,7 +202,7 @@ class ProcessStack:
         self.endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
         self.extra = extra or {}
         self.log_dir = log_dir
-        self.services = stack_services(drone)
+        self.services = stack_services(drone, telemetry is not None and telemetry.recorder)
         self.mavlink_port = free_udp_port() if drone else None
         self.autopilot = autopilot
         self.telemetry = telemetry

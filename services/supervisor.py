@@ -88,7 +88,7 @@ def write_config(run: RunDir, scenario: str, port: int, fleet: str, speed: float
     """Fill deploy/supervisord.conf.in for this run; returns what was started (stack.json).
     ``telemetry``: a TelemetryPlan; ``viewer``: the Rerun viewer's command, started first."""
     endpoint = f"tcp/127.0.0.1:{port}"
-    services = (("viewer",) if viewer else ()) + stack_services(drone)
+    services = (("viewer",) if viewer else ()) + stack_services(drone, telemetry is not None and telemetry.recorder)
     mavlink_port = (mavlink_port or free_udp_port()) if drone else None
     deploy = resources.files("skyherd.deploy")
     main_tpl = (deploy / "supervisord.conf.in").read_text()

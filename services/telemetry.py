@@ -44,6 +44,8 @@ log = logging.getLogger("skyherd.telemetry")
 APP_ID: Final = "skyherd"
 RECORDING_ENV: Final = "SKYHERD_RECORDING_ID"
 GRPC_PORT: Final = 9876  # Rerun's default gRPC proxy port
+# In a stack these do not log themselves: the recorder logs what they publish (services/recorder.py).
+CONTROL_SERVICES: Final = ("camera", "controller", "bridge")
 WEB_PORT: Final = 9090  # Rerun's default web viewer port
 QUEUE_SIZE: Final = 1024
 FLUSH_S: Final = 2.0  # rows go out in columns this often: what a live viewer lags by
@@ -344,7 +346,8 @@ def log_controller(out: Rows, seq: int, t: float, hd, pairwise: np.ndarray | Non
                    colors=_colours(ids[ok]), radii=0.004)
 
 
-def log_series_names(out: Rows, ids: list[int]) -> None:
+def log_series_names(out: Rows, ids: list[int],
+                     latency_names: tuple[str, str] = ("capture -> controller", "controller compute")) -> None:
     """Static: one named series per robot, and the four H^d entries named."""
     import rerun as rr
 
@@ -361,8 +364,7 @@ def log_series_names(out: Rows, ids: list[int]) -> None:
     out.rec.log("homography/pairwise", rr.SeriesLines(widths=[0.5] * (4 * pairs), colors=entry_colours,
                                                       names=[f"{e} pair {k}" for e in ("h11", "h12", "h13", "h23")
                                                              for k in range(pairs)]), static=True)
-    out.rec.log("latency/controller", rr.SeriesLines(names=["capture -> controller", "controller compute"]),
-                static=True)
+    out.rec.log("latency/controller", rr.SeriesLines(names=list(latency_names)), static=True)
 
 
 def log_ack(out: Rows, ack) -> None:
@@ -429,18 +431,27 @@ class TelemetryPlan:
     process means a crashed process still leaves everything it logged)."""
 
     def __init__(self, recording_id: str | None = None, connect: str | None = None, save_to: str | None = None,
-                 save_dir: str | None = None):
+                 save_dir: str | None = None, inline: bool = False):
         self.recording_id = recording_id or new_recording_id()
         self.connect = connect
         self.save_to = save_to
         self.save_dir = save_dir
+        self.inline = inline  # the control processes log themselves instead of the recorder
+
+    @property
+    def recorder(self) -> bool:
+        """Whether the stack runs the recorder for the control processes."""
+        return self.enabled and not self.inline
+
+    def logs_itself(self, service: str) -> bool:
+        return self.enabled and (self.inline or service not in CONTROL_SERVICES)
 
     @property
     def enabled(self) -> bool:
         return bool(self.connect or self.save_dir)
 
     def service_flags(self, service: str) -> list[str]:
-        if not self.enabled:
+        if not self.logs_itself(service):
             return []
         flags = ["--recording-id", self.recording_id]
         if self.connect:
@@ -451,12 +462,14 @@ class TelemetryPlan:
 
     def telemetry(self, service: str) -> Telemetry:
         """The same, for a service running as a thread of this process."""
+        if not self.logs_itself(service):
+            return Telemetry(service)  # disabled
         save = os.path.join(self.save_dir, f"{service}.rrd") if self.save_dir else None
         return Telemetry(service, self.connect, save, self.recording_id)
 
     def to_dict(self) -> dict:
         return {"recording_id": self.recording_id, "connect": self.connect, "save_to": self.save_to,
-                "save_dir": self.save_dir}
+                "save_dir": self.save_dir, "inline": self.inline}
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "TelemetryPlan":

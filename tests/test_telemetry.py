@@ -60,8 +60,8 @@ def recording(tmp_path_factory):
         rt.close()
         stack.close()
     path = plan.finish()
-    assert sorted(os.listdir(tmp / "parts")) == [f"{s}.rrd" for s in
-                                                ("bridge", "camera", "controller", "drone", "fleet", "router")]
+    # The control processes do not touch Rerun: the recorder logs what they publish.
+    assert sorted(os.listdir(tmp / "parts")) == [f"{s}.rrd" for s in ("drone", "fleet", "recorder", "router")]
     return path, plan
 
 
@@ -135,7 +135,9 @@ def test_a_vanished_viewer_never_stops_the_control_loop():
     hub = subprocess.Popen(rerun_command("--serve-grpc", "--bind", "127.0.0.1", "--port", str(port)),
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=dict(os.environ, RERUN_ANALYTICS="0"))
     time.sleep(1.0)
-    stack = ThreadStack(load("fig5"), speed=SPEED, telemetry=TelemetryPlan(connect=proxy_url(port))).start()
+    # inline: every service logs itself straight to the proxy, the harder case for the loop.
+    plan = TelemetryPlan(connect=proxy_url(port), inline=True)
+    stack = ThreadStack(load("fig5"), speed=SPEED, telemetry=plan).start()
     rt, mon = observe(stack.endpoint, stack.fleet, stack.world.target_shape_m)
     try:
         assert mon.wait_for(lambda o: len(o.ack_seqs) > 30, timeout_s=15)
@@ -152,6 +154,23 @@ def test_a_vanished_viewer_never_stops_the_control_loop():
         stack.close()
         if hub.poll() is None:
             hub.kill()
+
+
+def test_inline_logging_records_the_same_stages(tmp_path):
+    """``inline``: the control processes log themselves (as a service run by hand does)."""
+    plan = TelemetryPlan(save_dir=str(tmp_path / "parts"), save_to=str(tmp_path / "run.rrd"), inline=True)
+    stack = ThreadStack(load("fig5"), speed=SPEED, source="render", jpeg_rate_hz=5.0, telemetry=plan).start()
+    rt, mon = observe(stack.endpoint, stack.fleet, stack.world.target_shape_m)
+    try:
+        assert mon.wait_for(lambda o: len(o.ack_seqs) > 60, timeout_s=20)
+    finally:
+        rt.close()
+        stack.close()
+    assert "recorder" not in stack.running and {"camera.rrd", "controller.rrd", "bridge.rrd"} <= set(
+        os.listdir(tmp_path / "parts"))
+    _, rows = read_recording(plan.finish())
+    assert {"/camera/image", "/camera/calibrated/detections", "/homography/hd", "/control/v",
+            "/latency/capture_to_bridge_ms", "/health/controller"} <= set(rows)
 
 
 def test_native_viewer_needs_a_display(monkeypatch):

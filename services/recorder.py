@@ -1,0 +1,121 @@
+"""``skyherd recorder``: logs the control stages into the stack's Rerun recording, from Zenoh.
+
+The camera, the controller and the bridge already publish everything telemetry wants --
+``Detections``, JPEG ``Image`` frames, ``ControllerTelemetry`` with the ``CommandBatch`` it
+belongs to, ``CommandAck``, ``ServiceHealth`` -- so this process subscribes to those and logs
+them for them, with the same loggers (:mod:`.telemetry`) and into the same recording. Rerun then
+costs the control processes nothing; the fleet, the drone adapter and the router log their own
+stages directly. (``skyherd <service> --rerun-connect/--rerun-save`` still logs inline, for a
+service run by hand.)
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+import time
+
+import numpy as np
+
+from skyherd.protocol.keys import Keys
+from skyherd.protocol.messages import CommandAck, CommandBatch, ControllerTelemetry, Detections, Image, ServiceHealth
+from skyherd.sim.scenario import World, load
+
+from .runtime import Runtime, add_common_args, serve, setup_logging, zenoh_config
+from .telemetry import (CONTROL_SERVICES, Telemetry, log_ack, log_camera_model, log_controller, log_detections,
+                        log_health, log_image, log_series_names)
+
+PENDING_MAX: int = 64  # command batches kept waiting for their frame's controller telemetry
+
+
+class RecorderService:
+    name = "recorder"
+
+    def __init__(self, rt: Runtime, world: World):
+        self.rt = rt
+        tel = rt.telemetry
+        intr = world.intrinsics
+        tel.submit(log_camera_model, intr.K, intr.width, intr.height)
+        self._named: tuple | None = None
+        self._batches: dict[int, CommandBatch] = {}
+        self._lock = threading.Lock()
+        rt.subscribe(rt.keys.detections, Detections, self.on_detections)
+        rt.subscribe(rt.keys.camera_image, Image, lambda m, _k: tel.submit(log_image, m))
+        rt.subscribe(rt.keys.commands, CommandBatch, self.on_batch)
+        rt.subscribe(rt.keys.controller_telemetry, ControllerTelemetry, self.on_controller)
+        rt.subscribe(rt.keys.acks, CommandAck, self.on_ack)
+        rt.subscribe(rt.keys.status_all, ServiceHealth, self.on_health)
+
+    def on_detections(self, det: Detections, _key: str) -> None:
+        if self.rt.telemetry.wants(det.header.seq):
+            self.rt.telemetry.submit(log_detections, det)
+
+    def on_batch(self, batch: CommandBatch, _key: str) -> None:
+        if not self.rt.telemetry.wants(batch.header.seq):
+            return
+        with self._lock:
+            self._batches[batch.header.seq] = batch
+            while len(self._batches) > PENDING_MAX:
+                self._batches.pop(min(self._batches))
+
+    def on_controller(self, tel: ControllerTelemetry, _key: str) -> None:
+        """The controller publishes the batch, then the telemetry of the same frame."""
+        seq = tel.header.seq
+        if not self.rt.telemetry.wants(seq):
+            return
+        with self._lock:
+            batch = self._batches.pop(seq, None)
+        if batch is None:
+            self.rt.counters["unpaired_telemetry"] += 1
+            return
+        ids = tuple(batch.ids)
+        if ids != self._named:  # a new fleet or target: name the series once
+            self._named = ids
+            self.rt.telemetry.submit(log_series_names, list(ids), ("capture -> recorder", "compute: camera + controller"))
+        pairwise = np.asarray(tel.pairwise, dtype=float).reshape(-1, 4) if tel.pairwise else None
+        goals = np.column_stack([tel.goals_x, tel.goals_y])
+        # Seen from here: capture -> this process (the controller's arrival plus one hop), and
+        # the compute the frame has accumulated (detection + controller).
+        arrival_ms = (time.time_ns() - tel.header.stamp_ns) * 1e-6
+        self.rt.telemetry.submit(log_controller, seq, tel.header.frame_time_s, tel.hd, pairwise, np.asarray(batch.ids),
+                                 np.asarray(batch.v), np.asarray(batch.omega), goals, arrival_ms,
+                                 tel.header.compute_ns * 1e-6)
+
+    def on_ack(self, ack: CommandAck, _key: str) -> None:
+        if self.rt.telemetry.wants(ack.header.seq):
+            self.rt.telemetry.submit(log_ack, ack)
+
+    def on_health(self, health: ServiceHealth, _key: str) -> None:
+        if health.service in CONTROL_SERVICES:  # the others log their own
+            self.rt.telemetry.submit(log_health, health)
+
+    def run(self, stop: threading.Event) -> None:
+        stop.wait()
+
+
+def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    parser = parser or argparse.ArgumentParser(prog="skyherd recorder", description=__doc__.splitlines()[0])
+    add_common_args(parser)
+    return parser
+
+
+def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) -> int:
+    args = args or build_parser().parse_args(argv)
+    setup_logging(args.log_level)
+    world = World.from_scenario(load(args.scenario))
+    if not (args.rerun_connect or args.rerun_save):
+        print("skyherd recorder: nothing to record to: give --rerun-connect URL and/or --rerun-save FILE.rrd",
+              file=sys.stderr)
+        return 2
+
+    def run(stop: threading.Event) -> None:
+        telemetry = Telemetry.from_args("recorder", args)
+        with Runtime("recorder", Keys(args.fleet), zenoh_config(args), telemetry=telemetry) as rt:
+            RecorderService(rt, world).run(stop)
+
+    return serve(run)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
