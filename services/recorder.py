@@ -32,11 +32,15 @@ PENDING_MAX: int = 64  # command batches kept waiting for their frame's controll
 class RecorderService:
     name = "recorder"
 
-    def __init__(self, rt: Runtime, world: World):
+    def __init__(self, rt: Runtime, world: World, camera=None):
+        """``camera``: the camera's CameraModel, to draw overlays with (default: the scenario's)."""
         self.rt = rt
         tel = rt.telemetry
-        intr = world.intrinsics
-        tel.submit(log_camera_model, intr.K, intr.width, intr.height)
+        if camera is None:
+            intr = world.intrinsics
+            tel.submit(log_camera_model, intr.K, intr.width, intr.height)
+        else:
+            tel.submit(log_camera_model, camera.K, camera.width, camera.height)
         self._named: tuple | None = None
         self._batches: dict[int, CommandBatch] = {}
         self._lock = threading.Lock()
@@ -97,6 +101,8 @@ class RecorderService:
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
     parser = parser or argparse.ArgumentParser(prog="skyherd recorder", description=__doc__.splitlines()[0])
     add_common_args(parser)
+    parser.add_argument("--camera-file", default=None, metavar="CAMERA.yaml",
+                        help="the camera's intrinsics, to draw overlays on its frames (default: the scenario's camera)")
     return parser
 
 
@@ -104,6 +110,15 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
     args = args or build_parser().parse_args(argv)
     setup_logging(args.log_level)
     world = World.from_scenario(load(args.scenario))
+    camera = None
+    if args.camera_file:
+        from .vision import CameraFileError, CameraModel
+
+        try:
+            camera = CameraModel.load(args.camera_file)
+        except CameraFileError as exc:
+            print(f"skyherd recorder: {exc}", file=sys.stderr)
+            return 2
     if not (args.rerun_connect or args.rerun_save):
         print("skyherd recorder: nothing to record to: give --rerun-connect URL and/or --rerun-save FILE.rrd",
               file=sys.stderr)
@@ -112,7 +127,7 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
     def run(stop: threading.Event) -> None:
         telemetry = Telemetry.from_args("recorder", args)
         with Runtime("recorder", Keys(args.fleet), zenoh_config(args), telemetry=telemetry) as rt:
-            RecorderService(rt, world).run(stop)
+            RecorderService(rt, world, camera).run(stop)
 
     return serve(run)
 
