@@ -40,6 +40,7 @@ bench: $(STAMP)
 	$(BIN)/skyherd bench controller
 	$(BIN)/skyherd bench codec
 	$(BIN)/skyherd bench vision
+	$(BIN)/skyherd bench telemetry
 	$(BIN)/skyherd bench latency
 
 clean:
