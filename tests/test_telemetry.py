@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -132,8 +133,18 @@ def test_a_full_queue_drops_and_counts_and_never_blocks(tmp_path):
 
 def test_a_vanished_viewer_never_stops_the_control_loop():
     port = free_port()
+    # `python -m rerun` runs the real binary as a child: a session of its own, killed as a group.
     hub = subprocess.Popen(rerun_command("--serve-grpc", "--bind", "127.0.0.1", "--port", str(port)),
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=dict(os.environ, RERUN_ANALYTICS="0"))
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+                           env=dict(os.environ, RERUN_ANALYTICS="0"))
+
+    def kill_hub() -> None:
+        try:
+            os.killpg(hub.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        hub.wait()
+
     time.sleep(1.0)
     # inline: every service logs itself straight to the proxy, the harder case for the loop.
     plan = TelemetryPlan(connect=proxy_url(port), inline=True)
@@ -141,8 +152,7 @@ def test_a_vanished_viewer_never_stops_the_control_loop():
     rt, mon = observe(stack.endpoint, stack.fleet, stack.world.target_shape_m)
     try:
         assert mon.wait_for(lambda o: len(o.ack_seqs) > 30, timeout_s=15)
-        hub.kill()  # the viewer goes away mid-run
-        hub.wait()
+        kill_hub()  # the viewer goes away mid-run
         killed_at = len(mon.obs.ack_seqs)
         tol = stack.scenario.metrics.tolerance_m
         assert mon.wait_for(lambda o: o.error and o.error[-1] < tol and o.sim_t[-1] > 10, timeout_s=30)
@@ -152,8 +162,7 @@ def test_a_vanished_viewer_never_stops_the_control_loop():
     finally:
         rt.close()
         stack.close()
-        if hub.poll() is None:
-            hub.kill()
+        kill_hub()
 
 
 def test_inline_logging_records_the_same_stages(tmp_path):
