@@ -26,7 +26,7 @@ from .runtime import Runtime, add_common_args, serve, setup_logging, zenoh_confi
 from .telemetry import (CONTROL_SERVICES, Telemetry, log_ack, log_camera_model, log_controller, log_detections,
                         log_health, log_image, log_series_names)
 
-PENDING_MAX: int = 64  # command batches kept waiting for their frame's controller telemetry
+PENDING_MAX: int = 64  # half-frames (a batch or its telemetry) kept waiting for the other half
 
 
 class RecorderService:
@@ -42,7 +42,8 @@ class RecorderService:
         else:
             tel.submit(log_camera_model, camera.K, camera.width, camera.height)
         self._named: tuple | None = None
-        self._batches: dict[int, CommandBatch] = {}
+        self._batches: dict[int, CommandBatch] = {}  # halves of a frame waiting for the other
+        self._tels: dict[int, ControllerTelemetry] = {}
         self._lock = threading.Lock()
         rt.subscribe(rt.keys.detections, Detections, self.on_detections)
         rt.subscribe(rt.keys.camera_image, Image, lambda m, _k: tel.submit(log_image, m))
@@ -56,23 +57,37 @@ class RecorderService:
             self.rt.telemetry.submit(log_detections, det)
 
     def on_batch(self, batch: CommandBatch, _key: str) -> None:
-        if not self.rt.telemetry.wants(batch.header.seq):
-            return
-        with self._lock:
-            self._batches[batch.header.seq] = batch
-            while len(self._batches) > PENDING_MAX:
-                self._batches.pop(min(self._batches))
+        if self.rt.telemetry.wants(batch.header.seq):
+            self._pair(batch.header.seq, batch=batch)
 
     def on_controller(self, tel: ControllerTelemetry, _key: str) -> None:
-        """The controller publishes the batch, then the telemetry of the same frame."""
-        seq = tel.header.seq
-        if not self.rt.telemetry.wants(seq):
-            return
+        if self.rt.telemetry.wants(tel.header.seq):
+            self._pair(tel.header.seq, tel=tel)
+
+    def _pair(self, seq: int, batch: CommandBatch | None = None, tel: ControllerTelemetry | None = None) -> None:
+        """The controller publishes a frame's batch, then its telemetry, on two keys whose
+        callbacks may run in either order here: log once both halves are in."""
         with self._lock:
-            batch = self._batches.pop(seq, None)
-        if batch is None:
+            if batch is not None:
+                tel = self._tels.pop(seq, None)
+                if tel is None:
+                    self._keep(self._batches, seq, batch)
+                    return
+            else:
+                batch = self._batches.pop(seq, None)
+                if batch is None:
+                    self._keep(self._tels, seq, tel)
+                    return
+        self._log_controller(tel, batch)
+
+    def _keep(self, pending: dict, seq: int, msg) -> None:
+        pending[seq] = msg
+        while len(pending) > PENDING_MAX:
+            pending.pop(min(pending))
             self.rt.counters["unpaired_telemetry"] += 1
-            return
+
+    def _log_controller(self, tel: ControllerTelemetry, batch: CommandBatch) -> None:
+        seq = tel.header.seq
         ids = tuple(batch.ids)
         if ids != self._named:  # a new fleet or target: name the series once
             self._named = ids

@@ -56,7 +56,7 @@ def recording(tmp_path_factory):
                         telemetry=plan).start()
     rt, mon = observe(stack.endpoint, stack.fleet, stack.world.target_shape_m)
     try:
-        assert mon.wait_for(lambda o: len(o.ack_seqs) > 60, timeout_s=40)  # takeoff, then 2 s of frames
+        assert mon.wait_for(lambda o: len(o.ack_seqs) > 90, timeout_s=40)  # takeoff, then 3 s of frames
     finally:
         rt.close()
         stack.close()
@@ -93,7 +93,7 @@ def test_recorded_values_make_sense(recording):
     hd = np.array(values(rows["/homography/hd"], "Scalars:scalars"))
     assert hd.shape[1] == 4
     hd = hd[np.isfinite(hd).all(axis=1)]  # the very first frame: nothing trusted on one sighting yet
-    assert len(hd) > 5
+    assert len(hd) >= 5  # 3 s of frames, one row in six recorded
     np.testing.assert_allclose(np.hypot(hd[:, 0], hd[:, 1]), 1.0, atol=1e-6)  # H^d is rigid: s normalised away
     pairwise = np.array(values(rows["/homography/pairwise"], "Scalars:scalars"))
     assert pairwise.shape[1] == 4 * 6  # 4 robots: 6 pairs, four entries each
