@@ -101,6 +101,6 @@ def bench_telemetry(sizes: tuple[int, ...] = SIZES, seconds: float = 8.0, rounds
                              "inline_us": round(inline, 1), "inline_ratio": round(inline / off, 3),
                              "frames": int(np.median([m["frames"] for m in runs["on"]]))})
             rows.append({"robots": n, "process": "recorder (its own CPU)", "off_us": 0.0,
-                         "on_us": round(med("on", "recorder"), 1), "ratio": float("nan"), "inline_us": 0.0,
-                         "inline_ratio": float("nan"), "frames": int(np.median([m["frames"] for m in runs["on"]]))})
+                         "on_us": round(med("on", "recorder"), 1), "ratio": None, "inline_us": 0.0,
+                         "inline_ratio": None, "frames": int(np.median([m["frames"] for m in runs["on"]]))})
     return rows

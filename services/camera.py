@@ -125,11 +125,18 @@ class ProjectionSource:
         return det
 
 
-def markers_to_detections(markers, seq: int, stamp_ns: int, frame_time_s: float, height_m: float,
-                          motion=None) -> Detections:
-    return Detections(header=FrameHeader(seq=seq, stamp_ns=stamp_ns, frame_time_s=frame_time_s), height_m=height_m,
-                      ids=markers.ids.tolist(), x=markers.points[:, 0].tolist(), y=markers.points[:, 1].tolist(),
-                      heading=markers.heading.tolist(), frame_motion=motion)
+def detect_frame(source, frame: np.ndarray, seq: int, stamp_ns: int, frame_time_s: float, height_m: float,
+                 motion=None) -> Detections:
+    """A pixel source's common last step: keep the frame (for JPEG telemetry), find the markers,
+    and turn them into the frame's Detections, the detector's time as its compute."""
+    source.frame = frame
+    t0 = time.perf_counter_ns()
+    m = source.markers = source.detector.detect(frame)
+    det = Detections(header=FrameHeader(seq=seq, stamp_ns=stamp_ns, frame_time_s=frame_time_s), height_m=height_m,
+                     ids=m.ids.tolist(), x=m.points[:, 0].tolist(), y=m.points[:, 1].tolist(),
+                     heading=m.heading.tolist(), frame_motion=motion)
+    det.header.compute_ns = time.perf_counter_ns() - t0
+    return det
 
 
 class RenderSource(ProjectionSource):
@@ -149,13 +156,9 @@ class RenderSource(ProjectionSource):
             return None
         truth, cam = scene
         pose = np.column_stack([truth.x, truth.y, truth.phi])
-        self.frame = self.renderer.render(pose, cam, truth.sim_time_s)
+        frame = self.renderer.render(pose, cam, truth.sim_time_s)  # the exposure: not the detector's work
         stamp = time.time_ns()  # the frame exists now: a real camera's capture stamp
-        t0 = time.perf_counter_ns()  # the camera's exposure is not the detector's work
-        self.markers = self.detector.detect(self.frame)
-        det = markers_to_detections(self.markers, seq, stamp, truth.sim_time_s, cam.height, self._motion(cam))
-        det.header.compute_ns = time.perf_counter_ns() - t0
-        return det
+        return detect_frame(self, frame, seq, stamp, truth.sim_time_s, cam.height, self._motion(cam))
 
 
 class HeightFromDrone:
@@ -202,6 +205,7 @@ class VideoSource:
         self.waiting_for = "frames"
         self.lost = False
         self.reopens = 0
+        self.mismatched = 0  # frames of another size than the camera file's
         self._cap = self._open()
         self._t0 = time.monotonic()
         self._next_reopen = 0.0
@@ -235,18 +239,13 @@ class VideoSource:
             # Wrong calibration for these frames: detecting anyway would give wrong geometry.
             self.waiting_for = (f"frames the camera file describes ({cam.width}x{cam.height}); {self.spec} gives "
                                 f"{frame.shape[1]}x{frame.shape[0]}")
-            self.mismatched = getattr(self, "mismatched", 0) + 1
+            self.mismatched += 1
             return None
         height_m = self.heights.height()
         if height_m is None:
             self.waiting_for = "the camera height (a drone pose, or --height-m)"
             return None
-        self.frame = frame
-        t0 = time.perf_counter_ns()
-        self.markers = self.detector.detect(frame)
-        det = markers_to_detections(self.markers, seq, stamp, time.monotonic() - self._t0, height_m)
-        det.header.compute_ns = time.perf_counter_ns() - t0
-        return det
+        return detect_frame(self, frame, seq, stamp, time.monotonic() - self._t0, height_m)
 
 
 class ZenohImageSource:
@@ -292,12 +291,7 @@ class ZenohImageSource:
         if height_m is None:
             self.waiting_for = "the camera height (in the image message, a drone pose, or --height-m)"
             return None
-        self.frame = frame
-        t0 = time.perf_counter_ns()
-        self.markers = self.detector.detect(frame)
-        det = markers_to_detections(self.markers, seq, img.header.stamp_ns, img.header.frame_time_s, height_m)
-        det.header.compute_ns = time.perf_counter_ns() - t0
-        return det
+        return detect_frame(self, frame, seq, img.header.stamp_ns, img.header.frame_time_s, height_m)
 
 
 class JpegStream:

@@ -171,7 +171,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     print(title)
     print(" ".join(f"{name:>14}" for name, _ in cols))
     for r in rows:
-        print(" ".join(f"{r[name]:>14{fmt}}" for name, fmt in cols))
+        print(" ".join(f"{r[name]:>14{fmt}}" if r[name] is not None else f"{'-':>14}" for name, fmt in cols))
     return 0
 
 

@@ -111,7 +111,7 @@ class ControllerService:
 
     def on_detections(self, det: Detections, key: str) -> None:
         t0 = self.rt.arrived_ns()
-        arrival_wall_ns = time.time_ns()
+        arrival_wall_ns = time.time_ns() if self.rt.telemetry.enabled else 0  # for inline telemetry only
         with self._lock:  # one frame at a time, in order
             seq = det.header.seq
             if seq <= self._last_seq:

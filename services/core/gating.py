@@ -86,8 +86,8 @@ class DetectionGate:
         n = self.n
         z = np.ascontiguousarray(points, dtype=np.float64).view(np.complex128).reshape(n)
         h = None if heading is None else np.asarray(heading, dtype=np.float64)
-        none = np.zeros(n, dtype=bool)
         if not p.enabled:
+            none = np.zeros(n, dtype=bool)
             return GateResult(np.asarray(points, dtype=float), h, none, none, none, None)
         self._age += dt
         fast = self._steady(z, h, height_m, dt)
