@@ -126,7 +126,39 @@ def _format_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
+def _cmd_bench_formation(args: argparse.Namespace) -> int:
+    from skyherd.sim import suite
+
+    from .bench_formation import bench_formation, format_rows, format_summary, summarise
+
+    def pick(value, allowed, what):
+        chosen = tuple(allowed) if value is None else tuple(x.strip() for x in value.split(","))
+        bad = [x for x in chosen if x not in allowed]
+        if bad:
+            raise SystemExit(f"skyherd bench formation: unknown {what} {', '.join(bad)}; expected {', '.join(allowed)}")
+        return chosen
+
+    cases = suite.cases(names=pick(args.cases, suite.CASES, "case"), scales=pick(args.scales, suite.SCALES, "scale"),
+                        cameras=pick(args.cameras, suite.CAMERAS, "camera"),
+                        faults={"both": (False, True), "on": (True,), "off": (False,)}[args.faults],
+                        seeds=tuple(range(args.seeds)))
+    methods = pick(args.methods, ("cbf", "gyroscopic"), "method")
+    rows = bench_formation(cases, methods, assignment=args.assignment, progress=not args.json and sys.stderr.isatty())
+    summary = summarise(rows)
+    if args.json:
+        print(json.dumps({"rows": rows, "summary": summary}))
+        return 0
+    print("formation suite: converged_s / limit_s (straight-line time of the farthest robot under the best rigid "
+          "placement, at v_max); min/safe = closest centres over the safety radius")
+    print(format_rows(rows))
+    print()
+    print(format_summary(summary))
+    return 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
+    if args.what == "formation":
+        return _cmd_bench_formation(args)
     if args.what == "controller":
         from .bench import bench_controller
 
@@ -388,11 +420,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_simulate)
 
     p = sub.add_parser("bench", help="benchmarks")
-    p.add_argument("what", choices=["controller", "latency", "codec", "vision", "telemetry"],
+    p.add_argument("what", choices=["controller", "latency", "codec", "vision", "telemetry", "formation"],
                    help="controller: one tick vs OpenCV's estimator; latency: end to end through the processes vs "
                         "raw Zenoh; codec: the wire encoding; vision: marker detection vs the bare ArUco detector; "
-                        "telemetry: the control processes' CPU with Rerun telemetry on vs off")
+                        "telemetry: the control processes' CPU with Rerun telemetry on vs off; formation: the "
+                        "crowded/crossing suite, one row per case x method")
     p.add_argument("--json", action="store_true", help="print a JSON list of rows")
+    g = p.add_argument_group("formation suite")
+    g.add_argument("--cases", help="comma-separated cases (default: all)")
+    g.add_argument("--scales", help="lab,paper (default: both)")
+    g.add_argument("--cameras", help="static,circle,spiral (default: all)")
+    g.add_argument("--faults", choices=["both", "on", "off"], default="both", help="detector faults (default: both)")
+    g.add_argument("--seeds", type=int, default=1, help="seeds 0..N-1 per case (default 1)")
+    g.add_argument("--methods", help="cbf,gyroscopic (default: both)")
+    g.add_argument("--assignment", action="store_true", help="also run cbf with [target] assignment = optimal")
     p.set_defaults(func=_cmd_bench)
 
     from . import target

@@ -15,11 +15,14 @@ import numpy as np
 from skyherd.sim.camera import CameraPose, project
 from skyherd.sim.detection import detect, frame_dropped
 from skyherd.sim.kinematics import pairwise_min_distance, step_unicycle
+from skyherd.sim.metrics import (omega_sign_flips_per_min, settled_path_m, time_limit_assigned_s, time_limit_s,
+                                 wheel_infeasible_fraction)
 from skyherd.sim.scenario import Scenario, World
 
 from .core.avoidance import AvoidanceParams
 from .core.control import Gains
-from .core.formation import ControllerParams, FormationController, Hold
+from .core.formation import ControllerParams, DeadlockParams, FormationController, Hold
+from .core.safety import Limits, SafetyParams
 from .core.gating import DetectionGate, GateParams
 from .core.homography import as_complex, as_real, fit_similarity_c, pairwise_homographies, rigid_alignment_rms
 
@@ -31,16 +34,23 @@ WATCHDOG_S: float = 0.2
 
 def gate_params(sc: Scenario) -> GateParams:
     """The outlier gate's parameters: robots move at most the controller's speed limit."""
-    return GateParams(enabled=sc.controller.reject_outliers, v_max=sc.controller.v_max_mps)
+    return GateParams(enabled=sc.controller.reject_outliers, v_max=sc.controller.v_max_mps,
+                      margin_m=sc.controller.gate_margin_m)
 
 
-def controller_params(sc: Scenario, avoidance: bool | None = None) -> ControllerParams:
-    """The controller core's parameters from a scenario's [controller] and [avoidance] tables."""
-    c, a = sc.controller, sc.avoidance
+def controller_params(sc: Scenario, avoidance: bool | None = None, method: str | None = None) -> ControllerParams:
+    """The controller core's parameters from a scenario's [controller], [avoidance] and
+    [robots] tables (loaded scenarios have every default derived); ``avoidance`` and
+    ``method`` override the scenario's."""
+    c, a, r = sc.controller, sc.avoidance, sc.robots
     gains = Gains(c.k_v, c.k_omega, c.v_max_mps, c.omega_max_rps, c.goal_deadband_m)
     enabled = a.enabled if avoidance is None else avoidance
-    return ControllerParams(gains=gains, avoidance=AvoidanceParams(enabled, a.influence_m, a.eta, a.k_ca, a.safety_radius_m),
-                            heading=c.heading)
+    gyro = AvoidanceParams(enabled, a.influence_m, a.eta, a.k_ca, a.safety_radius_m, a.brake_m, a.stop_margin_m)
+    safety = SafetyParams(a.safety_radius_m, a.lookahead_m, a.margin_m, a.gamma, a.neighbours, a.lookahead_m)
+    limits = Limits(c.v_max_mps, c.omega_max_rps, r.wheel_base_m, r.wheel_max_mps)
+    return ControllerParams(gains=gains, avoidance=gyro, heading=c.heading, method=method or a.method, safety=safety,
+                            deadlock=DeadlockParams(enabled=a.deadlock), limits=limits, noise_band=c.noise_band,
+                            assignment=sc.target.assignment)
 
 
 @dataclass
@@ -82,10 +92,23 @@ class SimResult:
     world: World
     frames_dropped: int = 0
     detections_rejected: int = 0
+    limit_s: float | None = None
+    method: str = "cbf"
+    settled_path_m: float = 0.0  # the most any robot drove in the last 10 s
+    omega_flips_per_min: float = 0.0  # the most sign changes of any robot's omega, last 10 s
+    infeasible_fraction: float | None = None  # moving commands beyond the wheels (wheel model only)
+    deadlocked: bool = False
+    tick_ms: float = 0.0  # the controller's mean cost per frame (gate + tick)
+
+    @property
+    def limit_ratio(self) -> float | None:
+        if self.converged_s is None or not self.limit_s:
+            return None
+        return self.converged_s / self.limit_s
 
     def summary(self) -> dict:
         """The JSON report (``skyherd simulate --json``)."""
-        return {
+        return {"method": self.method,
             "scenario": self.scenario, "robots": self.robots, "avoidance": self.avoidance, "seed": self.seed,
             "formation_error_m": self.formation_error_m, "converged_s": self.converged_s,
             "tolerance_m": self.tolerance_m, "min_distance_m": self.min_distance_m,
@@ -93,6 +116,9 @@ class SimResult:
             "path_length_m": self.path_length_m, "frames_dropped": self.frames_dropped,
             "detections_rejected": self.detections_rejected, "sim_s": self.sim_s, "wall_s": self.wall_s,
             "speedup": self.sim_s / self.wall_s if self.wall_s > 0 else None,
+            "limit_s": self.limit_s, "limit_ratio": self.limit_ratio, "settled_path_m": self.settled_path_m,
+            "omega_flips_per_min": self.omega_flips_per_min, "infeasible_fraction": self.infeasible_fraction,
+            "deadlocked": self.deadlocked, "tick_ms": self.tick_ms,
         }
 
 
@@ -134,12 +160,13 @@ def frame_motion(prev: CameraPose, now: CameraPose) -> tuple[complex, complex]:
 
 
 def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = None,
-             progress: bool = False, record_pairwise: bool = True) -> SimResult:
-    """Run ``sc`` closed-loop for its duration; ``avoidance`` overrides the scenario's switch."""
+             progress: bool = False, record_pairwise: bool = True, method: str | None = None) -> SimResult:
+    """Run ``sc`` closed-loop for its duration; ``avoidance`` and ``method`` override the
+    scenario's avoidance switch and method."""
     world = World.from_scenario(sc, seed)
     run_seed = sc.seed if seed is None else seed
     rng = np.random.default_rng(run_seed + 1)
-    params = controller_params(sc, avoidance)
+    params = controller_params(sc, avoidance, method)
     ctl = FormationController(world.target_image, world.target_height_m, params)
     dt = 1.0 / sc.controller.rate_hz
     steps = int(round(sc.duration_s / dt))
@@ -159,6 +186,8 @@ def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = Non
     v, omega = np.zeros(n), np.zeros(n)
     since_tick = 0.0  # seconds since the controller last saw a frame
     res = None
+    tick_s, ticks = 0.0, 0
+    shape = world.target_shape_m
     for k in range(steps):
         t = k * dt
         cam: CameraPose = world.camera_pose(t)
@@ -171,9 +200,12 @@ def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = Non
             rejected = 0
         else:
             points, heading = detect(pose, cam, world.intrinsics, world.noise, rng)
+            c0 = time.perf_counter()
             g = gate.filter(points, cam.height, since_tick, heading)
             motion = frame_motion(prev_cam, cam) if known_motion and prev_cam is not None else None
-            res = ctl.tick(g.points, cam.height, g.heading, since_tick, motion)
+            res = ctl.tick(g.points, cam.height, g.heading, since_tick, motion, g.motion)
+            tick_s += time.perf_counter() - c0
+            ticks += 1
             v, omega = res.v, res.omega
             prev_cam = cam
             since_tick = 0.0
@@ -194,7 +226,7 @@ def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = Non
             entries, _ = pairwise_homographies(points, as_real(ctl.target_at(cam.height)))
             tr.pairwise.append(entries)
         tr.min_distance.append(pairwise_min_distance(pose[:, :2]))
-        tr.formation_error.append(rigid_alignment_rms(pose[:, :2], world.target_shape_m))
+        tr.formation_error.append(rigid_alignment_rms(pose[:, :2], shape[ctl.perm]))
         tr.held.append(n if res is None else int(np.count_nonzero(res.status >= Hold.NOT_DETECTED)))
         pose = step_unicycle(pose, v, omega, dt)
         if bar is not None:
@@ -208,18 +240,34 @@ def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = Non
     tr.t.append(steps * dt)
     tr.pose.append(pose)
     tr.min_distance.append(pairwise_min_distance(pose[:, :2]))
-    tr.formation_error.append(rigid_alignment_rms(pose[:, :2], world.target_shape_m))
+    tr.formation_error.append(rigid_alignment_rms(pose[:, :2], shape[ctl.perm]))
 
     poses = np.asarray(tr.pose)
     steps_xy = np.diff(poses[:, :, :2], axis=0)
     path = np.hypot(steps_xy[..., 0], steps_xy[..., 1]).sum(axis=0)
     err = np.asarray(tr.formation_error)
+    t_arr = np.asarray(tr.t)
+    start = world.initial_pose[:, :2]
+    v_lim = sc.controller.v_max_mps
+    limit = (time_limit_assigned_s(start, shape, v_lim) if params.assignment == "optimal"
+             else time_limit_s(start, shape, v_lim))
+    conv = converged_time(t_arr, err, sc.metrics.tolerance_m)
+    late = t_arr >= t_arr[-1] - 10.0
+    deadlocked = conv is None and bool(err[late][0] - err[-1] < 0.1 * sc.metrics.tolerance_m)
+    vs, ws = np.asarray(tr.v), np.asarray(tr.omega)
+    r = sc.robots
+    infeasible = (wheel_infeasible_fraction(vs, ws, r.wheel_base_m, r.wheel_max_mps)
+                  if r.wheel_base_m is not None else None)
     return SimResult(
         scenario=sc.name, robots=n, avoidance=params.avoidance.enabled, seed=run_seed,
         sim_s=steps * dt, wall_s=wall, formation_error_m=float(err[-1]),
-        converged_s=converged_time(np.asarray(tr.t), err, sc.metrics.tolerance_m),
+        converged_s=conv,
         tolerance_m=sc.metrics.tolerance_m, min_distance_m=float(np.min(tr.min_distance)),
         safety_radius_m=sc.avoidance.safety_radius_m,
         collisions=count_collisions(poses, sc.robots.footprint_radius_m),
         path_length_m=[round(float(x), 3) for x in path], trace=tr, world=world,
-        frames_dropped=int(np.sum(tr.dropped)), detections_rejected=int(np.sum(tr.rejected)))
+        frames_dropped=int(np.sum(tr.dropped)), detections_rejected=int(np.sum(tr.rejected)),
+        limit_s=limit, method=params.method if params.avoidance.enabled else "none",
+        settled_path_m=float(settled_path_m(t_arr, poses[:, :, :2]).max()),
+        omega_flips_per_min=float(omega_sign_flips_per_min(t_arr[:-1], ws).max()),
+        infeasible_fraction=infeasible, deadlocked=deadlocked, tick_ms=1e3 * tick_s / max(ticks, 1))

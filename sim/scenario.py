@@ -60,10 +60,21 @@ class RandomPlacement(_Spec):
     min_separation_m: Pos = 1.0
 
 
+# Robot models a scenario can name (``robots.preset``): their simulator's constants.
+# GRITSBot (Robotarium): wheel radius 0.016 m, base 0.11 m, 0.2 m/s, 2 (r/D)(v_max/r) rad/s.
+PRESETS: dict[str, dict[str, float]] = {
+    "gritsbot": {"footprint_radius_m": 0.055, "wheel_base_m": 0.11, "wheel_max_mps": 0.2,
+                 "v_max_mps": 0.2, "omega_max_rps": 2 * 0.2 / 0.11},
+}
+
+
 class RobotsSpec(_Spec):
     poses: list[tuple[float, float, float]] | None = None  # x, y (m), heading (deg)
     random: RandomPlacement | None = None
-    footprint_radius_m: Pos = 0.25
+    preset: Literal["gritsbot"] | None = None
+    footprint_radius_m: Pos | None = None  # default 0.25, or the preset's
+    wheel_base_m: Pos | None = None  # a differential drive: |v| + |omega| base/2 <= wheel_max
+    wheel_max_mps: Pos | None = None
 
 
 class TargetCameraSpec(_Spec):
@@ -78,26 +89,41 @@ class TargetSpec(_Spec):
     camera: TargetCameraSpec | None = None
     image_points_px: list[XY] | None = None
     height_m: Pos | None = None
+    assignment: Literal["fixed", "optimal"] = "fixed"
 
 
+# Every ``None`` below is derived on load from what the user states (safety radius, speed
+# limits, footprint, rate): see :func:`derive_defaults` and the README's "Scenario files".
 class ControllerSpec(_Spec):
-    k_v: Pos = 0.5
-    k_omega: Pos = 1.5
-    v_max_mps: Pos = 1.0
-    omega_max_rps: Pos = 3.0
-    goal_deadband_m: NonNeg = 0.02
+    k_v: Pos | None = None
+    k_omega: Pos | None = None
+    v_max_mps: Pos | None = None
+    omega_max_rps: Pos | None = None
+    goal_deadband_m: NonNeg | None = None
     heading: Literal["measured", "motion"] = "measured"
     camera_motion: Literal["unknown", "known"] = "unknown"
     rate_hz: Annotated[float, msgspec.Meta(gt=0, le=1000)] = 30.0
     reject_outliers: bool = True
+    gate_margin_m: Pos | None = None  # the outlier gate's allowance on top of v_max dt
+    noise_band: NonNeg = 3.0  # goal dead-band >= this many times the measured position noise
 
 
 class AvoidanceSpec(_Spec):
     enabled: bool = True
+    method: Literal["cbf", "gyroscopic"] = "cbf"
     safety_radius_m: Pos = 0.8
-    influence_m: Pos = 2.0
-    eta: Pos = 1.0
-    k_ca: Pos = 4.0
+    # cbf: barrier-certificate filter (see services/core/safety.py)
+    lookahead_m: Pos | None = None
+    margin_m: NonNeg | None = None
+    gamma: Pos = 3.0
+    neighbours: Annotated[int, msgspec.Meta(ge=1, le=16)] = 6
+    deadlock: bool = True  # detour right when the filter holds a robot
+    # gyroscopic: eqs. (14)-(16) with the brake
+    influence_m: Pos | None = None
+    eta: Pos | None = None
+    k_ca: Pos | None = None
+    brake_m: Pos | None = None
+    stop_margin_m: NonNeg | None = None
 
 
 class NoiseSpec(_Spec):
@@ -125,7 +151,7 @@ class VisionSpec(_Spec):
 
 
 class MetricsSpec(_Spec):
-    tolerance_m: Pos = 0.1
+    tolerance_m: Pos | None = None  # default safety_radius_m / 8 (0.1 m at 0.8 m)
 
 
 class Scenario(_Spec, kw_only=True):
@@ -177,6 +203,50 @@ def parse(data: bytes, source: str) -> Scenario:
         raise ScenarioError(f"{source}: {_explain(str(exc))}") from None
     except msgspec.DecodeError as exc:
         raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
+    sc = derive_defaults(sc)
+    _check(sc, source)
+    return sc
+
+
+def derive_defaults(sc: Scenario) -> Scenario:
+    """Fill every unset knob from what the scenario states: the safety radius ``s``, the speed
+    limits, the frame rate. At ``s = 0.8 m``, 1 m/s these are the paper-scale values the
+    built-in scenarios always had (influence 2 m, dead-band 2 cm, tolerance 0.1 m)."""
+    rep = msgspec.structs.replace
+    r, c, a, m = sc.robots, sc.controller, sc.avoidance, sc.metrics
+    pre = PRESETS.get(r.preset or "", {})
+    r = rep(r, footprint_radius_m=r.footprint_radius_m or pre.get("footprint_radius_m", 0.25),
+            wheel_base_m=r.wheel_base_m or pre.get("wheel_base_m"),
+            wheel_max_mps=r.wheel_max_mps or pre.get("wheel_max_mps"))
+    s = a.safety_radius_m
+    v_max = c.v_max_mps or pre.get("v_max_mps", 1.0)
+    if r.wheel_max_mps is not None:
+        v_max = min(v_max, r.wheel_max_mps)
+    omega_max = c.omega_max_rps or pre.get("omega_max_rps", 3.0)
+    if r.wheel_max_mps is not None and r.wheel_base_m is not None:
+        omega_max = min(omega_max, 2.0 * r.wheel_max_mps / r.wheel_base_m)
+    # Gains: turn at full rate from ~1 rad off; k_v = k_omega / 2.5 keeps k_omega > k_v.
+    k_omega = c.k_omega or min(omega_max, 4.0)
+    k_v = c.k_v or k_omega / 2.5
+    c = rep(c, k_v=k_v, k_omega=k_omega, v_max_mps=v_max, omega_max_rps=omega_max,
+            goal_deadband_m=c.goal_deadband_m if c.goal_deadband_m is not None else s / 40.0,
+            gate_margin_m=c.gate_margin_m or 0.3125 * s)
+    k = s / 0.8  # the paper's design, scaled to this safety radius
+    a = rep(a, lookahead_m=a.lookahead_m or 0.1 * s,
+            margin_m=a.margin_m if a.margin_m is not None else max(v_max / c.rate_hz, 0.05 * s),
+            influence_m=a.influence_m or 2.5 * s, eta=a.eta or k * k, k_ca=a.k_ca or 4.0,
+            stop_margin_m=a.stop_margin_m if a.stop_margin_m is not None else 0.125 * s)
+    m = rep(m, tolerance_m=m.tolerance_m or s / 8.0)
+    return rep(sc, robots=r, controller=c, avoidance=a, metrics=m)
+
+
+def from_dict(data: dict, source: str) -> Scenario:
+    """A scenario from the same tables a TOML file holds, validated exactly as a file is."""
+    try:
+        sc = msgspec.convert(data, type=Scenario)
+    except msgspec.ValidationError as exc:
+        raise ScenarioError(f"{source}: {_explain(str(exc))}") from None
+    sc = derive_defaults(sc)
     _check(sc, source)
     return sc
 
@@ -187,6 +257,7 @@ def revalidate(sc: Scenario, source: str) -> Scenario:
         sc = msgspec.json.decode(msgspec.json.encode(sc), type=Scenario)
     except msgspec.ValidationError as exc:
         raise ScenarioError(f"{source}: {_explain(str(exc))}") from None
+    sc = derive_defaults(sc)
     _check(sc, source)
     return sc
 
@@ -263,6 +334,14 @@ def _check(sc: Scenario, src: str) -> None:
     a = sc.avoidance
     if not a.influence_m > a.safety_radius_m:
         fail("avoidance.influence_m", f"must exceed avoidance.safety_radius_m ({a.safety_radius_m}), got {a.influence_m}")
+    if a.brake_m is not None and not a.safety_radius_m + a.stop_margin_m < a.brake_m <= a.influence_m:
+        fail("avoidance.brake_m", f"must lie between safety_radius_m + stop_margin_m "
+                                  f"({a.safety_radius_m + a.stop_margin_m}) and influence_m ({a.influence_m}), got {a.brake_m}")
+    if (r.wheel_base_m is None) != (r.wheel_max_mps is None):
+        fail("robots.wheel_base_m", "a differential-drive model needs both wheel_base_m and wheel_max_mps")
+    if a.gamma / c.rate_hz >= 0.5:
+        fail("avoidance.gamma", f"gamma / controller.rate_hz must stay below 0.5 for the barrier to hold between "
+                                f"frames, got {a.gamma} at {c.rate_hz} Hz")
     v = sc.vision
     size = aruco_dictionary_size(v.dictionary)
     if size is None:

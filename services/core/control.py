@@ -105,6 +105,28 @@ def control_law(rho: np.ndarray, beta: np.ndarray, height_m: float, gains: Gains
     return v, omega
 
 
+def aligned_law(rho: np.ndarray, beta: np.ndarray, height_m: float, gains: Gains,
+                parked: np.ndarray | None = None, band_m: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The forward law with the speed aligned to the goal: ``v = min(v_max, kv d rho) cos+(beta)``,
+    ``omega = -kw beta`` (unsaturated omega; v already within ``v_max``).
+
+    A robot facing away from its goal turns on the spot instead of driving away while it
+    turns (the plain law's ``v = kv d rho`` does, which costs time and sweeps through its
+    neighbours). With ``v = kv d rho cos(beta)`` the heading error obeys
+    ``beta' = -kw beta + kv sin(beta) cos(beta)``, still -> 0 from every heading when
+    ``kw > kv`` (``|sin b cos b| <= |b|``), and ``rho' = -kv rho cos^2(beta)``. ``band_m``
+    overrides the dead-band (the controller widens it with the measured noise).
+    """
+    band = (gains.goal_deadband_m if band_m is None else band_m) / height_m
+    v = np.minimum((gains.k_v * height_m) * rho, gains.v_max)
+    v *= np.maximum(np.cos(beta), 0.0)
+    omega = (-gains.k_omega) * beta
+    if rho.min() < 2.0 * band:
+        at_goal = rho < (band if parked is None else np.where(parked, 2.0 * band, band))
+        v[at_goal] = 0.0
+        omega[at_goal] = 0.0
+    return v, omega
+
 def heading_from_motion(p_prev: np.ndarray, p_now: np.ndarray, min_step: float) -> np.ndarray:
     """Image heading ``arg(p_now - p_prev)`` from the incremental image motion (Sec. III-A's
     ``phi_m = atan2(-dx, dy)``, which is the same direction in the plan frame).

@@ -17,7 +17,9 @@ from enum import IntEnum
 import numpy as np
 
 from .avoidance import AvoidanceParams, ImageAvoidance, gyroscopic_steering
-from .control import Gains, control_law, goal_offset, heading_from_motion
+from .control import Gains, aligned_law, control_law, goal_offset, heading_from_motion
+from .safety import Limits, SafetyParams, barrier_filter, saturate
+from .assignment import improve_assignment
 from .homography import as_complex, as_real, desired_similarity_c, fit_similarity_c, goal_points_c, similarity_matrix
 
 
@@ -45,17 +47,49 @@ REASONS: dict[Hold, str] = {
 
 
 @dataclass(frozen=True)
+class DeadlockParams:
+    """When the safety filter holds a robot that wants to move (its speed below ``slow`` of the
+    nominal one) for ``after_s``, its aim is turned to the right of its goal, up to
+    ``max_deg``, at ``rate_dps``; the detour unwinds at the same rate once it moves again. All
+    robots detouring to the same side turns a jam into a roundabout (the rule of the road).
+    A held robot also gains right of way (``priority_per_s``): its neighbours take a larger
+    share of their common barrier constraints, so robots parked in its way make room."""
+
+    enabled: bool = True
+    slow: float = 0.3
+    after_s: float = 0.4
+    max_deg: float = 80.0
+    rate_dps: float = 120.0
+    priority_per_s: float = 2.0  # right of way gained per second held
+
+
+@dataclass(frozen=True)
 class ControllerParams:
     """Everything the tick needs besides the frame. ``heading``: ``"measured"`` uses the
     detector's heading and falls back to image motion when a frame has none; ``"motion"``
     always estimates it from image motion. ``motion_min_step_m``: ground distance a robot must
-    cover before its motion gives a heading; ``probe_speed``: m/s while the heading is unknown."""
+    cover before its motion gives a heading; ``probe_speed``: m/s while the heading is unknown.
+
+    ``method``: ``"cbf"`` (the aligned law, a barrier-certificate safety filter and deadlock
+    detours: :mod:`.safety`) or ``"gyroscopic"`` (the paper's law and eqs. 14-16 as before, for
+    Figs. 5-6). ``limits``: what the robots can do (speed, turn rate, wheels): commands are
+    scaled into them with their curvature kept. ``noise_band``: the goal dead-band is at least
+    this many times the measured position noise (metres at the current height)."""
 
     gains: Gains = field(default_factory=Gains)
     avoidance: AvoidanceParams = field(default_factory=AvoidanceParams)
     heading: str = "measured"
     motion_min_step_m: float = 0.05
     probe_speed: float = 0.1
+    method: str = "cbf"
+    safety: SafetyParams = field(default_factory=SafetyParams)
+    deadlock: DeadlockParams = field(default_factory=DeadlockParams)
+    limits: Limits | None = None  # default: the gains' v_max and omega_max, no wheel model
+    noise_band: float = 3.0
+    settle_s: float = 0.3  # time constant of the goal error a parked robot is judged by
+    obstacle_s: float = 2.0  # a robot not seen stays an obstacle at its last place this long
+    assignment: str = "fixed"  # or "optimal": robots are interchangeable (:mod:`.assignment`)
+    assign_every: int = 10  # frames between re-solving the assignment
 
 
 @dataclass(slots=True)
@@ -138,6 +172,21 @@ class FormationController:
         self._target_mean: complex | None = None
         self._avoid_for: float | None = None
         self._avoid_image: ImageAvoidance | None = None
+        # The cbf method's memory: goal error a parked robot is judged by, the noise it shows,
+        # how long each robot has been held by the filter and its detour, last places seen.
+        self._err_filt = np.full(self.n, np.nan, dtype=complex)
+        self._noise_var = 0.0  # per-axis position noise, image units^2
+        self._stuck_s = np.zeros(self.n)
+        self._detour = np.zeros(self.n)
+        self._seen_at = np.full(self.n, np.nan, dtype=complex)
+        self._seen_age = np.full(self.n, np.inf)
+        self.filtered = 0  # robots whose command the safety filter changed last tick
+        if self.params.assignment not in ("fixed", "optimal"):
+            raise ValueError(f"assignment must be 'fixed' or 'optimal', got {self.params.assignment!r}")
+        self._assign = self.params.assignment == "optimal" and self._all_in_target
+        self._target_named = self._target_c  # the target in its own order
+        self.perm = np.arange(self.n)  # robot i takes target point perm[i]
+        self._frames = 0
 
     def target_at(self, height_m: float) -> np.ndarray:
         """The target (complex image points) as it would look from ``height_m``."""
@@ -146,6 +195,17 @@ class FormationController:
             self._target_mean = complex(self._target_scaled.mean()) if self._all_in_target else None
             self._scaled_for = height_m
         return self._target_scaled
+
+    def _reassign(self, z: np.ndarray) -> None:
+        """Every ``assign_every`` frames with every robot seen: a better assignment, if any."""
+        self._frames += 1
+        if (self._frames - 1) % self.params.assign_every or not np.isfinite(z).all():
+            return
+        perm, changed = improve_assignment(z, self._target_named, self.perm, rounds=8 if self._frames == 1 else 2)
+        if changed:
+            self.perm = perm
+            self._target_c = self._target_named[perm]
+            self._scaled_for = None
 
     def _avoidance_at(self, height_m: float) -> ImageAvoidance:
         if height_m != self._avoid_for:
@@ -159,7 +219,8 @@ class FormationController:
                           np.full(n, np.nan), _NAN_PAIR, _NAN_PAIR, float("nan"), used, height_m)
 
     def tick(self, points: np.ndarray, height_m: float, heading_img: np.ndarray | None = None,
-             dt: float = 0.0, frame_motion: tuple[complex, complex] | None = None) -> TickResult:
+             dt: float = 0.0, frame_motion: tuple[complex, complex] | None = None,
+             image_motion: tuple[complex, complex] | None = None) -> TickResult:
         """One frame. ``points`` (N, 2) calibrated image points (NaN: not detected);
         ``heading_img`` (N,) image-frame headings (NaN: not measured) or None; ``height_m`` the
         camera height above the robots' plane; ``dt`` seconds since the previous tick (used to
@@ -168,7 +229,9 @@ class FormationController:
         ``frame_motion`` ``(A, t)``: where the camera's own motion since the previous frame moved
         the image, ``p_now = A p_prev + t`` (complex), when the drone's pose tells it. Headings
         estimated from image motion need it whenever the camera turns or moves about as fast as
-        the robots; the law itself never does (it is invariant to the camera's planar pose)."""
+        the robots; the law itself never does (it is invariant to the camera's planar pose).
+        ``image_motion`` ``(A, t)``: the same motion as estimated from the detections (the
+        outlier gate fits it); it carries robots not seen this frame along as obstacles."""
         n = self.n
         if frame_motion is not None:
             A_f, t_f = frame_motion
@@ -180,6 +243,8 @@ class FormationController:
         if not height_m > 0:
             raise ValueError(f"height_m must be > 0, got {height_m}")
         z_all = p.view(np.complex128).reshape(n)
+        if self._assign:
+            self._reassign(z_all)
         target = self.target_at(height_m)
         # Fast path: every robot detected and in the target (one reduction tells).
         total = z_all.sum()
@@ -218,6 +283,24 @@ class FormationController:
             unknown = np.isnan(heading)
             rho[unknown] = np.abs(goals[unknown] - z[unknown])
             beta[unknown] = 0.0
+        if self.params.method == "cbf":
+            v, omega, code, omega_ca = self._cbf_commands(z, goals, heading, rho, beta, idx, height_m, dt,
+                                                          all_known, image_motion)
+        else:
+            v, omega, code, omega_ca = self._paper_commands(z, heading, u_conj, rho, beta, idx, height_m,
+                                                            all_known)
+        self._turn = (omega, dt, idx)  # dead-reckoning of stored headings, applied when needed
+        if idx is None:
+            return TickResult(v, omega, code, goals_all, omega_ca, rho, (A, t), (Ad, td), s, m, height_m)
+        status[idx] = code
+        v_full, w_full, ca_full = np.zeros(n), np.zeros(n), np.zeros(n)
+        rho_full = np.full(n, np.nan)
+        v_full[idx], w_full[idx], ca_full[idx], rho_full[idx] = v, omega, omega_ca, rho
+        return TickResult(v_full, w_full, status, goals_all, ca_full, rho_full, (A, t), (Ad, td), s, m, height_m)
+
+    def _paper_commands(self, z, heading, u_conj, rho, beta, idx, height_m, all_known):
+        """The paper's law (13) and its gyroscopic avoidance (14)-(16) with the brake, as before."""
+        unknown = None if all_known else np.isnan(heading)
         gains = self.params.gains
         v, omega = control_law(rho, beta, height_m, gains, self._parked if idx is None else self._parked[idx])
         parked = v <= 0.0
@@ -233,24 +316,126 @@ class FormationController:
             omega += omega_ca
             v *= v_scale
         else:
-            omega_ca = np.zeros(m)
+            omega_ca = np.zeros(z.shape[0])
         # v >= 0 by construction (forward law, brake scale in [0, 1]): only the upper limit binds.
-        np.minimum(v, gains.v_max, out=v)
-        np.minimum(omega, gains.omega_max, out=omega)
-        np.maximum(omega, -gains.omega_max, out=omega)
-        self._turn = (omega, dt, idx)  # dead-reckoning of stored headings, applied when needed
+        lim = self.params.limits
+        if lim is not None and lim.wheel_base_m is not None:
+            v, omega = saturate(v, omega, lim)
+        else:
+            np.minimum(v, gains.v_max, out=v)
+            np.minimum(omega, gains.omega_max, out=omega)
+            np.maximum(omega, -gains.omega_max, out=omega)
+        self._store_parked(parked, idx)
+        return v, omega, code, omega_ca
+
+    def _cbf_commands(self, z, goals, heading, rho, beta, idx, height_m, dt, all_known, image_motion):
+        """The aligned law, a noise-aware dead-band, deadlock detours and the barrier filter."""
+        p = self.params
+        gains = p.gains
+        sel = slice(None) if idx is None else idx
+        m = z.shape[0]
+        # Dead-band: parked robots are judged by a low-passed goal error, and the band grows
+        # with the position noise seen on parked robots (metres at this height).
+        err = goals - z
+        ef = self._err_filt[sel]
+        a = 1.0 if dt <= 0 else min(1.0, dt / p.settle_s)
+        ef = np.where(np.isfinite(ef), ef + a * (err - ef), err)
+        was_parked = self._parked if idx is None else self._parked[idx]
+        if was_parked.any():
+            dev = np.abs(err[was_parked] - ef[was_parked]) ** 2
+            if np.isfinite(dev).all():
+                self._noise_var += min(1.0, 0.2 * a) * (0.5 * float(dev.mean()) - self._noise_var)
+        self._err_filt[sel] = ef
+        band_m = max(gains.goal_deadband_m, p.noise_band * math.sqrt(self._noise_var) * height_m)
+        judged = np.where(was_parked, np.abs(ef), rho)
+        v, omega = aligned_law(judged, beta, height_m, gains, was_parked, band_m)
+        parked = (v <= 0.0) & (omega == 0.0)
+        moving = ~parked
+        v[moving] = np.minimum((gains.k_v * height_m) * rho[moving], gains.v_max) * np.maximum(np.cos(beta[moving]), 0.0)
+        code = parked.astype(np.int8)  # Hold.ACTIVE = 0, Hold.AT_GOAL = 1
+        unknown = None if all_known else np.isnan(heading)
+        if unknown is not None:
+            np.minimum(v, p.probe_speed, out=v, where=unknown)
+            code[unknown & (v > 0.0)] = Hold.PROBING
+        lim = p.limits or Limits(gains.v_max, gains.omega_max)
+        if not p.avoidance.enabled:
+            v, omega = saturate(v, omega, lim)
+            self._store_parked(parked, idx)
+            self.filtered = 0
+            return v, omega, code, np.zeros(m)
+        # Deadlock detours: aim right of the goal while the filter has held the robot.
+        dl = p.deadlock
+        detour = self._detour[sel]
+        if dl.enabled:
+            beta_d = beta + np.radians(detour)  # image angles: + is a world right turn
+            v_nom = np.minimum((gains.k_v * height_m) * rho, gains.v_max) * np.maximum(np.cos(beta_d), 0.0)
+            v_nom[~moving] = 0.0
+            omega_nom = np.where(moving, -gains.k_omega * beta_d, 0.0)
+            if unknown is not None:
+                v_nom = np.where(unknown, v, v_nom)
+                omega_nom = np.where(unknown, omega, omega_nom)
+        else:
+            v_nom, omega_nom = v, omega
+        # Obstacles: robots not usable this frame, where they were last seen.
+        q = z * height_m
+        movable = np.isfinite(heading)
+        if idx is not None:
+            self._carry_unseen(image_motion, dt)
+            others = np.setdiff1d(np.flatnonzero(np.isfinite(self._seen_at) & (self._seen_age <= p.obstacle_s)), idx)
+            if others.size:
+                q = np.concatenate([q, self._seen_at[others] * height_m])
+                heading_all = np.concatenate([heading, np.full(others.size, np.nan)])
+                movable = np.concatenate([movable, np.zeros(others.size, dtype=bool)])
+                v_nom = np.concatenate([v_nom, np.zeros(others.size)])
+                omega_nom = np.concatenate([omega_nom, np.zeros(others.size)])
+            else:
+                heading_all = heading
+        else:
+            self._seen_age[:] = 0.0
+            heading_all = heading
+        if idx is None:
+            self._seen_at = z.copy()
+        else:
+            self._seen_at[idx] = z
+            self._seen_age[idx] = 0.0
+        # The right of way grows with the time a robot has been held: its neighbours (parked ones
+        # included) then take more of each shared constraint and make room.
+        prio = np.ones(q.shape[0])
+        prio[:m] += dl.priority_per_s * self._stuck_s[sel] if dl.enabled else 0.0
+        res = barrier_filter(q, heading_all, v_nom, omega_nom, movable, p.safety, lim, priority=prio)
+        v_f, w_f = res.v[:m], res.omega[:m]
+        v_nom = v_nom[:m]
+        if unknown is not None and unknown.any():
+            # A probing robot has no look-ahead point to steer: it stops when a neighbour is near.
+            near = res.h_min[:m] < 0.5 * p.safety.radius_m ** 2
+            v_f[unknown & near] = 0.0
+        if dl.enabled and dt > 0:
+            held = moving & (v_nom > 1e-3) & (v_f < dl.slow * v_nom)
+            stuck = self._stuck_s[sel]
+            stuck = np.where(held, stuck + dt, np.maximum(stuck - dt, 0.0))
+            grow = stuck > dl.after_s
+            detour = np.where(grow, np.minimum(detour + dl.rate_dps * dt, dl.max_deg),
+                              np.maximum(detour - dl.rate_dps * dt, 0.0))
+            detour[~moving] = 0.0
+            self._stuck_s[sel] = stuck
+            self._detour[sel] = detour
+        self.filtered = int(np.count_nonzero(res.active[:m]))
+        self._store_parked(parked, idx)
+        return v_f, w_f, code, w_f - omega
+
+    def _carry_unseen(self, image_motion, dt: float) -> None:
+        """Robots not seen keep their last place, carried along by the image's own motion."""
+        self._seen_age += dt
+        if image_motion is not None:
+            A, t = image_motion
+            self._seen_at = A * self._seen_at + t
+
+    def _store_parked(self, parked: np.ndarray, idx) -> None:
         if idx is None:
             self._parked = parked
         else:
-            self._parked = np.zeros(n, dtype=bool)
+            self._parked = np.zeros(self.n, dtype=bool)
             self._parked[idx] = parked
-        if idx is None:
-            return TickResult(v, omega, code, goals_all, omega_ca, rho, (A, t), (Ad, td), s, m, height_m)
-        status[idx] = code
-        v_full, w_full, ca_full = np.zeros(n), np.zeros(n), np.zeros(n)
-        rho_full = np.full(n, np.nan)
-        v_full[idx], w_full[idx], ca_full[idx], rho_full[idx] = v, omega, omega_ca, rho
-        return TickResult(v_full, w_full, status, goals_all, ca_full, rho_full, (A, t), (Ad, td), s, m, height_m)
 
     def _headings(self, z: np.ndarray, heading_img: np.ndarray | None, idx, height_m: float) -> tuple[np.ndarray, bool]:
         """Image heading of each usable robot: measured where the detector gave one, else the

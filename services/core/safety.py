@@ -1,0 +1,248 @@
+"""A safety filter with a guarantee: control barrier functions for unicycles, one tiny QP per robot.
+
+Why a filter and not a steering term: the gyroscopic term of eqs. (14)-(16) only *steers*, so it
+cannot promise a distance (measured: ``square20`` came to 0.37 m with it alone) and its brake
+deadlocks in crowds. A control barrier function (CBF) turns "stay apart" into a linear
+constraint on each robot's command, and the command nearest the nominal one that meets every
+constraint is a quadratic programme small enough to solve in closed form.
+
+The look-ahead point
+--------------------
+A unicycle's centre cannot move sideways, so a barrier on centres constrains v only and the
+robot can do nothing but stop. The point ``q = p + l u`` a distance ``l`` ahead of the centre
+(``u`` the forward unit vector) is fully actuated::
+
+    q' = v u + omega l n,    n = the robot's left normal (world sense)
+
+so (v, omega) -> q' is invertible for ``l > 0``. With ``D = safety + 2 l + margin`` and
+``|p_i - p_j| >= |q_i - q_j| - 2 l``, keeping the look-ahead points ``D`` apart keeps the centres
+at least ``safety + margin`` apart.
+
+The barrier and its split
+-------------------------
+``h_ij = |q_i - q_j|^2 - D^2``. Forward invariance of ``h >= 0`` holds if
+``h' >= -gamma h`` (Ames et al., 2017). ``h' = 2 (q_i - q_j) . (q_i' - q_j')`` is split between
+the two robots: robot i takes ``2 (q_i - q_j) . q_i' >= -s_ij gamma h`` with ``s_ij = 1/2`` when
+j runs the same filter, 1 when j cannot be commanded (held, not seen, parked by its own
+firmware): then i takes the whole constraint. Summing the two halves gives the pairwise condition,
+so every pair stays safe however many constraints a robot has (the decentralised certificates of
+Wang, Ames and Egerstedt, 2017). In (v, omega) each half is one half-plane::
+
+    a . (v, omega) <= b,   a = -2 (d.u, l d.n),   b = s gamma h,   d = q_i - q_j.
+
+``(v, omega) = 0`` satisfies every constraint while every ``h >= 0`` (``b >= 0``): the programme
+is always feasible, and scaling a feasible command towards zero keeps it feasible. That is how
+the wheel and speed limits are applied: the filtered command is scaled as a whole into them,
+which keeps its curvature and its safety.
+
+The programme
+-------------
+Minimise ``(v - v_n)^2 + lam^2 (omega - omega_n)^2`` over the half-planes of the robot's nearest
+neighbours. In two dimensions the optimum of a strictly convex QP is the unconstrained minimum,
+a projection on one constraint line, or a vertex of two: :func:`qp2_batch` evaluates them all
+for every robot at once and keeps the best feasible one (exact, no iterations). If measurement
+noise or a lost frame has already put a pair inside ``D`` (``b < 0``), the least-violating
+candidate is used: it moves the pair apart.
+
+Discrete time: the barrier condition holds between frames only approximately; ``margin`` (one
+step of travel at v_max plus the position noise) absorbs it, and ``gamma dt`` stays well below 1.
+
+All functions take image-frame complex points (see :mod:`.frames`) and work in metres: the caller
+passes the camera height. Pure numpy, no state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .homography import as_real
+
+
+@dataclass(frozen=True)
+class SafetyParams:
+    """The filter's design, in metres and seconds. ``safety_m``: centre distance to keep;
+    ``lookahead_m``: ``l`` above; ``margin_m``: added to the barrier radius for the frame step
+    and noise; ``gamma``: barrier rate (1/s); ``neighbours``: nearest neighbours constrained per
+    robot (six touch a disc in the plane); ``weight_m``: ``lam``, how a turn costs against a
+    change of speed (m per rad)."""
+
+    safety_m: float = 0.8
+    lookahead_m: float = 0.1
+    margin_m: float = 0.05
+    gamma: float = 3.0
+    neighbours: int = 6
+    weight_m: float = 0.1
+
+    @property
+    def radius_m(self) -> float:
+        """``D``: the distance kept between look-ahead points."""
+        return self.safety_m + 2.0 * self.lookahead_m + self.margin_m
+
+
+@dataclass(frozen=True)
+class Limits:
+    """What the robot can do: ``|v| <= v_max``, ``|omega| <= omega_max`` and, for a differential
+    drive, ``|v| + |omega| wheel_base / 2 <= wheel_max`` (each wheel's rim speed)."""
+
+    v_max: float = 1.0
+    omega_max: float = 3.0
+    wheel_base_m: float | None = None
+    wheel_max_mps: float | None = None
+
+
+def feasible_scale(v: np.ndarray, omega: np.ndarray, lim: Limits) -> np.ndarray:
+    """Largest ``k`` in [0, 1] per robot with ``k (v, omega)`` inside the limits: one factor for
+    both, so the curvature ``omega / v`` is kept."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        k = np.minimum(1.0, lim.v_max / np.abs(v))
+        k = np.minimum(k, lim.omega_max / np.abs(omega))
+        if lim.wheel_base_m is not None and lim.wheel_max_mps is not None:
+            k = np.minimum(k, lim.wheel_max_mps / (np.abs(v) + np.abs(omega) * (0.5 * lim.wheel_base_m)))
+    return np.nan_to_num(k, nan=1.0, posinf=1.0)
+
+
+def saturate(v: np.ndarray, omega: np.ndarray, lim: Limits) -> tuple[np.ndarray, np.ndarray]:
+    """``(v, omega)`` scaled together into the limits (:func:`feasible_scale`)."""
+    k = feasible_scale(v, omega, lim)
+    return v * k, omega * k
+
+
+def qp2_batch(a: np.ndarray, b: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact solutions of ``min |x - x0|^2 s.t. a[r, k] . x <= b[r, k]`` for R independent
+    two-variable programmes with K half-planes each (pad with ``a = 0, b = 1``).
+
+    ``a`` (R, K, 2), ``b`` (R, K), ``x0`` (R, 2) -> ``x`` (R, 2) and the largest constraint
+    violation of the chosen point (R,) (0 when feasible). Candidates: ``x0``, its projection on
+    each line, each pairwise intersection; the nearest feasible one is optimal (in 2-D the
+    active set of a strictly convex QP has at most two constraints in general position). Where
+    none is feasible, the candidate with the smallest violation is returned.
+
+    >>> x, viol = qp2_batch(np.array([[[1.0, 0.0]]]), np.array([[0.5]]), np.array([[2.0, 1.0]]))
+    >>> x.tolist(), viol.tolist()
+    ([[0.5, 1.0]], [0.0])
+    """
+    R, K, _ = a.shape
+    nrm2 = np.einsum("rkc,rkc->rk", a, a)
+    slack0 = np.einsum("rkc,rc->rk", a, x0) - b  # > 0: x0 violates
+    with np.errstate(divide="ignore", invalid="ignore"):
+        proj = x0[:, None, :] - (slack0 / nrm2)[..., None] * a  # (R, K, 2)
+    proj[nrm2 == 0.0] = np.nan
+    cands = [x0[:, None, :], proj]
+    if K >= 2:
+        i, j = np.triu_indices(K, k=1)
+        ai, aj = a[:, i, :], a[:, j, :]  # (R, P, 2)
+        det = ai[..., 0] * aj[..., 1] - ai[..., 1] * aj[..., 0]
+        bi, bj = b[:, i], b[:, j]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            vx = (bi * aj[..., 1] - bj * ai[..., 1]) / det
+            vy = (ai[..., 0] * bj - aj[..., 0] * bi) / det
+        vert = np.stack([vx, vy], axis=-1)
+        vert[np.abs(det) < 1e-12] = np.nan
+        cands.append(vert)
+    c = np.concatenate(cands, axis=1)  # (R, C, 2)
+    viol = (np.einsum("rkc,rmc->rmk", a, c) - b[:, None, :]).max(axis=2)  # (R, C)
+    viol = np.where(np.isfinite(viol), viol, np.inf)
+    tol = 1e-9 * (1.0 + np.abs(b).max(axis=1, keepdims=True))
+    cost = np.einsum("rmc,rmc->rm", c - x0[:, None, :], c - x0[:, None, :])
+    feasible = viol <= tol
+    score = np.where(feasible, cost, np.inf)
+    best = np.argmin(score, axis=1)
+    none = ~feasible.any(axis=1)
+    if none.any():
+        best[none] = np.argmin(viol[none], axis=1)
+    rows = np.arange(R)
+    return c[rows, best], np.maximum(viol[rows, best], 0.0)
+
+
+def nearest_neighbours(q: np.ndarray, k: int, reach: float) -> tuple[np.ndarray, np.ndarray]:
+    """The ``k`` nearest other points within ``reach`` of each complex point (N,): indices
+    (N, k) and a mask of valid entries (N, k). All pairs up to 64 points, a k-d tree beyond."""
+    n = q.shape[0]
+    k = min(k, n - 1)
+    if k <= 0:
+        return np.zeros((n, 0), dtype=int), np.zeros((n, 0), dtype=bool)
+    if n <= 64:
+        dist = np.abs(q[:, None] - q[None, :])
+        dist[np.diag_indices(n)] = np.inf
+        idx = np.argpartition(dist, k - 1, axis=1)[:, :k] if k < n - 1 else np.argsort(dist, axis=1)[:, :k]
+        d = np.take_along_axis(dist, idx, axis=1)
+    else:
+        d, idx = cKDTree(as_real(q)).query(as_real(q), k=k + 1, distance_upper_bound=reach)
+        d, idx = d[:, 1:], idx[:, 1:]
+        idx = np.where(np.isfinite(d), idx, 0)
+    return idx, d < reach
+
+
+@dataclass(slots=True)
+class FilterResult:
+    v: np.ndarray
+    omega: np.ndarray
+    active: np.ndarray  # (N,) bool: a constraint changed this robot's command
+    h_min: np.ndarray  # (N,) smallest barrier value over its neighbours, m^2 (inf: none near)
+    violation: np.ndarray  # (N,) > 0 when no command met every constraint
+
+
+def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_nom: np.ndarray,
+                   movable: np.ndarray, params: SafetyParams, limits: Limits,
+                   reach_m: float | None = None, priority: np.ndarray | None = None) -> FilterResult:
+    """Filter nominal commands of N robots so that every pair keeps ``params.safety_m``.
+
+    ``p`` (N,) complex positions in metres, image frame (the calibrated image point times the
+    camera height); ``heading`` (N,) image headings (NaN: unknown, treated as not movable);
+    ``v_nom, omega_nom`` (N,) nominal commands (world sense: omega > 0 turns left);
+    ``movable`` (N,) bool: robots this filter commands (the others are obstacles standing
+    still, and their neighbours take each whole constraint). ``priority`` (N,) > 0: a pair's
+    constraint is split in proportion to the *other* robot's priority, ``s_ij = p_j / (p_i +
+    p_j)`` (equal priorities: halves), so a robot with the right of way leaves more of the
+    avoiding to its neighbours; the shares of a pair still add to one. Returns commands inside
+    ``limits``.
+
+    In the image, world-left is ``-i u`` (the mirror), so ``q' = v u - i l omega u``.
+    """
+    n = p.shape[0]
+    v = np.where(movable, v_nom, 0.0)
+    w = np.where(movable, omega_nom, 0.0)
+    out = FilterResult(v, w, np.zeros(n, dtype=bool), np.full(n, np.inf), np.zeros(n))
+    act = np.flatnonzero(movable & np.isfinite(heading))
+    if n < 2 or act.size == 0:
+        out.v, out.omega = saturate(v, w, limits)
+        return out
+    l = params.lookahead_m
+    u = np.exp(1j * np.where(np.isfinite(heading), heading, 0.0))
+    q = p + l * u
+    q[~np.isfinite(heading)] = p[~np.isfinite(heading)]  # unknown heading: the centre itself
+    D = params.radius_m
+    reach = reach_m if reach_m is not None else D + 2.0 * (limits.v_max + 1e-9) + 2.0 * l
+    idx, valid = nearest_neighbours(q, params.neighbours, reach)
+    idx, valid = idx[act], valid[act]
+    d = q[act, None] - q[idx]  # (A, K) from each neighbour to the robot
+    h = np.abs(d) ** 2 - D * D
+    if priority is None:
+        share = np.full(idx.shape, 0.5)
+    else:
+        pj = priority[idx]
+        share = pj / (priority[act, None] + pj)
+    share = np.where(movable[idx] & np.isfinite(heading[idx]), share, 1.0)
+    ua = u[act, None]
+    na = -1j * ua  # world-left normal, seen in the image
+    # a . (v, omega) <= b with a = -2 (d.u, l d.n); d.u = Re(conj(d) u)
+    a_v = -2.0 * (d.conjugate() * ua).real
+    a_w = -2.0 * l * (d.conjugate() * na).real
+    b = share * params.gamma * h
+    lam = params.weight_m
+    A = np.stack([a_v, a_w / lam], axis=-1)  # scaled variables x = (v, lam omega)
+    A[~valid] = 0.0
+    b = np.where(valid, b, 1.0)
+    x0 = np.column_stack([v[act], lam * w[act]])
+    x, viol = qp2_batch(A, b, x0)
+    v_f, w_f = x[:, 0], x[:, 1] / lam
+    changed = np.abs(x - x0).max(axis=1) > 1e-9
+    v[act], w[act] = v_f, w_f
+    out.active[act] = changed
+    out.h_min[act] = np.where(valid, h, np.inf).min(axis=1)
+    out.violation[act] = viol
+    out.v, out.omega = saturate(v, w, limits)
+    return out
