@@ -65,12 +65,14 @@ def bench_formation(cases: list[suite.Case], methods=METHODS, assignment: bool =
 
 
 def summarise(rows: list[dict]) -> list[dict]:
-    """Per method: runs, converged, median and worst limit_ratio (None counts as worst),
-    breaches, collisions, deadlocks, worst settled path, worst tick."""
+    """Per method: runs, converged, median and worst limit_ratio (a run that never converged
+    counts as infinitely slow; one that starts in formation, limit 0, has no ratio), breaches,
+    collisions, deadlocks, worst settled path, worst tick."""
     out = []
     for m in dict.fromkeys(r["method"] for r in rows):
         rs = [r for r in rows if r["method"] == m]
-        ratios = np.array([np.inf if r["limit_ratio"] is None else r["limit_ratio"] for r in rs])
+        ratios = np.array([np.inf if r["converged_s"] is None else r["limit_ratio"] for r in rs
+                           if r["converged_s"] is None or r["limit_ratio"] is not None] or [np.nan])
         conv = [r for r in rs if r["converged_s"] is not None]
         out.append({
             "method": m, "runs": len(rs), "converged": len(conv),

@@ -136,7 +136,7 @@ class ControllerService:
                 self.rt.counters["outliers_rejected"] += int(g.rejected.sum())
             if g.coasted.any():
                 self.rt.counters["coasted"] += int(g.coasted.sum())
-            res = self.ctl.tick(g.points, det.height_m, g.heading, dt, motion)
+            res = self.ctl.tick(g.points, det.height_m, g.heading, dt, motion, g.motion)
             hdr = det.header
             header = FrameHeader(seq=hdr.seq, stamp_ns=hdr.stamp_ns, frame_time_s=hdr.frame_time_s,
                                  compute_ns=hdr.compute_ns)

@@ -102,7 +102,8 @@ class SimResult:
 
     @property
     def limit_ratio(self) -> float | None:
-        if self.converged_s is None or not self.limit_s:
+        # Undefined when the start already is the formation (a limit of ~0: nothing to compare).
+        if self.converged_s is None or not self.limit_s or self.limit_s < 1e-6:
             return None
         return self.converged_s / self.limit_s
 

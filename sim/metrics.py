@@ -306,13 +306,19 @@ def time_limit_s(start_xy: np.ndarray, target_shape_xy: np.ndarray, v_max: float
 
     Accuracy: the value is ``r`` at a found angle, so never below the true minimum, and above it
     by at most ``L * pi / 720 / v_max`` with ``L`` the MEC radius of the shape (``r`` is
-    L-Lipschitz in theta); in the tests it matches a refined 100k-angle brute force to 1e-9
-    relative. Rows with NaN in either array are ignored; 0.0 when no row is valid.
+    L-Lipschitz in theta) should the grid miss the global basin; in the tests it agrees with a
+    zoomed 100k-angle brute force to 1e-9 relative (observed <= 1e-12; a plain 100k grid is up
+    to 3e-6 off at kinked minima), and exact copies give <= ~1e-11 m. Rows with NaN in either
+    array are ignored; 0.0 with fewer than two valid rows (the translation places one robot).
 
     >>> sq = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
-    >>> time_limit_s(sq @ _rot(0.3).T + 5.0, sq, 1.0) < 1e-9
+    >>> time_limit_s(sq[:, ::-1] * [-1, 1] + 5.0, sq, 1.0) < 1e-9      # turned 90 deg, moved
     True
+    >>> round(time_limit_s(np.array([[0.0, 0.0], [4.0, 0.0]]), np.array([[0.0, 0.0], [0.0, 10.0]]), 1.5), 9)
+    2.0
     """
+    if not v_max > 0.0:
+        raise ValueError(f"v_max must be > 0, got {v_max}")
     s, q = _valid_pairs(start_xy, target_shape_xy)
     if s.shape[0] < 2:                      # one point: the translation alone places it
         return 0.0
@@ -409,9 +415,12 @@ def time_limit_assigned_s(start_xy: np.ndarray, target_shape_xy: np.ndarray, v_m
     UPPER bound on that minimum (a local search may miss the global one) and hence not a
     guaranteed lower bound on the time; it is capped by ``time_limit_s`` (never exceeds it).
     NaN rows are dropped from each array separately (an unseen robot does not remove a target
-    point); with unequal counts the min(m, k) pairs of a partial assignment are used. 0.0 when
-    fewer than two pairs can be formed. About 0.5 s for N = 50.
+    point; the true minimum is then still <= ``time_limit_s``, which drops whole pairs); with
+    unequal counts (m robots, k points) the min(m, k) pairs of a partial assignment are used.
+    0.0 when fewer than two pairs can be formed. About 0.5 s for N = 50, 1 s for N = 100.
     """
+    if not v_max > 0.0:
+        raise ValueError(f"v_max must be > 0, got {v_max}")
     s_all = np.asarray(start_xy, dtype=float).reshape(-1, 2)
     q_all = np.asarray(target_shape_xy, dtype=float).reshape(-1, 2)
     s = s_all[np.isfinite(s_all).all(axis=1)]
@@ -514,7 +523,7 @@ def wheel_infeasible_fraction(v: np.ndarray, omega: np.ndarray, wheel_base_m: fl
     infeasible when ``|v| + |omega| * wheel_base_m / 2 > wheel_max_mps + tol`` (m/s). Only
     samples commanded to move (``|v| > 1e-9`` or ``|omega| > 1e-9``) count; 0.0 if there are none.
 
-    >>> wheel_infeasible_fraction(np.array([[0.0, 1.0, 0.5]]), np.array([[0.0, 0.0, 2.0]]), 0.5, 1.0)
+    >>> wheel_infeasible_fraction(np.array([[0.0, 1.0, 0.5]]), np.array([[0.0, 0.0, 4.0]]), 0.5, 1.0)
     0.5
     """
     v = np.abs(np.asarray(v, dtype=float))

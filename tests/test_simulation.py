@@ -89,6 +89,9 @@ def test_converges_with_lost_frames_missed_markers_and_outliers(name):
     assert res.frames_dropped > 0 and res.detections_rejected > 0
     assert res.formation_error_m < sc.metrics.tolerance_m and res.converged_s is not None
     assert res.collisions == 0 and res.min_distance_m > 0.8
-    # And without the gate the outliers do throw the formation off.
+    # And without the gate the outliers do throw the paper's controller off (the barrier
+    # filter's aligned law is dragged less, but the gate is what removes them).
     off = msgspec.structs.replace(faulty, controller=msgspec.structs.replace(faulty.controller, reject_outliers=False))
-    assert simulate(off, record_pairwise=False).formation_error_m > res.formation_error_m * 2
+    paper_on = simulate(faulty, record_pairwise=False, method="gyroscopic")
+    paper_off = simulate(off, record_pairwise=False, method="gyroscopic")
+    assert paper_off.formation_error_m > paper_on.formation_error_m * 2

@@ -46,8 +46,8 @@ def improve_assignment(z: np.ndarray, w: np.ndarray, perm: np.ndarray, hysteresi
 
     ``z`` (N,) current robot points, ``w`` (N,) target points, all finite.
 
-    >>> z = np.array([0, 1, 2, 3], dtype=complex)
-    >>> w = np.array([3, 2, 1, 0], dtype=complex) * 1j  # a line, named the other way round
+    >>> z = np.array([0, 1, 1 + 1j, 1j])
+    >>> w = np.array([0, 1 + 1j, 1, 1j]) * 1j  # the same square turned, two corners named crosswise
     >>> p, changed = improve_assignment(z, w, np.arange(4))
     >>> changed, assignment_cost(z, w, p) < 1e-20
     (True, True)

@@ -176,6 +176,8 @@ class FormationController:
         # how long each robot has been held by the filter and its detour, last places seen.
         self._err_filt = np.full(self.n, np.nan, dtype=complex)
         self._noise_var = 0.0  # per-axis position noise, image units^2
+        self._z_prev = np.full(self.n, np.nan, dtype=complex)
+        self._still = np.zeros(self.n, dtype=bool)  # commanded exactly zero last frame
         self._stuck_s = np.zeros(self.n)
         self._detour = np.zeros(self.n)
         self._seen_at = np.full(self.n, np.nan, dtype=complex)
@@ -335,16 +337,21 @@ class FormationController:
         sel = slice(None) if idx is None else idx
         m = z.shape[0]
         # Dead-band: parked robots are judged by a low-passed goal error, and the band grows
-        # with the position noise seen on parked robots (metres at this height).
+        # with the position noise (metres at this height) seen on robots standing still: their
+        # frame-to-frame image motion, less the image's own, is noise alone.
         err = goals - z
         ef = self._err_filt[sel]
         a = 1.0 if dt <= 0 else min(1.0, dt / p.settle_s)
         ef = np.where(np.isfinite(ef), ef + a * (err - ef), err)
         was_parked = self._parked if idx is None else self._parked[idx]
-        if was_parked.any():
-            dev = np.abs(err[was_parked] - ef[was_parked]) ** 2
-            if np.isfinite(dev).all():
-                self._noise_var += min(1.0, 0.2 * a) * (0.5 * float(dev.mean()) - self._noise_var)
+        still = self._still[sel] & was_parked
+        if image_motion is not None and still.any():
+            A_m, t_m = image_motion
+            r = z[still] - (A_m * self._z_prev[sel][still] + t_m)
+            r = r[np.isfinite(r)]
+            if r.size:
+                self._noise_var += min(1.0, 0.5 * a) * (0.25 * float(np.mean(np.abs(r) ** 2)) - self._noise_var)
+        self._z_prev[sel] = z
         self._err_filt[sel] = ef
         band_m = max(gains.goal_deadband_m, p.noise_band * math.sqrt(self._noise_var) * height_m)
         judged = np.where(was_parked, np.abs(ef), rho)
@@ -401,14 +408,21 @@ class FormationController:
         # The right of way grows with the time a robot has been held: its neighbours (parked ones
         # included) then take more of each shared constraint and make room.
         prio = np.ones(q.shape[0])
-        prio[:m] += dl.priority_per_s * self._stuck_s[sel] if dl.enabled else 0.0
+        if dl.enabled:
+            prio[:m] += dl.priority_per_s * self._stuck_s[sel]
+
         res = barrier_filter(q, heading_all, v_nom, omega_nom, movable, p.safety, lim, priority=prio)
         v_f, w_f = res.v[:m], res.omega[:m]
         v_nom = v_nom[:m]
         if unknown is not None and unknown.any():
-            # A probing robot has no look-ahead point to steer: it stops when a neighbour is near.
-            near = res.h_min[:m] < 0.5 * p.safety.radius_m ** 2
-            v_f[unknown & near] = 0.0
+            # A probing robot has no look-ahead point to steer (the filter left it at zero): it
+            # drives its slow straight probe (it needs only motion_min_step_m to show its heading)
+            # unless a neighbour is closer than that step beyond the safety distance and margin.
+            k = np.flatnonzero(unknown)
+            gap = np.abs(q[k, None] - q[None, :])
+            gap[np.arange(k.size), k] = np.inf
+            clear = gap.min(axis=1) > p.safety.safety_m + p.safety.margin_m + 2.0 * p.motion_min_step_m
+            v_f[k], w_f[k] = np.where(clear, v[k], 0.0), 0.0
         if dl.enabled and dt > 0:
             held = moving & (v_nom > 1e-3) & (v_f < dl.slow * v_nom)
             stuck = self._stuck_s[sel]
@@ -420,6 +434,12 @@ class FormationController:
             self._stuck_s[sel] = stuck
             self._detour[sel] = detour
         self.filtered = int(np.count_nonzero(res.active[:m]))
+        still = (v_f == 0.0) & (w_f == 0.0)
+        if idx is None:
+            self._still = still
+        else:
+            self._still[:] = False
+            self._still[idx] = still
         self._store_parked(parked, idx)
         return v_f, w_f, code, w_f - omega
 

@@ -237,7 +237,11 @@ def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_
     A[~valid] = 0.0
     b = np.where(valid, b, 1.0)
     x0 = np.column_stack([v[act], lam * w[act]])
-    x, viol = qp2_batch(A, b, x0)
+    # Only robots whose nominal command breaks a constraint need the programme.
+    bad = (np.einsum("akc,ac->ak", A, x0) > b).any(axis=1)
+    x, viol = x0.copy(), np.zeros(act.size)
+    if bad.any():
+        x[bad], viol[bad] = qp2_batch(A[bad], b[bad], x0[bad])
     v_f, w_f = x[:, 0], x[:, 1] / lam
     changed = np.abs(x - x0).max(axis=1) > 1e-9
     v[act], w[act] = v_f, w_f

@@ -23,12 +23,21 @@ def test_builtins_load_with_expected_sizes():
 
 def test_minimal_file_takes_defaults():
     sc = parse(GOOD.encode(), "t.toml")
-    assert sc.controller.k_v == 0.5 and sc.avoidance.enabled
+    assert sc.avoidance.enabled and sc.avoidance.method == "cbf" and sc.target.assignment == "fixed"
+    # Derived from the safety radius (0.8 m) and the speed limits (1 m/s, 3 rad/s).
+    c, a = sc.controller, sc.avoidance
+    assert c.k_omega == 3.0 and c.k_v == pytest.approx(1.2) and c.k_omega > c.k_v
+    assert c.goal_deadband_m == pytest.approx(0.02) and sc.metrics.tolerance_m == pytest.approx(0.1)
+    assert a.influence_m == pytest.approx(2.0) and a.lookahead_m == pytest.approx(0.08)
+    assert c.gate_margin_m == pytest.approx(0.25)
 
 
 @pytest.mark.parametrize("edit, key, words", [
     ("[camera]\nheigth_m = 3.0\n", "camera.heigth_m", "unknown key"),
-    ("[controller]\nk_v = \"fast\"\n", "controller.k_v", "expected `float`"),
+    ("[controller]\nk_v = \"fast\"\n", "controller.k_v", "expected `float | null`"),
+    ("[avoidance]\ngamma = 20.0\n", "avoidance.gamma", "below 0.5"),
+    ("[avoidance]\nmethod = \"magic\"\n", "avoidance.method", "Invalid enum"),
+    ("[avoidance]\nbrake_m = 0.5\n", "avoidance.brake_m", "must lie between"),
     ("[camera]\nheight_m = -1.0\n", "camera.height_m", "> 0"),
     ("[controller]\nk_v = 2.0\nk_omega = 1.0\n", "controller.k_omega", "must exceed"),
     ("[trajectory]\nkind = \"zigzag\"\n", "trajectory.kind", "Invalid enum"),
@@ -69,3 +78,22 @@ def test_missing_scenario_lists_builtins(tmp_path):
     path = tmp_path / "mine.toml"
     path.write_text(GOOD)
     assert load(path).name == "t"
+
+
+@pytest.mark.parametrize("table, line, key, words", [
+    ("[robots]", "wheel_base_m = 0.1", "robots.wheel_base_m", "needs both"),
+    ("[robots]", "preset = \"turtle\"", "robots.preset", "Invalid enum"),
+    ("[target]", "assignment = \"greedy\"", "target.assignment", "Invalid enum"),
+])
+def test_errors_in_the_required_tables(table, line, key, words):
+    text = GOOD.replace(table, f"{table}\n{line}")
+    with pytest.raises(ScenarioError) as err:
+        parse(text.encode(), "my.toml")
+    assert key in str(err.value) and words in str(err.value)
+
+
+def test_gritsbot_preset_gives_the_wheel_model_and_its_limits():
+    sc = parse(GOOD.replace("[robots]", "[robots]\npreset = \"gritsbot\"").encode(), "t.toml")
+    r, c = sc.robots, sc.controller
+    assert (r.footprint_radius_m, r.wheel_base_m, r.wheel_max_mps) == (0.055, 0.11, 0.2)
+    assert c.v_max_mps == 0.2 and c.omega_max_rps == pytest.approx(3.636, abs=1e-3)
