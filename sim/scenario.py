@@ -225,9 +225,10 @@ def derive_defaults(sc: Scenario) -> Scenario:
     omega_max = c.omega_max_rps or pre.get("omega_max_rps", 3.0)
     if r.wheel_max_mps is not None and r.wheel_base_m is not None:
         omega_max = min(omega_max, 2.0 * r.wheel_max_mps / r.wheel_base_m)
-    # Gains: turn at full rate from ~1 rad off; k_v = k_omega / 2.5 keeps k_omega > k_v.
+    # Gains: turn at full rate from ~1 rad off; k_v = 0.8 k_omega keeps k_omega > k_v (see
+    # services/core/control.py) with the fastest approach that allows.
     k_omega = c.k_omega or min(omega_max, 4.0)
-    k_v = c.k_v or k_omega / 2.5
+    k_v = c.k_v or 0.8 * k_omega
     c = rep(c, k_v=k_v, k_omega=k_omega, v_max_mps=v_max, omega_max_rps=omega_max,
             goal_deadband_m=c.goal_deadband_m if c.goal_deadband_m is not None else s / 40.0,
             gate_margin_m=c.gate_margin_m or 0.3125 * s)

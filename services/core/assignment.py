@@ -39,6 +39,23 @@ def assignment_cost(z: np.ndarray, w: np.ndarray, perm: np.ndarray) -> float:
     return float(np.sum(np.abs(g - z) ** 2))
 
 
+def initial_assignment(z: np.ndarray, w: np.ndarray, turns: int = 12) -> np.ndarray:
+    """A first assignment without a prior: the target's centroid put on the robots', turned
+    through ``turns`` angles, each solved by ``linear_sum_assignment`` and improved; the
+    cheapest wins. (Starting from the named order alone falls into whatever local optimum that
+    order is near.)"""
+    zc, wc = z - z.mean(), w - w.mean()
+    best, best_cost = np.arange(z.size), np.inf
+    for k in range(turns):
+        slots = wc * np.exp(2j * np.pi * k / turns)
+        _, cols = linear_sum_assignment(np.abs(zc[:, None] - slots[None, :]) ** 2)
+        cols, _ = improve_assignment(z, w, cols, hysteresis=0.0)
+        c = assignment_cost(z, w, cols)
+        if c < best_cost:
+            best, best_cost = cols, c
+    return best
+
+
 def improve_assignment(z: np.ndarray, w: np.ndarray, perm: np.ndarray, hysteresis: float = 0.05,
                        rounds: int = 4) -> tuple[np.ndarray, bool]:
     """A better assignment than ``perm`` (robot i -> target point perm[i]) if one lowers

@@ -105,21 +105,30 @@ def control_law(rho: np.ndarray, beta: np.ndarray, height_m: float, gains: Gains
     return v, omega
 
 
+def alignment(beta: np.ndarray) -> np.ndarray:
+    """The share of the speed a robot ``beta`` off its goal direction drives: ``(1 + cos b) / 2``,
+    1 facing the goal, 1/2 with the goal abeam (it arcs), 0 facing away (it turns on the spot)."""
+    return 0.5 + 0.5 * np.cos(beta)
+
+
 def aligned_law(rho: np.ndarray, beta: np.ndarray, height_m: float, gains: Gains,
                 parked: np.ndarray | None = None, band_m: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """The forward law with the speed aligned to the goal: ``v = min(v_max, kv d rho) cos+(beta)``,
-    ``omega = -kw beta`` (unsaturated omega; v already within ``v_max``).
+    """The forward law with the speed aligned to the goal:
+    ``v = min(v_max, kv d rho) (1 + cos beta) / 2``, ``omega = -kw beta`` (unsaturated omega; v
+    already within ``v_max``).
 
-    A robot facing away from its goal turns on the spot instead of driving away while it
-    turns (the plain law's ``v = kv d rho`` does, which costs time and sweeps through its
-    neighbours). With ``v = kv d rho cos(beta)`` the heading error obeys
-    ``beta' = -kw beta + kv sin(beta) cos(beta)``, still -> 0 from every heading when
-    ``kw > kv`` (``|sin b cos b| <= |b|``), and ``rho' = -kv rho cos^2(beta)``. ``band_m``
+    A robot facing away from its goal turns on the spot instead of driving away at full speed
+    while it turns (the plain law's ``v = kv d rho`` does, which costs time and sweeps through
+    its neighbours); with the goal abeam it still drives on at half speed, so a robot beside a
+    neighbour arcs past it instead of standing there trying to turn through it (measured: the
+    ``cos+`` profile stalled crowds that way). With ``c(b) = (1 + cos b) / 2`` the heading
+    error obeys ``beta' = -kw beta + kv c(beta) sin(beta)``, still -> 0 from every heading when
+    ``kw > kv`` (``|c(b) sin b| <= |b|``), after which ``rho' = -kv rho`` as before. ``band_m``
     overrides the dead-band (the controller widens it with the measured noise).
     """
     band = (gains.goal_deadband_m if band_m is None else band_m) / height_m
     v = np.minimum((gains.k_v * height_m) * rho, gains.v_max)
-    v *= np.maximum(np.cos(beta), 0.0)
+    v *= alignment(beta)
     omega = (-gains.k_omega) * beta
     if rho.min() < 2.0 * band:
         at_goal = rho < (band if parked is None else np.where(parked, 2.0 * band, band))

@@ -17,9 +17,10 @@ from enum import IntEnum
 import numpy as np
 
 from .avoidance import AvoidanceParams, ImageAvoidance, gyroscopic_steering
-from .control import Gains, aligned_law, control_law, goal_offset, heading_from_motion
+from .control import Gains, aligned_law, alignment, control_law, goal_offset, heading_from_motion
 from .safety import Limits, SafetyParams, barrier_filter, saturate
-from .assignment import improve_assignment
+from .assignment import improve_assignment, initial_assignment
+from .frames import wrap_angle
 from .homography import as_complex, as_real, desired_similarity_c, fit_similarity_c, goal_points_c, similarity_matrix
 
 
@@ -61,6 +62,7 @@ class DeadlockParams:
     max_deg: float = 80.0
     rate_dps: float = 120.0
     priority_per_s: float = 2.0  # right of way gained per second held
+    creep: float = 0.0  # forward speed (of v_max) at the full detour
 
 
 @dataclass(frozen=True)
@@ -87,9 +89,10 @@ class ControllerParams:
     limits: Limits | None = None  # default: the gains' v_max and omega_max, no wheel model
     noise_band: float = 3.0
     settle_s: float = 0.3  # time constant of the goal error a parked robot is judged by
-    obstacle_s: float = 2.0  # a robot not seen stays an obstacle at its last place this long
+    obstacle_s: float = math.inf  # a robot not seen stays an obstacle at its last place this long
     assignment: str = "fixed"  # or "optimal": robots are interchangeable (:mod:`.assignment`)
     assign_every: int = 10  # frames between re-solving the assignment
+    reverse: bool = True  # cbf: drive backwards to a goal behind (a differential drive can)
 
 
 @dataclass(slots=True)
@@ -134,6 +137,10 @@ class TickResult:
     def reasons(self) -> list[str]:
         return [REASONS[Hold(c)] for c in self.status]
 
+
+# A robot drives backwards once its goal is this far (rad) beyond abeam, forwards again this far
+# inside it.
+REVERSE_HYSTERESIS: float = math.radians(15.0)
 
 _NAN_PAIR: tuple[complex, complex] = (complex("nan"), complex("nan"))
 
@@ -183,6 +190,8 @@ class FormationController:
         self._seen_at = np.full(self.n, np.nan, dtype=complex)
         self._seen_age = np.full(self.n, np.inf)
         self.filtered = 0  # robots whose command the safety filter changed last tick
+        self._dir = np.ones(self.n)  # +1 forwards, -1 backwards (cbf method)
+        self._backwards = np.zeros(self.n, dtype=bool)  # commanded v < 0 last tick
         if self.params.assignment not in ("fixed", "optimal"):
             raise ValueError(f"assignment must be 'fixed' or 'optimal', got {self.params.assignment!r}")
         self._assign = self.params.assignment == "optimal" and self._all_in_target
@@ -199,11 +208,17 @@ class FormationController:
         return self._target_scaled
 
     def _reassign(self, z: np.ndarray) -> None:
-        """Every ``assign_every`` frames with every robot seen: a better assignment, if any."""
-        self._frames += 1
-        if (self._frames - 1) % self.params.assign_every or not np.isfinite(z).all():
+        """The first frame with every robot seen: an assignment from scratch; then every
+        ``assign_every`` frames: a better one, if any (with hysteresis)."""
+        if not np.isfinite(z).all():
             return
-        perm, changed = improve_assignment(z, self._target_named, self.perm, rounds=8 if self._frames == 1 else 2)
+        self._frames += 1
+        if self._frames == 1:
+            perm, changed = initial_assignment(z, self._target_named), True
+        elif (self._frames - 1) % self.params.assign_every:
+            return
+        else:
+            perm, changed = improve_assignment(z, self._target_named, self.perm, rounds=2)
         if changed:
             self.perm = perm
             self._target_c = self._target_named[perm]
@@ -331,7 +346,13 @@ class FormationController:
         return v, omega, code, omega_ca
 
     def _cbf_commands(self, z, goals, heading, rho, beta, idx, height_m, dt, all_known, image_motion):
-        """The aligned law, a noise-aware dead-band, deadlock detours and the barrier filter."""
+        """The aligned law (both ways), a noise-aware dead-band, deadlock detours, the barrier filter.
+
+        Each robot drives towards its goal forwards or, when the goal lies behind it, backwards
+        (``reverse``): a unicycle with heading ``h + pi`` and speed ``-v`` is the same motion, so
+        the law, the detours and the filter all work on the *direction of travel* and only the
+        sign of v is flipped at the end. A robot then never turns more than ~90 degrees before
+        it drives (the physical limit counts straight-line time only)."""
         p = self.params
         gains = p.gains
         sel = slice(None) if idx is None else idx
@@ -354,29 +375,38 @@ class FormationController:
         self._z_prev[sel] = z
         self._err_filt[sel] = ef
         band_m = max(gains.goal_deadband_m, p.noise_band * math.sqrt(self._noise_var) * height_m)
+        # Direction of travel, with hysteresis so a goal abeam does not flip it every frame.
+        sign = self._dir[sel]
+        if p.reverse:
+            sign = np.where(np.abs(beta) > 0.5 * np.pi + REVERSE_HYSTERESIS, -1.0,
+                            np.where(np.abs(beta) < 0.5 * np.pi - REVERSE_HYSTERESIS, 1.0, sign))
+        travel = np.where(sign < 0, wrap_angle(beta + np.pi), beta)  # goal angle off the travel direction
+        heading_t = np.where(sign < 0, heading + np.pi, heading)
         judged = np.where(was_parked, np.abs(ef), rho)
-        v, omega = aligned_law(judged, beta, height_m, gains, was_parked, band_m)
+        v, omega = aligned_law(judged, travel, height_m, gains, was_parked, band_m)
         parked = (v <= 0.0) & (omega == 0.0)
         moving = ~parked
-        v[moving] = np.minimum((gains.k_v * height_m) * rho[moving], gains.v_max) * np.maximum(np.cos(beta[moving]), 0.0)
+        speed = np.minimum((gains.k_v * height_m) * rho, gains.v_max)
+        v[moving] = speed[moving] * alignment(travel[moving])
         code = parked.astype(np.int8)  # Hold.ACTIVE = 0, Hold.AT_GOAL = 1
         unknown = None if all_known else np.isnan(heading)
         if unknown is not None:
-            np.minimum(v, p.probe_speed, out=v, where=unknown)
+            # Heading unknown: drive straight ahead, slowly, so the motion reveals it.
+            v = np.where(unknown, np.minimum(np.where(parked, 0.0, speed), p.probe_speed), v)
+            omega = np.where(unknown, 0.0, omega)
+            sign = np.where(unknown, 1.0, sign)
+            heading_t = np.where(unknown, heading, heading_t)
             code[unknown & (v > 0.0)] = Hold.PROBING
         lim = p.limits or Limits(gains.v_max, gains.omega_max)
         if not p.avoidance.enabled:
             v, omega = saturate(v, omega, lim)
-            self._store_parked(parked, idx)
-            self.filtered = 0
-            return v, omega, code, np.zeros(m)
+            return self._finish(v * sign, omega, v, omega, parked, idx, code, 0)
         # Deadlock detours: aim right of the goal while the filter has held the robot.
         dl = p.deadlock
         detour = self._detour[sel]
         if dl.enabled:
-            beta_d = beta + np.radians(detour)  # image angles: + is a world right turn
-            v_nom = np.minimum((gains.k_v * height_m) * rho, gains.v_max) * np.maximum(np.cos(beta_d), 0.0)
-            v_nom[~moving] = 0.0
+            beta_d = travel + np.radians(detour)  # image angles: + is a world right turn
+            v_nom = np.where(moving, speed * alignment(beta_d), 0.0)
             omega_nom = np.where(moving, -gains.k_omega * beta_d, 0.0)
             if unknown is not None:
                 v_nom = np.where(unknown, v, v_nom)
@@ -386,31 +416,26 @@ class FormationController:
         # Obstacles: robots not usable this frame, where they were last seen.
         q = z * height_m
         movable = np.isfinite(heading)
+        heading_all = heading_t
         if idx is not None:
             self._carry_unseen(image_motion, dt)
             others = np.setdiff1d(np.flatnonzero(np.isfinite(self._seen_at) & (self._seen_age <= p.obstacle_s)), idx)
             if others.size:
                 q = np.concatenate([q, self._seen_at[others] * height_m])
-                heading_all = np.concatenate([heading, np.full(others.size, np.nan)])
+                heading_all = np.concatenate([heading_t, np.full(others.size, np.nan)])
                 movable = np.concatenate([movable, np.zeros(others.size, dtype=bool)])
                 v_nom = np.concatenate([v_nom, np.zeros(others.size)])
                 omega_nom = np.concatenate([omega_nom, np.zeros(others.size)])
-            else:
-                heading_all = heading
-        else:
-            self._seen_age[:] = 0.0
-            heading_all = heading
-        if idx is None:
-            self._seen_at = z.copy()
-        else:
             self._seen_at[idx] = z
             self._seen_age[idx] = 0.0
+        else:
+            self._seen_at = z.copy()
+            self._seen_age[:] = 0.0
         # The right of way grows with the time a robot has been held: its neighbours (parked ones
         # included) then take more of each shared constraint and make room.
         prio = np.ones(q.shape[0])
         if dl.enabled:
             prio[:m] += dl.priority_per_s * self._stuck_s[sel]
-
         res = barrier_filter(q, heading_all, v_nom, omega_nom, movable, p.safety, lim, priority=prio)
         v_f, w_f = res.v[:m], res.omega[:m]
         v_nom = v_nom[:m]
@@ -433,15 +458,24 @@ class FormationController:
             detour[~moving] = 0.0
             self._stuck_s[sel] = stuck
             self._detour[sel] = detour
-        self.filtered = int(np.count_nonzero(res.active[:m]))
-        still = (v_f == 0.0) & (w_f == 0.0)
+        self._dir[sel] = sign
+        return self._finish(v_f * sign, w_f, v_f, w_f, parked, idx, code, int(np.count_nonzero(res.active[:m])),
+                            omega)
+
+    def _finish(self, v, omega, v_travel, w_travel, parked, idx, code, filtered, omega_law=None):
+        """Book-keeping common to every cbf tick; returns ``(v, omega, code, omega_ca)``."""
+        self.filtered = filtered
+        still = (v_travel == 0.0) & (w_travel == 0.0)
         if idx is None:
             self._still = still
+            self._backwards = v < 0.0
         else:
             self._still[:] = False
             self._still[idx] = still
+            self._backwards[:] = False
+            self._backwards[idx] = v < 0.0
         self._store_parked(parked, idx)
-        return v_f, w_f, code, w_f - omega
+        return v, omega, code, (omega - omega_law) if omega_law is not None else np.zeros(v.shape[0])
 
     def _carry_unseen(self, image_motion, dt: float) -> None:
         """Robots not seen keep their last place, carried along by the image's own motion."""
@@ -500,6 +534,8 @@ class FormationController:
         faster than the image drifts, and marker headings (``heading = "measured"``) avoid it."""
         anchor = self._anchor[sel]
         fix = heading_from_motion(anchor, z, self.params.motion_min_step_m / height_m)
+        back = self._backwards[sel]
+        fix = np.where(back, wrap_angle(fix + np.pi), fix)  # driven backwards: moved against its heading
         moved = ~np.isnan(fix)
         h = self._heading[sel]
         h = np.where(moved, fix, h)
