@@ -54,7 +54,10 @@ class DeadlockParams:
     ``max_deg``, at ``rate_dps``; the detour unwinds at the same rate once it moves again. All
     robots detouring to the same side turns a jam into a roundabout (the rule of the road).
     A held robot also gains right of way (``priority_per_s``): its neighbours take a larger
-    share of their common barrier constraints, so robots parked in its way make room."""
+    share of their common barrier constraints, so robots parked in its way make room. Robots
+    held against each other (three in a triangle lock every motion the barrier allows) break the
+    tie: after ``yield_after_s`` every one of them but the one with the farthest to go (lowest
+    id on a tie) backs straight off for ``yield_s``, and the one left drives through."""
 
     enabled: bool = True
     slow: float = 0.3
@@ -62,7 +65,9 @@ class DeadlockParams:
     max_deg: float = 80.0
     rate_dps: float = 120.0
     priority_per_s: float = 2.0  # right of way gained per second held
-    creep: float = 0.0  # forward speed (of v_max) at the full detour
+    yield_after_s: float = 1.5  # held this long beside another held robot: one of them backs off...
+    yield_s: float = 1.0  # ...for this long...
+    yield_speed: float = 0.5  # ...at this share of v_max
 
 
 @dataclass(frozen=True)
@@ -191,6 +196,7 @@ class FormationController:
         self._seen_age = np.full(self.n, np.inf)
         self.filtered = 0  # robots whose command the safety filter changed last tick
         self._dir = np.ones(self.n)  # +1 forwards, -1 backwards (cbf method)
+        self._yield_s = np.zeros(self.n)  # seconds left backing off to break a lock
         self._backwards = np.zeros(self.n, dtype=bool)  # commanded v < 0 last tick
         if self.params.assignment not in ("fixed", "optimal"):
             raise ValueError(f"assignment must be 'fixed' or 'optimal', got {self.params.assignment!r}")
@@ -408,6 +414,10 @@ class FormationController:
             beta_d = travel + np.radians(detour)  # image angles: + is a world right turn
             v_nom = np.where(moving, speed * alignment(beta_d), 0.0)
             omega_nom = np.where(moving, -gains.k_omega * beta_d, 0.0)
+            backing = self._yield_s[sel] > 0.0
+            if backing.any():
+                v_nom[backing] = -dl.yield_speed * gains.v_max
+                omega_nom[backing] = 0.0
             if unknown is not None:
                 v_nom = np.where(unknown, v, v_nom)
                 omega_nom = np.where(unknown, omega, omega_nom)
@@ -456,6 +466,21 @@ class FormationController:
             detour = np.where(grow, np.minimum(detour + dl.rate_dps * dt, dl.max_deg),
                               np.maximum(detour - dl.rate_dps * dt, 0.0))
             detour[~moving] = 0.0
+            y = np.maximum(self._yield_s[sel] - dt, 0.0)
+            long_held = np.flatnonzero((stuck > dl.yield_after_s) & (y == 0.0))
+            if long_held.size >= 2:
+                # Held robots near each other: all but the one with the farthest to go back off.
+                gap = np.abs(q[long_held, None] - q[None, long_held])
+                near = gap < 2.0 * p.safety.radius_m + 2.0 * p.safety.lookahead_m
+                order = np.lexsort((long_held, -rho[long_held]))  # farthest first, then lowest id
+                rank = np.empty(long_held.size, dtype=int)
+                rank[order] = np.arange(long_held.size)
+                outranked = (near & (rank[None, :] < rank[:, None])).any(axis=1)
+                backs = long_held[outranked]
+                y[backs] = dl.yield_s
+                stuck[backs] = 0.0
+                detour[backs] = 0.0
+            self._yield_s[sel] = y
             self._stuck_s[sel] = stuck
             self._detour[sel] = detour
         self._dir[sel] = sign

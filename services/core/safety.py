@@ -96,18 +96,22 @@ class Limits:
 def feasible_scale(v: np.ndarray, omega: np.ndarray, lim: Limits) -> np.ndarray:
     """Largest ``k`` in [0, 1] per robot with ``k (v, omega)`` inside the limits: one factor for
     both, so the curvature ``omega / v`` is kept."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        k = np.minimum(1.0, lim.v_max / np.abs(v))
-        k = np.minimum(k, lim.omega_max / np.abs(omega))
-        if lim.wheel_base_m is not None and lim.wheel_max_mps is not None:
-            k = np.minimum(k, lim.wheel_max_mps / (np.abs(v) + np.abs(omega) * (0.5 * lim.wheel_base_m)))
-    return np.nan_to_num(k, nan=1.0, posinf=1.0)
+    # Each limit as "usage" (1 = at the limit); the largest usage above 1 sets the scale.
+    use = np.maximum(np.abs(v) * (1.0 / lim.v_max), np.abs(omega) * (1.0 / lim.omega_max))
+    if lim.wheel_base_m is not None and lim.wheel_max_mps is not None:
+        wheel = (np.abs(v) + np.abs(omega) * (0.5 * lim.wheel_base_m)) * (1.0 / lim.wheel_max_mps)
+        np.maximum(use, wheel, out=use)
+    np.maximum(use, 1.0, out=use)
+    return 1.0 / use
 
 
 def saturate(v: np.ndarray, omega: np.ndarray, lim: Limits) -> tuple[np.ndarray, np.ndarray]:
     """``(v, omega)`` scaled together into the limits (:func:`feasible_scale`)."""
     k = feasible_scale(v, omega, lim)
     return v * k, omega * k
+
+
+_PAIRS: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
 
 def qp2_batch(a: np.ndarray, b: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -124,37 +128,37 @@ def qp2_batch(a: np.ndarray, b: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray,
     >>> x.tolist(), viol.tolist()
     ([[0.5, 1.0]], [0.0])
     """
-    R, K, _ = a.shape
-    nrm2 = np.einsum("rkc,rkc->rk", a, a)
-    slack0 = np.einsum("rkc,rc->rk", a, x0) - b  # > 0: x0 violates
+    ax, ay = a[..., 0], a[..., 1]
+    x0x, x0y = x0[:, :1], x0[:, 1:]
+    R, K = b.shape
+    nrm2 = ax * ax + ay * ay
     with np.errstate(divide="ignore", invalid="ignore"):
-        proj = x0[:, None, :] - (slack0 / nrm2)[..., None] * a  # (R, K, 2)
-    proj[nrm2 == 0.0] = np.nan
-    cands = [x0[:, None, :], proj]
-    if K >= 2:
-        i, j = np.triu_indices(K, k=1)
-        ai, aj = a[:, i, :], a[:, j, :]  # (R, P, 2)
-        det = ai[..., 0] * aj[..., 1] - ai[..., 1] * aj[..., 0]
-        bi, bj = b[:, i], b[:, j]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            vx = (bi * aj[..., 1] - bj * ai[..., 1]) / det
-            vy = (ai[..., 0] * bj - aj[..., 0] * bi) / det
-        vert = np.stack([vx, vy], axis=-1)
-        vert[np.abs(det) < 1e-12] = np.nan
-        cands.append(vert)
-    c = np.concatenate(cands, axis=1)  # (R, C, 2)
-    viol = (np.einsum("rkc,rmc->rmk", a, c) - b[:, None, :]).max(axis=2)  # (R, C)
-    viol = np.where(np.isfinite(viol), viol, np.inf)
+        f = (ax * x0x + ay * x0y - b) / nrm2  # projection of x0 on each line (NaN: padding)
+        px, py = x0x - f * ax, x0y - f * ay
+        if K >= 2:
+            if K not in _PAIRS:
+                _PAIRS[K] = np.triu_indices(K, k=1)
+            i, j = _PAIRS[K]
+            axi, ayi, axj, ayj, bi, bj = ax[:, i], ay[:, i], ax[:, j], ay[:, j], b[:, i], b[:, j]
+            det = axi * ayj - ayi * axj
+            det[np.abs(det) < 1e-12] = np.nan  # parallel lines: no vertex
+            vx = (bi * ayj - bj * ayi) / det
+            vy = (axi * bj - axj * bi) / det
+            cx = np.concatenate([x0x, px, vx], axis=1)
+            cy = np.concatenate([x0y, py, vy], axis=1)
+        else:
+            cx, cy = np.concatenate([x0x, px], axis=1), np.concatenate([x0y, py], axis=1)
+        viol = (ax[:, None, :] * cx[:, :, None] + ay[:, None, :] * cy[:, :, None] - b[:, None, :]).max(axis=2)
+    viol[np.isnan(viol)] = np.inf
     tol = 1e-9 * (1.0 + np.abs(b).max(axis=1, keepdims=True))
-    cost = np.einsum("rmc,rmc->rm", c - x0[:, None, :], c - x0[:, None, :])
+    cost = (cx - x0x) ** 2 + (cy - x0y) ** 2
     feasible = viol <= tol
-    score = np.where(feasible, cost, np.inf)
-    best = np.argmin(score, axis=1)
+    best = np.argmin(np.where(feasible, cost, np.inf), axis=1)
     none = ~feasible.any(axis=1)
     if none.any():
         best[none] = np.argmin(viol[none], axis=1)
     rows = np.arange(R)
-    return c[rows, best], np.maximum(viol[rows, best], 0.0)
+    return np.column_stack([cx[rows, best], cy[rows, best]]), np.maximum(viol[rows, best], 0.0)
 
 
 def nearest_neighbours(q: np.ndarray, k: int, reach: float) -> tuple[np.ndarray, np.ndarray]:
@@ -203,13 +207,52 @@ def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_
     In the image, world-left is ``-i u`` (the mirror), so ``q' = v u - i l omega u``.
     """
     n = p.shape[0]
+    known = np.isfinite(heading)
     v = np.where(movable, v_nom, 0.0)
     w = np.where(movable, omega_nom, 0.0)
-    out = FilterResult(v, w, np.zeros(n, dtype=bool), np.full(n, np.inf), np.zeros(n))
-    act = np.flatnonzero(movable & np.isfinite(heading))
-    if n < 2 or act.size == 0:
-        out.v, out.omega = saturate(v, w, limits)
-        return out
+    active = np.zeros(n, dtype=bool)
+    h_min = np.full(n, np.inf)
+    violation = np.zeros(n)
+    act = np.flatnonzero(movable & known)
+    if n >= 2 and act.size:
+        l = params.lookahead_m
+        u = np.exp(1j * np.where(known, heading, 0.0))
+        q = np.where(known, p + l * u, p)  # unknown heading: the centre itself
+        D = params.radius_m
+        reach = reach_m if reach_m is not None else D + 2.0 * (limits.v_max + 1e-9) + 2.0 * l
+        idx, valid = nearest_neighbours(q, params.neighbours, reach)
+        if valid.any():
+            idx, valid = idx[act], valid[act]
+            d = q[act, None] - q[idx]  # (A, K) from each neighbour to the robot
+            h = d.real * d.real + d.imag * d.imag - D * D
+            if priority is None:
+                share = np.full(idx.shape, 0.5)
+            else:
+                pj = priority[idx]
+                share = pj / (priority[act, None] + pj)
+            share[~(movable[idx] & known[idx])] = 1.0
+            # a . (v, omega) <= b with a = -2 (d.u, l d.n), d.u = Re(conj(d) u), n = -i u; in the
+            # scaled variables x = (v, lam omega) the second component is divided by lam.
+            du = d.conjugate() * u[act, None]
+            lam = params.weight_m
+            A = np.empty(idx.shape + (2,))
+            A[..., 0] = -2.0 * du.real
+            A[..., 1] = (-2.0 * l / lam) * du.imag  # Re(conj(d) (-i u)) = Im(conj(d) u)
+            b = share * params.gamma * h
+            A[~valid] = 0.0
+            b[~valid] = 1.0
+            va, wa = v[act], lam * w[act]
+            # Only robots whose nominal command breaks a constraint need the programme.
+            bad = ((A[..., 0] * va[:, None] + A[..., 1] * wa[:, None]) > b).any(axis=1)
+            if bad.any():
+                x, viol = qp2_batch(A[bad], b[bad], np.column_stack([va[bad], wa[bad]]))
+                rows = act[bad]
+                v[rows], w[rows] = x[:, 0], x[:, 1] / lam
+                active[rows] = True
+                violation[rows] = viol
+            h_min[act] = np.where(valid, h, np.inf).min(axis=1)
+    v, w = saturate(v, w, limits)
+    return FilterResult(v, w, active, h_min, violation)
     l = params.lookahead_m
     u = np.exp(1j * np.where(np.isfinite(heading), heading, 0.0))
     q = p + l * u

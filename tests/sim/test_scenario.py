@@ -26,7 +26,7 @@ def test_minimal_file_takes_defaults():
     assert sc.avoidance.enabled and sc.avoidance.method == "cbf" and sc.target.assignment == "fixed"
     # Derived from the safety radius (0.8 m) and the speed limits (1 m/s, 3 rad/s).
     c, a = sc.controller, sc.avoidance
-    assert c.k_omega == 3.0 and c.k_v == pytest.approx(1.2) and c.k_omega > c.k_v
+    assert c.k_omega == 3.0 and c.k_v == pytest.approx(2.4) and c.k_omega > c.k_v
     assert c.goal_deadband_m == pytest.approx(0.02) and sc.metrics.tolerance_m == pytest.approx(0.1)
     assert a.influence_m == pytest.approx(2.0) and a.lookahead_m == pytest.approx(0.08)
     assert c.gate_margin_m == pytest.approx(0.25)
