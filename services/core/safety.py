@@ -22,9 +22,9 @@ The barrier and its split
 -------------------------
 ``h_ij = |q_i - q_j|^2 - D^2``. Forward invariance of ``h >= 0`` holds if
 ``h' >= -gamma h`` (Ames et al., 2017). ``h' = 2 (q_i - q_j) . (q_i' - q_j')`` is split between
-the two robots: robot i takes ``2 (q_i - q_j) . q_i' >= -s_ij gamma h`` with ``s_ij = 1/2`` when
-j runs the same filter, 1 when j cannot be commanded (held, not seen, parked by its own
-firmware): then i takes the whole constraint. Summing the two halves gives the pairwise condition,
+the two robots: robot i takes ``2 (q_i - q_j) . q_i' >= -s_ij gamma h``, a share ``s_ij`` of the
+budget, with ``s_ij = 1/2`` when j runs the same filter, 1 when j cannot be commanded (held, not
+seen, parked by its own firmware): j then contributes nothing and i may use it all. Summing the two halves gives the pairwise condition,
 so every pair stays safe however many constraints a robot has (the decentralised certificates of
 Wang, Ames and Egerstedt, 2017). In (v, omega) each half is one half-plane::
 
@@ -199,17 +199,17 @@ def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_
     ``v_nom, omega_nom`` (N,) nominal commands (world sense: omega > 0 turns left);
     ``movable`` (N,) bool: robots this filter commands (the others are obstacles standing
     still, and their neighbours take each whole constraint). ``priority`` (N,) > 0: a pair's
-    constraint is split in proportion to the *other* robot's priority, ``s_ij = p_j / (p_i +
-    p_j)`` (equal priorities: halves), so a robot with the right of way leaves more of the
-    avoiding to its neighbours; the shares of a pair still add to one. Returns commands inside
+    budget ``gamma h`` is split in proportion to the robots' priorities, ``s_ij = p_i / (p_i +
+    p_j)`` (equal priorities: halves), so a robot with the right of way may keep closing while
+    its neighbour makes room; the shares of a pair still add to one. Returns commands inside
     ``limits``.
 
     In the image, world-left is ``-i u`` (the mirror), so ``q' = v u - i l omega u``.
     """
     n = p.shape[0]
     known = np.isfinite(heading)
-    v = np.where(movable, v_nom, 0.0)
-    w = np.where(movable, omega_nom, 0.0)
+    v = np.where(movable & known, v_nom, 0.0)
+    w = np.where(movable & known, omega_nom, 0.0)
     active = np.zeros(n, dtype=bool)
     h_min = np.full(n, np.inf)
     violation = np.zeros(n)
@@ -228,8 +228,8 @@ def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_
             if priority is None:
                 share = np.full(idx.shape, 0.5)
             else:
-                pj = priority[idx]
-                share = pj / (priority[act, None] + pj)
+                pi = priority[act, None]
+                share = pi / (pi + priority[idx])
             share[~(movable[idx] & known[idx])] = 1.0
             # a . (v, omega) <= b with a = -2 (d.u, l d.n), d.u = Re(conj(d) u), n = -i u; in the
             # scaled variables x = (v, lam omega) the second component is divided by lam.

@@ -1,0 +1,134 @@
+"""The barrier-certificate safety filter: the exact 2-D programme, the constraint split, limits."""
+
+import itertools
+
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+
+from skyherd.services.core.safety import Limits, SafetyParams, barrier_filter, feasible_scale, qp2_batch, saturate
+from skyherd.sim.kinematics import step_unicycle
+
+
+def test_qp2_matches_a_general_solver_on_random_programmes(rng):
+    R, K = 60, 5
+    a = rng.normal(size=(R, K, 2))
+    x_feas = rng.normal(size=(R, 2))  # every programme has this feasible point
+    b = np.einsum("rkc,rc->rk", a, x_feas) + rng.uniform(0.0, 1.0, (R, K))
+    x0 = rng.normal(scale=3.0, size=(R, 2))
+    x, viol = qp2_batch(a, b, x0)
+    assert (viol <= 1e-9).all()
+    for r in range(R):
+        cons = [{"type": "ineq", "fun": (lambda y, k=k: b[r, k] - a[r, k] @ y)} for k in range(K)]
+        ref = minimize(lambda y: np.sum((y - x0[r]) ** 2), x_feas[r], constraints=cons, method="SLSQP",
+                       options={"ftol": 1e-12, "maxiter": 200})
+        assert np.sum((x[r] - x0[r]) ** 2) <= ref.fun + 1e-7
+        assert (a[r] @ x[r] <= b[r] + 1e-9).all()
+
+
+def test_qp2_keeps_a_feasible_nominal_and_pads_are_ignored():
+    a = np.zeros((1, 3, 2))
+    a[0, 0] = [1.0, 0.0]
+    b = np.array([[5.0, 1.0, 1.0]])
+    x, viol = qp2_batch(a, b, np.array([[2.0, -3.0]]))
+    assert x.tolist() == [[2.0, -3.0]] and viol.tolist() == [0.0]
+
+
+def test_qp2_infeasible_returns_the_least_violating_candidate():
+    a = np.array([[[1.0, 0.0], [-1.0, 0.0]]])
+    b = np.array([[-1.0, -1.0]])  # x <= -1 and x >= 1: empty
+    x, viol = qp2_batch(a, b, np.array([[0.0, 0.0]]))
+    assert viol[0] == pytest.approx(1.0) and x[0, 0] == pytest.approx(0.0)  # in the middle: both by 1
+
+
+def test_feasible_scale_keeps_the_curvature_and_respects_the_wheels():
+    lim = Limits(0.2, 3.64, wheel_base_m=0.11, wheel_max_mps=0.2)
+    v = np.array([0.2, 0.1, 0.0, -0.2, 0.05])
+    w = np.array([0.0, 2.0, 3.64, 1.0, 0.5])
+    sv, sw = saturate(v, w, lim)
+    assert (np.abs(sv) + np.abs(sw) * 0.055 <= 0.2 + 1e-12).all()
+    assert (np.abs(sv) <= 0.2 + 1e-12).all() and (np.abs(sw) <= 3.64 + 1e-12).all()
+    moving = np.abs(v) > 0
+    assert np.allclose(sw[moving] / sv[moving], w[moving] / v[moving])  # curvature kept
+    assert feasible_scale(np.array([0.05]), np.array([0.5]), lim)[0] == 1.0  # inside: untouched
+
+
+def _two_facing(gap: float, heading_offset: float = 0.0):
+    p = np.array([0.0, gap + 0j])
+    # image headings: robot 0 faces +x (towards robot 1), robot 1 faces -x
+    h = np.array([0.0 + heading_offset, np.pi + heading_offset])
+    return p, h
+
+
+def test_head_on_pair_cannot_close_below_the_barrier_radius():
+    params, lim = SafetyParams(safety_m=0.8), Limits(1.0, 3.0)
+    p, h = _two_facing(1.5)
+    res = barrier_filter(p, h, np.ones(2), np.zeros(2), np.ones(2, bool), params, lim)
+    assert res.active.all()
+    q = p + params.lookahead_m * np.exp(1j * h)
+    # d/dt |q0 - q1|^2 >= -gamma h, each robot taking its half
+    d = q[0] - q[1]
+    u = np.exp(1j * h)
+    qdot = res.v * u + res.omega * params.lookahead_m * (-1j * u)
+    hdot = 2 * np.real(np.conj(d) * (qdot[0] - qdot[1]))
+    hval = abs(d) ** 2 - params.radius_m ** 2
+    assert hdot >= -params.gamma * hval - 1e-9
+
+
+def test_a_robot_that_cannot_move_leaves_the_whole_budget_to_its_neighbour():
+    """Two moving robots each close at half the allowed rate; against one that stands, the
+    other may close at the whole rate: the pair's closing speed is the same."""
+    params, lim = SafetyParams(safety_m=0.8), Limits(1.0, 3.0)
+    p, h = _two_facing(1.4)
+    both = barrier_filter(p, h, np.ones(2), np.zeros(2), np.ones(2, bool), params, lim)
+    alone = barrier_filter(p, h, np.ones(2), np.zeros(2), np.array([True, False]), params, lim)
+    assert alone.v[1] == 0.0 and both.active.all()
+    assert alone.v[0] == pytest.approx(both.v[0] + both.v[1])
+
+
+def test_priority_shifts_the_split_but_the_pair_still_meets_the_barrier():
+    params, lim = SafetyParams(safety_m=0.8), Limits(1.0, 3.0)
+    p, h = _two_facing(1.4)
+    res = barrier_filter(p, h, np.ones(2), np.zeros(2), np.ones(2, bool), params, lim, priority=np.array([5.0, 1.0]))
+    assert res.v[0] > res.v[1]  # the robot with the right of way gives up less
+
+
+@pytest.mark.parametrize("offset", [0.0, 0.02, -0.3])
+def test_closed_loop_pairs_and_crowds_never_come_inside_the_safety_distance(offset, rng):
+    """Nominal commands drive everyone at full speed through the middle: the filter alone keeps
+    every centre distance above safety_m (discrete steps at 30 Hz, exact unicycle motion)."""
+    params, lim = SafetyParams(safety_m=0.5, lookahead_m=0.05, margin_m=0.04), Limits(1.0, 3.0)
+    n = 8
+    ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    world = np.column_stack([3 * np.cos(ang), 3 * np.sin(ang), ang + np.pi / 2 + offset])  # facing the centre
+    dt, closest = 1 / 30, np.inf
+    for _ in range(180):
+        # world heading phi (forward (-sin, cos)) -> an image with the y axis flipped (the mirror)
+        p = world[:, 0] - 1j * world[:, 1]
+        fwd = -np.sin(world[:, 2]) - 1j * np.cos(world[:, 2])
+        res = barrier_filter(p, np.angle(fwd), np.ones(n), np.zeros(n), np.ones(n, bool), params, lim)
+        world = step_unicycle(world, res.v, res.omega, dt)
+        dist = np.hypot(*(world[:, None, :2] - world[None, :, :2]).transpose(2, 0, 1))
+        dist[np.diag_indices(n)] = np.inf
+        closest = min(closest, dist.min())
+    assert closest >= params.safety_m
+    assert closest < 2.0  # they did come close: the filter was what held them apart
+
+
+def test_unknown_headings_are_obstacles_not_commanded():
+    params, lim = SafetyParams(), Limits()
+    p, h = _two_facing(1.2)
+    h[1] = np.nan
+    res = barrier_filter(p, h, np.ones(2), np.zeros(2), np.ones(2, bool), params, lim)
+    assert res.v[1] == 0.0 and res.omega[1] == 0.0 and res.active[0]
+
+
+def test_every_pair_of_constraints_solved_is_exact_in_the_plane():
+    """Vertices: the programme whose optimum is the intersection of two constraints."""
+    a = np.array([[[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]])
+    b = np.array([[1.0, 1.0, 1.0]])
+    x, _ = qp2_batch(a, b, np.array([[3.0, 2.0]]))
+    assert np.allclose(x, [[1.0, 1.0]])
+    for ax, ay in itertools.product([1.0, -1.0], repeat=2):
+        x, viol = qp2_batch(np.array([[[ax, 0.0], [0.0, ay]]]), np.array([[0.0, 0.0]]), np.array([[ax, ay]]))
+        assert np.allclose(x, 0.0) and viol[0] == 0.0
