@@ -32,7 +32,7 @@ def run_case(args: tuple) -> dict:
         "limit_ratio": None if r.limit_ratio is None else round(r.limit_ratio, 3),
         "min_distance_m": round(r.min_distance_m, 4), "safety_radius_m": r.safety_radius_m,
         "breach": bool(r.min_distance_m < r.safety_radius_m), "collisions": r.collisions,
-        "deadlocked": r.deadlocked, "formation_error_m": round(r.formation_error_m, 4),
+        "deadlocked": r.deadlocked, "at_goal": r.at_goal, "formation_error_m": round(r.formation_error_m, 4),
         "settled_path_m": round(r.settled_path_m, 4), "omega_flips_per_min": round(r.omega_flips_per_min, 1),
         "infeasible_fraction": r.infeasible_fraction, "tick_ms": round(r.tick_ms, 3),
     }
@@ -88,7 +88,7 @@ def summarise(rows: list[dict]) -> list[dict]:
 
 def format_rows(rows: list[dict]) -> str:
     head = (f"{'case':16s} {'scale':5s} {'camera':6s} {'faults':6s} {'seed':>4s} {'method':15s} {'N':>3s} "
-            f"{'conv s':>7s} {'limit s':>7s} {'ratio':>6s} {'min/safe':>8s} {'coll':>4s} {'dead':>4s} "
+            f"{'conv s':>7s} {'limit s':>7s} {'ratio':>6s} {'min/safe':>8s} {'coll':>4s} {'dead':>4s} {'at goal':>7s} "
             f"{'settled':>7s} {'infeas':>6s} {'tick ms':>7s}")
     lines = [head]
     for r in rows:
@@ -98,7 +98,8 @@ def format_rows(rows: list[dict]) -> str:
         lines.append(f"{r['case']:16s} {r['scale']:5s} {r['camera']:6s} {'yes' if r['faults'] else 'no':6s} "
                      f"{r['seed']:>4d} {r['method']:15s} {r['robots']:>3d} {conv:>7s} {r['limit_s']:>7.2f} {ratio:>6s} "
                      f"{r['min_distance_m'] / r['safety_radius_m']:>8.3f} {r['collisions']:>4d} "
-                     f"{'yes' if r['deadlocked'] else 'no':>4s} {r['settled_path_m']:>7.3f} {inf:>6s} "
+                     f"{'yes' if r['deadlocked'] else 'no':>4s} {r['at_goal']:>3d}/{r['robots']:<3d} "
+                     f"{r['settled_path_m']:>7.3f} {inf:>6s} "
                      f"{r['tick_ms']:>7.3f}")
     return "\n".join(lines)
 

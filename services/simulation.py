@@ -24,7 +24,8 @@ from .core.control import Gains
 from .core.formation import ControllerParams, DeadlockParams, FormationController, Hold
 from .core.safety import Limits, SafetyParams
 from .core.gating import DetectionGate, GateParams
-from .core.homography import as_complex, as_real, fit_similarity_c, pairwise_homographies, rigid_alignment_rms
+from .core.homography import (as_complex, as_real, fit_similarity_c, pairwise_homographies, rigid_alignment_rms,
+                              rigid_placement)
 
 # Pairwise homographies are recorded (for plots) only up to this many robots: N(N-1)/2 grows fast.
 PAIRWISE_RECORD_MAX: int = 20
@@ -99,6 +100,7 @@ class SimResult:
     infeasible_fraction: float | None = None  # moving commands beyond the wheels (wheel model only)
     deadlocked: bool = False
     tick_ms: float = 0.0  # the controller's mean cost per frame (gate + tick)
+    at_goal: int = 0  # robots within the tolerance of the target placed on the final positions
 
     @property
     def limit_ratio(self) -> float | None:
@@ -119,7 +121,7 @@ class SimResult:
             "speedup": self.sim_s / self.wall_s if self.wall_s > 0 else None,
             "limit_s": self.limit_s, "limit_ratio": self.limit_ratio, "settled_path_m": self.settled_path_m,
             "omega_flips_per_min": self.omega_flips_per_min, "infeasible_fraction": self.infeasible_fraction,
-            "deadlocked": self.deadlocked, "tick_ms": self.tick_ms,
+            "deadlocked": self.deadlocked, "tick_ms": self.tick_ms, "at_goal": self.at_goal,
         }
 
 
@@ -271,4 +273,6 @@ def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = Non
         limit_s=limit, method=params.method if params.avoidance.enabled else "none",
         settled_path_m=float(settled_path_m(t_arr, poses[:, :, :2]).max()),
         omega_flips_per_min=float(omega_sign_flips_per_min(t_arr[:-1], ws).max()),
-        infeasible_fraction=infeasible, deadlocked=deadlocked, tick_ms=1e3 * tick_s / max(ticks, 1))
+        infeasible_fraction=infeasible, deadlocked=deadlocked, tick_ms=1e3 * tick_s / max(ticks, 1),
+        at_goal=int(np.count_nonzero(np.hypot(*(rigid_placement(pose[:, :2], shape[ctl.perm]) - pose[:, :2]).T)
+                                     <= sc.metrics.tolerance_m)))

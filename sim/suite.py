@@ -8,6 +8,9 @@ noise 1 px, 10 % dropouts, 5 % outliers, 1 % swaps, 10 % lost frames).
 
 The cases (robots, start -> target):
 
+* ``fig5``, ``fig6``: the paper's experiments (their start poses and target shapes), shrunk so
+  the paper's 0.8 m safety radius becomes this scale's
+
 * ``crowd20_circle``, ``crowd30_circle``: random starts packed at 1.5 safety radii -> a ring
 * ``crowd50_grid``: 50 random starts -> a 10 x 5 grid
 * ``crowd16_line``: 16 random starts -> a line across the arena (0.22 m apart)
@@ -25,13 +28,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .scenario import Scenario, from_dict
+from .scenario import Scenario, World, from_dict, load
 
 LAB = {"safety": 0.15, "v_max": 0.2, "arena": (3.2, 2.0), "camera_m": 5.0}  # sees the arena turned any way
 SCALES: dict[str, float] = {"lab": 1.0, "paper": 5.0}
 CAMERAS: tuple[str, ...] = ("static", "circle", "spiral")
-CASES: tuple[str, ...] = ("crowd20_circle", "crowd30_circle", "crowd50_grid", "crowd16_line", "swap8", "square20",
-                          "cluster12_ring", "away10")
+CASES: tuple[str, ...] = ("fig5", "fig6", "crowd20_circle", "crowd30_circle", "crowd50_grid", "crowd16_line", "swap8",
+                          "square20", "cluster12_ring", "away10")
 FAULTS: dict = {"pixel_std": 1.0, "dropout": 0.1, "outlier": 0.05, "swap": 0.01, "frame_drop": 0.1}
 
 
@@ -92,6 +95,13 @@ def _geometry(name: str, rng: np.random.Generator) -> tuple[dict, np.ndarray]:
     w, h = LAB["arena"]
     def rand(count: int, size=(w - 0.3, h - 0.3)) -> dict:
         return {"random": {"count": count, "center": [0.0, 0.0], "size_m": list(size), "min_separation_m": 1.5 * s}}
+    if name in ("fig5", "fig6"):
+        paper = World.from_scenario(load(name))
+        k = s / paper.scenario.avoidance.safety_radius_m
+        xy = paper.initial_pose[:, :2] - paper.initial_pose[:, :2].mean(axis=0)
+        poses = [[float(x) * k, float(y) * k, float(np.degrees(a))] for (x, y), a in zip(xy, paper.initial_pose[:, 2])]
+        shape = paper.target_shape_m - paper.target_shape_m.mean(axis=0)
+        return {"poses": poses}, shape * k
     if name == "crowd20_circle":
         return rand(20), _ring(20, 0.75)
     if name == "crowd30_circle":

@@ -195,6 +195,7 @@ class FormationController:
         self._seen_at = np.full(self.n, np.nan, dtype=complex)
         self._seen_age = np.full(self.n, np.inf)
         self.filtered = 0  # robots whose command the safety filter changed last tick
+        self.goal_band_m = self.params.gains.goal_deadband_m  # the dead-band in use (cbf method)
         self._dir = np.ones(self.n)  # +1 forwards, -1 backwards (cbf method)
         self._yield_s = np.zeros(self.n)  # seconds left backing off to break a lock
         self._backwards = np.zeros(self.n, dtype=bool)  # commanded v < 0 last tick
@@ -381,6 +382,7 @@ class FormationController:
         self._z_prev[sel] = z
         self._err_filt[sel] = ef
         band_m = max(gains.goal_deadband_m, p.noise_band * math.sqrt(self._noise_var) * height_m)
+        self.goal_band_m = band_m
         # Direction of travel, with hysteresis so a goal abeam does not flip it every frame.
         sign = self._dir[sel]
         if p.reverse:

@@ -116,3 +116,28 @@ def test_bad_shapes_raise_clear_errors():
         ctl.tick(np.zeros((3, 2)), 20.0)
     with pytest.raises(ValueError, match="height_m"):
         ctl.tick(np.zeros((5, 2)), 0.0)
+
+
+@pytest.mark.parametrize("pixel_std", [0.0, 0.5, 1.0, 2.0])
+def test_goal_dead_band_follows_the_measured_noise(pixel_std, rng):
+    """Robots standing at their goals under detector noise: the dead-band becomes ~3 sigma in
+    metres at this height (never below the configured one), so noise alone does not move them."""
+    from skyherd.services.core.gating import DetectionGate
+
+    ctl = controller()
+    gate = DetectionGate(5)
+    pose = np.column_stack([TARGET_WORLD, np.zeros(5)])
+    cam = TARGET_CAM
+    fx = 900.0
+    moved = 0.0
+    for _ in range(300):
+        z, h = see(pose, cam)
+        z = z + rng.normal(0.0, pixel_std / fx, z.shape)
+        g = gate.filter(z, cam.height, 1 / 30, h)
+        res = ctl.tick(g.points, cam.height, g.heading, 1 / 30, None, g.motion)
+        moved += float(np.abs(res.v).sum()) / 30
+    sigma_m = pixel_std / fx * cam.height
+    assert ctl.goal_band_m >= ctl.params.gains.goal_deadband_m
+    if pixel_std > 0.5:
+        assert ctl.goal_band_m == pytest.approx(3.0 * sigma_m, rel=0.35)
+    assert moved < 0.05  # metres driven by all robots together over 10 s

@@ -132,3 +132,17 @@ def test_every_pair_of_constraints_solved_is_exact_in_the_plane():
     for ax, ay in itertools.product([1.0, -1.0], repeat=2):
         x, viol = qp2_batch(np.array([[[ax, 0.0], [0.0, ay]]]), np.array([[0.0, 0.0]]), np.array([[ax, ay]]))
         assert np.allclose(x, 0.0) and viol[0] == 0.0
+
+
+def test_assignment_finds_the_crossing_free_slots_and_keeps_them_under_noise(rng):
+    from skyherd.services.core.assignment import assignment_cost, improve_assignment, initial_assignment
+
+    w = np.exp(2j * np.pi * np.arange(12) / 12)  # a ring
+    perm_true = rng.permutation(12)
+    z = 1.5 * np.exp(0.7j) * w[perm_true] * (1 / 1.5) + (2 - 1j)  # the ring turned and moved
+    perm = initial_assignment(z, w)
+    assert assignment_cost(z, w, perm) < 1e-20  # a ring: any turn of the true order is as good
+    # Noise that changes nothing real must not make robots swap slots (hysteresis).
+    noisy = z + rng.normal(0, 1e-3, 12) + 1j * rng.normal(0, 1e-3, 12)
+    again, changed = improve_assignment(noisy, w, perm)
+    assert not changed and (again == perm).all()

@@ -1,0 +1,121 @@
+"""Issue 10: crowded and crossing scenes -- no deadlock, no breach, no chatter, feasible commands,
+near the physical limit. Each bug the issue reports has a test here that fails with the old
+controller (the paper's gyroscopic term, still selectable as ``avoidance.method``)."""
+
+import json
+
+import msgspec
+import numpy as np
+import pytest
+
+from skyherd.services.cli import main
+from skyherd.services.simulation import simulate
+from skyherd.sim import suite
+from skyherd.sim.scenario import load
+
+
+def run(name, scale="lab", camera="static", faults=False, method="cbf", assignment="fixed", seed=0, **noise):
+    sc = suite.build(suite.Case(name, scale, camera, faults, seed), method=method, assignment=assignment)
+    if noise:
+        sc = msgspec.structs.replace(sc, noise=msgspec.structs.replace(sc.noise, **noise))
+    return simulate(sc, record_pairwise=False)
+
+
+def safe(r) -> bool:
+    return r.collisions == 0 and r.min_distance_m >= r.safety_radius_m
+
+
+@pytest.mark.parametrize("name", suite.CASES)
+def test_every_case_converges_safely_near_the_limit_with_assignment(name):
+    r = run(name, assignment="optimal")
+    assert r.converged_s is not None and safe(r), r.summary()
+    if r.limit_ratio is not None:  # swap8 starts in formation once robots are interchangeable
+        assert r.limit_ratio <= 2.5, r.summary()
+
+
+@pytest.mark.parametrize("name, scale", [("swap8", "lab"), ("swap8", "paper"), ("away10", "paper"),
+                                         ("crowd16_line", "lab"), ("cluster12_ring", "paper")])
+def test_fixed_ids_cross_and_converge_without_breach(name, scale):
+    r = run(name, scale)
+    assert r.converged_s is not None and safe(r) and not r.deadlocked, r.summary()
+
+
+def test_square_of_twenty_deadlocked_the_paper_method_and_converges_with_the_barrier_filter():
+    """Issue 10: at lab scale the 20-robot square (goals 0.24 m apart) never converged: pairs
+    locked at exactly the safety radius + the hard-coded 0.1 m brake margin. Reproduced with
+    the old controller (gyroscopic term, 0.1 m margin, the old default gains)."""
+    sc = suite.build(suite.Case("square20", "lab", "static", False, 0), method="gyroscopic")
+    sc = msgspec.structs.replace(sc, controller=msgspec.structs.replace(sc.controller, k_v=0.5, k_omega=1.5),
+                                 avoidance=msgspec.structs.replace(sc.avoidance, stop_margin_m=0.1))
+    old = simulate(sc, record_pairwise=False)
+    assert old.converged_s is None and old.at_goal < 10
+    assert old.min_distance_m == pytest.approx(0.15 + 0.1, abs=0.03)  # locked at the brake distance
+    new = run("square20", "lab")
+    assert new.converged_s is not None and safe(new) and new.at_goal == 20
+
+
+def test_faults_breached_the_safety_radius_with_the_paper_method_never_with_the_filter():
+    """Issue 10: under pixel noise, dropouts, outliers, swaps and lost frames the paper's term
+    let robots inside the safety radius; the barrier filter does not."""
+    old = run("crowd30_circle", "paper", faults=True, method="gyroscopic")
+    assert old.min_distance_m < old.safety_radius_m
+    for name, camera in [("crowd30_circle", "static"), ("crowd20_circle", "spiral")]:
+        r = run(name, "paper", camera, faults=True, assignment="optimal")
+        assert safe(r) and r.converged_s is not None, r.summary()
+
+
+def test_robots_stand_still_after_convergence_under_one_pixel_of_noise():
+    """Issue 10: 1 px of noise is ~2.8 cm at 25 m, above a 2 cm constant dead-band: robots kept
+    driving and flipping omega. The dead-band now follows the measured noise."""
+    r = run("cluster12_ring", "paper", assignment="optimal", pixel_std=1.0)
+    assert r.converged_s is not None and r.converged_s < r.sim_s - 10.0
+    assert r.settled_path_m < 0.05, r.summary()
+    assert r.omega_flips_per_min < 10.0
+    old = run("cluster12_ring", "paper", method="gyroscopic", assignment="optimal", pixel_std=1.0)
+    assert old.settled_path_m > 0.05 and old.omega_flips_per_min > 30  # the old constant band: still driving
+
+
+@pytest.mark.parametrize("method", ["cbf", "gyroscopic"])
+def test_commands_respect_the_differential_drive(method):
+    """Issue 10: v and omega were limited separately, asking more than the wheels can give."""
+    r = run("cluster12_ring", "lab", method=method)
+    assert r.infeasible_fraction == 0.0
+    assert max(r.path_length_m) > 0.5  # they did drive
+
+
+def test_simulate_json_reports_the_limit_the_ratio_and_the_settled_path(capsys):
+    assert main(["simulate", "fig5", "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["limit_s"] > 0 and s["limit_ratio"] == pytest.approx(s["converged_s"] / s["limit_s"])
+    assert s["settled_path_m"] < 0.05 and s["method"] == "cbf" and s["deadlocked"] is False
+
+
+def test_paper_experiments_stay_reproducible_with_the_gyroscopic_method():
+    sc = load("fig5")
+    sc = msgspec.structs.replace(sc, avoidance=msgspec.structs.replace(sc.avoidance, method="gyroscopic"))
+    r = simulate(sc, record_pairwise=False)
+    assert r.method == "gyroscopic" and r.converged_s is not None and r.min_distance_m > 0.8
+
+
+def test_bench_formation_prints_rows_and_a_summary(capsys):
+    assert main(["bench", "formation", "--cases", "away10", "--scales", "lab", "--cameras", "static",
+                 "--faults", "off", "--methods", "cbf,gyroscopic", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [r["method"] for r in out["rows"]] == ["cbf", "gyroscopic"]
+    keys = {"robots", "converged_s", "limit_s", "limit_ratio", "min_distance_m", "collisions", "deadlocked",
+            "settled_path_m", "tick_ms"}
+    assert keys <= set(out["rows"][0])
+    cbf = next(s for s in out["summary"] if s["method"] == "cbf")
+    assert cbf["converged"] == 1 and cbf["breaches"] == 0
+
+
+def test_bench_formation_refuses_an_unknown_case():
+    with pytest.raises(SystemExit, match="unknown case"):
+        main(["bench", "formation", "--cases", "crowd99"])
+
+
+def test_suite_cases_are_valid_scenarios_at_both_scales():
+    for case in suite.cases(seeds=(0, 1)):
+        sc = suite.build(case)
+        assert sc.avoidance.safety_radius_m == pytest.approx(0.15 * suite.SCALES[case.scale])
+        assert np.isfinite(sc.metrics.tolerance_m)
