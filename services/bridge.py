@@ -47,13 +47,33 @@ class ZenohTransport:
         pub.put(cmd)
 
 
+def scale_into_limits(v: float, w: float, v_max: float, omega_max: float,
+                      wheels: tuple[float, float] | None = None) -> tuple[float, float]:
+    """``(v, omega)`` scaled together into the limits: one factor keeps the curvature, so a
+    robot asked for more than it can do still drives the path the controller planned (clipping
+    each alone would turn it onto another). ``wheels`` = (base m, rim speed m/s) of a
+    differential drive: ``|v| + |omega| base / 2 <= rim``.
+
+    >>> scale_into_limits(2.0, 1.0, 1.0, 3.0)
+    (1.0, 0.5)
+    """
+    use = max(abs(v) / v_max, abs(w) / omega_max, 1.0)
+    if wheels is not None:
+        base, rim = wheels
+        use = max(use, (abs(v) + abs(w) * 0.5 * base) / rim)
+    return v / use, w / use
+
+
 class BridgeService:
     name = "bridge"
 
     def __init__(self, rt: Runtime, robot_ids: list[int], v_max: float, omega_max: float, timeout_s: float = 0.2,
-                 transport: RobotTransport | None = None):
+                 transport: RobotTransport | None = None, wheels: tuple[float, float] | None = None):
         if not (v_max > 0 and omega_max > 0 and timeout_s > 0):
             raise ValueError("v_max, omega_max and timeout_s must be > 0")
+        if wheels is not None and not (wheels[0] > 0 and wheels[1] > 0):
+            raise ValueError("wheels must be (wheel_base_m, wheel_max_mps), both > 0")
+        self.wheels = wheels  # a differential drive: |v| + |omega| base / 2 <= wheel_max
         self.rt = rt
         self.robots = set(robot_ids)
         self.v_max, self.omega_max, self.timeout_s = v_max, omega_max, timeout_s
@@ -93,8 +113,7 @@ class BridgeService:
                     self.rt.reject(key, f"non-finite command for robot {rid}", "invalid")
                     self._zero(rid, "invalid command")
                     continue
-                v = min(max(v, -self.v_max), self.v_max)
-                w = min(max(w, -self.omega_max), self.omega_max)
+                v, w = self.limit(v, w)
                 self.transport.send(VelocityCommand(robot=rid, v=v, omega=w, issued_ns=time.time_ns(),
                                                     header=batch.header))
                 self._fresh_at[rid] = now
@@ -105,6 +124,9 @@ class BridgeService:
             self._ack.put(ack)
             if self.rt.telemetry.wants(hdr.seq):
                 self.rt.telemetry.submit(log_ack, ack)
+
+    def limit(self, v: float, w: float) -> tuple[float, float]:
+        return scale_into_limits(v, w, self.v_max, self.omega_max, self.wheels)
 
     @property
     def estop_engaged(self) -> bool:
@@ -175,8 +197,10 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
     def run(stop: threading.Event) -> None:
         telemetry = Telemetry.from_args("bridge", args)
         with Runtime("bridge", Keys(args.fleet), zenoh_config(args), telemetry=telemetry) as rt:
+            r = sc.robots
+            wheels = (r.wheel_base_m, r.wheel_max_mps) if r.wheel_base_m is not None else None
             BridgeService(rt, list(range(n)), args.v_max or sc.controller.v_max_mps,
-                          args.omega_max or sc.controller.omega_max_rps, args.timeout).run(stop)
+                          args.omega_max or sc.controller.omega_max_rps, args.timeout, wheels=wheels).run(stop)
 
     return serve(run)
 

@@ -111,10 +111,13 @@ def with_faults(sc, args: argparse.Namespace):
 def _format_summary(s: dict) -> str:
     conv = "never" if s["converged_s"] is None else f"{s['converged_s']:.2f} s"
     lines = [
-        f"scenario          {s['scenario']} ({s['robots']} robots, avoidance {'on' if s['avoidance'] else 'off'}, "
+        f"scenario          {s['scenario']} ({s['robots']} robots, avoidance {s['method'] if s['avoidance'] else 'off'}, "
         f"seed {s['seed']})",
         f"formation error   {s['formation_error_m']:.4f} m (RMS after best rigid alignment)",
-        f"converged         {conv} (error <= {s['tolerance_m']} m from then on)",
+        f"converged         {conv} (error <= {s['tolerance_m']} m from then on)"
+        + ("" if s["limit_ratio"] is None else f", {s['limit_ratio']:.2f}x the physical limit {s['limit_s']:.2f} s"),
+        f"at goal           {s['at_goal']} of {s['robots']} robots" + (" (deadlocked)" if s["deadlocked"] else ""),
+        f"settled           {100 * s['settled_path_m']:.1f} cm driven by the busiest robot in the last 10 s",
         f"min distance      {s['min_distance_m']:.3f} m (safety radius {s['safety_radius_m']} m)",
         f"collisions        {s['collisions']}",
         f"faults            {s['frames_dropped']} frames lost, {s['detections_rejected']} detections rejected "

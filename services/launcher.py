@@ -132,8 +132,10 @@ class ThreadStack:
             from .recorder import RecorderService
 
             self._spawn("recorder", lambda rt: RecorderService(rt, w))
+        wheels = (sc.robots.wheel_base_m, sc.robots.wheel_max_mps) if sc.robots.wheel_base_m is not None else None
         self._spawn("bridge", lambda rt: BridgeService(rt, list(range(w.n)), sc.controller.v_max_mps,
-                                                        sc.controller.omega_max_rps, self.bridge_timeout_s))
+                                                        sc.controller.omega_max_rps, self.bridge_timeout_s,
+                                                        wheels=wheels))
         self._spawn("controller", lambda rt: ControllerService.from_world(rt, w, self.avoidance, self.target))
         self._spawn("fleet", lambda rt: FleetService(rt, w, self.speed))
         if self.drone:

@@ -30,7 +30,7 @@ def plot_run(result: SimResult, path: str | Path, compare: SimResult | None = No
     colors = plt.cm.tab20(np.linspace(0, 1, max(n, 2))) if n > 10 else plt.cm.tab10(np.arange(n) % 10)
 
     fig, axes = plt.subplots(2, 4, figsize=(20, 9.5), constrained_layout=True)
-    fig.suptitle(f"skyherd simulate {result.scenario}: {n} robots, avoidance {'on' if result.avoidance else 'off'}  "
+    fig.suptitle(f"skyherd simulate {result.scenario}: {n} robots, avoidance {result.method if result.avoidance else 'off'}  "
                  f"| error {result.formation_error_m:.3f} m, converged "
                  f"{'never' if result.converged_s is None else f'{result.converged_s:.1f} s'}, "
                  f"min distance {result.min_distance_m:.2f} m, collisions {result.collisions}", fontsize=12)
@@ -63,9 +63,9 @@ def plot_run(result: SimResult, path: str | Path, compare: SimResult | None = No
         ax.set_ylabel("y (m)")
         ax.legend(fontsize=7, loc="best")
 
-    top_view(axes[0, 0], result, f"top view, avoidance {'on' if result.avoidance else 'off'}")
+    top_view(axes[0, 0], result, f"top view, avoidance {result.method if result.avoidance else 'off'}")
     if compare is not None:
-        top_view(axes[1, 0], compare, f"top view, avoidance {'on' if compare.avoidance else 'off'}")
+        top_view(axes[1, 0], compare, f"top view, avoidance {compare.method if compare.avoidance else 'off'}")
     else:
         axes[1, 0].axis("off")
 
@@ -105,10 +105,10 @@ def plot_run(result: SimResult, path: str | Path, compare: SimResult | None = No
     ax.grid(alpha=0.3)
 
     ax = axes[1, 2]
-    ax.plot(t_all, tr.min_distance, color="C0", lw=1.5, label=f"avoidance {'on' if result.avoidance else 'off'}")
+    ax.plot(t_all, tr.min_distance, color="C0", lw=1.5, label=f"avoidance {result.method if result.avoidance else 'off'}")
     if compare is not None:
         ax.plot(compare.trace.t, compare.trace.min_distance, color="C3", lw=1.5,
-                label=f"avoidance {'on' if compare.avoidance else 'off'}")
+                label=f"avoidance {compare.method if compare.avoidance else 'off'}")
     ax.axhline(result.safety_radius_m, color="k", ls="--", lw=1, label="safety radius")
     ax.axhline(2 * result.world.scenario.robots.footprint_radius_m, color="r", ls=":", lw=1, label="contact")
     ax.set_title("minimum inter-robot distance (m)")

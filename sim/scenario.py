@@ -181,7 +181,15 @@ def builtin_names() -> list[str]:
 
 
 def load(name_or_path: str | Path) -> Scenario:
-    """Load a built-in scenario by name, or a TOML file by path; raise :class:`ScenarioError`."""
+    """Load a built-in scenario by name, a case of the formation suite (``suite:swap8/paper``,
+    see :func:`skyherd.sim.suite.from_label`), or a TOML file by path; raise :class:`ScenarioError`."""
+    if isinstance(name_or_path, str) and name_or_path.startswith("suite:"):
+        from .suite import from_label
+
+        try:
+            return from_label(name_or_path[len("suite:"):])
+        except KeyError as exc:
+            raise ScenarioError(exc.args[0]) from None
     path = Path(name_or_path)
     if path.suffix != ".toml" and not path.exists():
         root = resources.files("skyherd.sim.scenarios")

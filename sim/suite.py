@@ -181,3 +181,28 @@ def _scaled_robots(robots: dict, k: float) -> dict:
 def cases(names=CASES, scales=tuple(SCALES), cameras=CAMERAS, faults=(False, True), seeds=(0,)) -> list[Case]:
     """Every combination asked for, in a stable order."""
     return [Case(n, s, c, f, seed) for n in names for s in scales for c in cameras for f in faults for seed in seeds]
+
+
+def from_label(label: str) -> Scenario:
+    """A suite case by its label, ``NAME[/lab|paper][/static|circle|spiral][/faults][/sSEED][/assign]``
+    (defaults: lab, static, no faults, seed 0, fixed ids) -- what ``skyherd simulate suite:...``
+    and the live stack's ``--scenario suite:...`` load."""
+    parts = [x for x in label.split("/") if x]
+    if not parts or parts[0] not in CASES:
+        raise KeyError(f"no suite case {label!r}: expected NAME[/lab|paper][/static|circle|spiral][/faults]"
+                       f"[/sSEED][/assign] with NAME one of {', '.join(CASES)}")
+    scale, camera, faults, seed, assignment = "lab", "static", False, 0, "fixed"
+    for x in parts[1:]:
+        if x in SCALES:
+            scale = x
+        elif x in CAMERAS:
+            camera = x
+        elif x == "faults":
+            faults = True
+        elif x == "assign":
+            assignment = "optimal"
+        elif x.startswith("s") and x[1:].isdigit():
+            seed = int(x[1:])
+        else:
+            raise KeyError(f"suite case {label!r}: unknown part {x!r}")
+    return build(Case(parts[0], scale, camera, faults, seed), assignment=assignment)

@@ -98,6 +98,7 @@ def test_heartbeat_loss_detected_within_3_s_and_flight_resumes(flight):
     assert abs(a.mission_t - t_lost) < 1.0  # the trajectory clock stops while the vehicle is gone
     assert flight.wait(lambda: v.mode == v.flavour.hold, 3)  # the vehicle's own failsafe: hold
     assert flight.wait(lambda: a.phase == "mission" and v.mode == v.flavour.offboard, 8)
+    time.sleep(1.0)  # back on the path (the vehicle drifted while it held): then it tracks as before
     a.tracking_errors.clear()
     time.sleep(2.0)
     assert a.tracking_rms() < 0.3

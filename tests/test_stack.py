@@ -147,3 +147,12 @@ def test_supervisor_restarts_a_killed_service_and_down_leaves_nothing(tmp_path):
         assert not supervisor._alive(pid), f"pid {pid} survived `down`"
     with pytest.raises(supervisor.StackError, match="no stack is up"):
         supervisor.status(run_dir)
+
+
+def test_bridge_scales_commands_into_the_limits_keeping_the_curvature():
+    from skyherd.services.bridge import scale_into_limits
+
+    v, w = scale_into_limits(0.3, 3.0, 0.2, 3.64, wheels=(0.11, 0.2))
+    assert abs(v) + abs(w) * 0.055 <= 0.2 + 1e-12 and w / v == pytest.approx(10.0)
+    assert scale_into_limits(-2.0, 0.5, 1.0, 3.0) == (-1.0, 0.25)  # reverse is limited the same way
+    assert scale_into_limits(0.1, 0.2, 1.0, 3.0) == (0.1, 0.2)  # inside: untouched

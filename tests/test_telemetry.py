@@ -99,7 +99,7 @@ def test_recorded_values_make_sense(recording):
     assert pairwise.shape[1] == 4 * 6  # 4 robots: 6 pairs, four entries each
     v = np.array(values(rows["/control/v"], "Scalars:scalars"))
     w = np.array(values(rows["/control/omega"], "Scalars:scalars"))
-    assert v.shape[1] == 4 and (v >= 0).all() and (v <= sc.controller.v_max_mps + 1e-9).all() and v.max() > 0
+    assert v.shape[1] == 4 and (np.abs(v) <= sc.controller.v_max_mps + 1e-9).all() and np.abs(v).max() > 0
     assert (np.abs(w) <= sc.controller.omega_max_rps + 1e-9).all()
     for det in values(rows["/camera/calibrated/detections"], "Points2D:positions"):
         p = np.array(det)
