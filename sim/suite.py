@@ -147,8 +147,9 @@ def build(case: Case, method: str = "cbf", assignment: str = "fixed", duration_s
            "circle": {"kind": "circle", "radius_m": 0.1 * k, "speed_mps": 0.05 * k, "yaw_follows_path": True},
            "spiral": {"kind": "spiral", "radius_m": 0.05 * k, "radius_end_m": 0.2 * k, "speed_mps": 0.06 * k,
                       "yaw_rate_dps": 4.0}}[case.camera]
-    # Long enough for the slowest case: the straight-line time is ~10 s at either scale.
-    dur = duration_s or (60.0 if case.name.startswith("crowd5") else 45.0)
+    # Long enough to tell slow from stuck: straight-line times are 1-10 s at either scale, and
+    # 50 robots crossing to fixed slots of a packed grid take ~80 s.
+    dur = duration_s or (120.0 if case.name.startswith("crowd5") else 45.0)
     d = {
         "name": case.label, "description": f"formation suite: {case.label}", "duration_s": dur, "seed": case.seed,
         "camera": {"height_m": height},

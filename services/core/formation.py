@@ -198,6 +198,8 @@ class FormationController:
         self.goal_band_m = self.params.gains.goal_deadband_m  # the dead-band in use (cbf method)
         self._dir = np.ones(self.n)  # +1 forwards, -1 backwards (cbf method)
         self._yield_s = np.zeros(self.n)  # seconds left backing off to break a lock
+        self._room_s = np.zeros(self.n)  # seconds left stepping out of a held robot's path
+        self._room_dir = np.zeros(self.n, dtype=complex)  # ...in this image direction
         self._backwards = np.zeros(self.n, dtype=bool)  # commanded v < 0 last tick
         if self.params.assignment not in ("fixed", "optimal"):
             raise ValueError(f"assignment must be 'fixed' or 'optimal', got {self.params.assignment!r}")
@@ -420,6 +422,18 @@ class FormationController:
             if backing.any():
                 v_nom[backing] = -dl.yield_speed * gains.v_max
                 omega_nom[backing] = 0.0
+            room = (self._room_s[sel] > 0.0) & ~backing
+            if room.any():
+                # In a held robot's way: step aside along the given direction (forwards or
+                # backwards, whichever is nearer); afterwards the law brings it back to its goal.
+                off = np.angle(self._room_dir[sel][room] * np.exp(-1j * heading[room]))
+                back = np.abs(off) > 0.5 * np.pi
+                off = np.where(back, wrap_angle(off + np.pi), off)
+                sign[room] = np.where(back, -1.0, 1.0)
+                heading_t = np.where(room & (sign < 0), heading + np.pi, np.where(room, heading, heading_t))
+                v_nom[room] = dl.yield_speed * gains.v_max * alignment(off)
+                omega_nom[room] = -gains.k_omega * off
+                moving = moving | room
             if unknown is not None:
                 v_nom = np.where(unknown, v, v_nom)
                 omega_nom = np.where(unknown, omega, omega_nom)
@@ -482,6 +496,29 @@ class FormationController:
                 y[backs] = dl.yield_s
                 stuck[backs] = 0.0
                 detour[backs] = 0.0
+            held_on = long_held[y[long_held] == 0.0]
+            if held_on.size:
+                # Robots in the way of one held that long, with less of their way to go, step
+                # out of its path (sideways to its line to the goal) and let it through.
+                gap = np.abs(q[:m][None, :] - q[held_on, None])  # (B, m)
+                touching = gap < p.safety.radius_m + 2.0 * p.safety.lookahead_m + p.safety.margin_m
+                touching &= rho[None, :] < rho[held_on, None]
+                touching[np.arange(held_on.size), held_on] = False
+                b_i, j = np.nonzero(touching)
+                if j.size:
+                    i = held_on[b_i]
+                    d = q[j] - q[i]
+                    e = goals[i] - z[i]
+                    e = e / np.maximum(np.abs(e), 1e-12)
+                    side = d - (d.real * e.real + d.imag * e.imag) * e  # d less its part along i's path
+                    side = np.where(np.abs(side) > 0.2 * np.abs(d), side, d)
+                    room = self._room_s[sel]
+                    room_dir = self._room_dir[sel]
+                    room[j] = dl.yield_s
+                    room_dir[j] = side / np.maximum(np.abs(side), 1e-12)
+                    self._room_s[sel] = room
+                    self._room_dir[sel] = room_dir
+            self._room_s[sel] = np.maximum(self._room_s[sel] - dt, 0.0)
             self._yield_s[sel] = y
             self._stuck_s[sel] = stuck
             self._detour[sel] = detour
