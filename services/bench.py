@@ -65,8 +65,13 @@ def _paired(a: Callable[[], object], b: Callable[[], object], budget_s: float, r
 
 
 def bench_controller(sizes: tuple[int, ...] = SIZES, seed: int = 0, budget_s: float = 0.6) -> list[dict]:
-    """Rows ``{robots, tick_us, cv2_us, ratio, pairs_in_range, gate_us}``; ``ratio = tick / cv2``.
-    ``gate_us`` is the outlier gate's cost on a clean frame (the stage before the tick)."""
+    """Rows ``{robots, tick_us, cv2_us, ratio, pairs_in_range, gate_us, paper_tick_us,
+    paper_ratio, filter_us}``; ``ratio = tick / cv2``. ``tick`` is the default method (the
+    barrier filter), ``paper_tick`` the paper's gyroscopic term; ``filter_us`` the safety filter
+    alone on the same frame; ``gate_us`` the outlier gate's cost on a clean frame (the stage
+    before the tick)."""
+    from .core.safety import Limits, SafetyParams, barrier_filter
+
     import cv2
     from scipy.spatial import cKDTree
 
@@ -78,11 +83,23 @@ def bench_controller(sizes: tuple[int, ...] = SIZES, seed: int = 0, budget_s: fl
         src, dst = points.astype(np.float64), target.astype(np.float64)
         tick, ref, ratio = _paired(lambda: ctl.tick(points, height, heading, 1 / 30),
                                    lambda: cv2.estimateAffinePartial2D(src, dst, method=cv2.LMEDS), budget_s)
+        paper = FormationController(target, height, ControllerParams(avoidance=AvoidanceParams(enabled=True),
+                                                                     method="gyroscopic"))
+        paper_tick, _, paper_ratio = _paired(lambda: paper.tick(points, height, heading, 1 / 30),
+                                             lambda: cv2.estimateAffinePartial2D(src, dst, method=cv2.LMEDS),
+                                             budget_s)
+        q = (points[:, 0] + 1j * points[:, 1]) * height
+        vn, wn, mov = np.full(n, 1.0), np.zeros(n), np.ones(n, dtype=bool)
+        sp, lim = SafetyParams(), Limits()
+        reps = max(10, int(budget_s * 2_000 / max(n, 20)))
+        filt = min(_per_call(lambda: barrier_filter(q, heading, vn, wn, mov, sp, lim), reps) for _ in range(3))
         pairs = len(cKDTree(points * height).query_pairs(ctl.params.avoidance.influence_m))
         gate = DetectionGate(n)
         gate.filter(points, height, 1 / 30, heading)
         reps = max(10, int(budget_s * 20_000 / n))
         gate_s = min(_per_call(lambda: gate.filter(points, height, 1 / 30, heading), reps) for _ in range(3))
         rows.append({"robots": n, "tick_us": round(tick * 1e6, 2), "cv2_us": round(ref * 1e6, 2),
-                     "ratio": round(ratio, 3), "pairs_in_range": pairs, "gate_us": round(gate_s * 1e6, 2)})
+                     "ratio": round(ratio, 3), "pairs_in_range": pairs, "gate_us": round(gate_s * 1e6, 2),
+                     "paper_tick_us": round(paper_tick * 1e6, 2), "paper_ratio": round(paper_ratio, 3),
+                     "filter_us": round(filt * 1e6, 2)})
     return rows

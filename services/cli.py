@@ -166,9 +166,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from .bench import bench_controller
 
         rows = bench_controller()
-        title = "one controller tick (fit + goals + control + avoidance) vs cv2.estimateAffinePartial2D(LMEDS)"
-        cols = [("robots", "d"), ("tick_us", ".1f"), ("cv2_us", ".1f"), ("ratio", ".2f"), ("pairs_in_range", "d"),
-                ("gate_us", ".1f")]
+        title = ("one controller tick (fit + goals + control + safety filter; paper_: the gyroscopic term instead) "
+                 "vs cv2.estimateAffinePartial2D(LMEDS)")
+        cols = [("robots", "d"), ("tick_us", ".1f"), ("cv2_us", ".1f"), ("ratio", ".2f"), ("filter_us", ".1f"),
+                ("paper_tick_us", ".1f"), ("paper_ratio", ".2f"), ("pairs_in_range", "d"), ("gate_us", ".1f")]
     elif args.what == "latency":
         from .bench_latency import bench_latency
 
