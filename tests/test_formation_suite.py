@@ -119,3 +119,13 @@ def test_suite_cases_are_valid_scenarios_at_both_scales():
         sc = suite.build(case)
         assert sc.avoidance.safety_radius_m == pytest.approx(0.15 * suite.SCALES[case.scale])
         assert np.isfinite(sc.metrics.tolerance_m)
+
+
+def test_robots_driving_backwards_keep_a_right_heading_from_image_motion():
+    """Without marker headings the heading comes from image motion; a robot driven backwards
+    moves against its heading, which the estimate must account for, or it would turn away."""
+    sc = suite.build(suite.Case("away10", "lab", "static", False, 0))
+    sc = msgspec.structs.replace(sc, controller=msgspec.structs.replace(sc.controller, heading="motion"))
+    r = simulate(sc, record_pairwise=False)
+    assert r.converged_s is not None and safe(r), r.summary()
+    assert (np.asarray(r.trace.v) < 0).any()  # it did drive backwards
