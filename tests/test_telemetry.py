@@ -203,8 +203,11 @@ def _skyherd(*args: str, check: bool = True) -> subprocess.CompletedProcess:
     return proc
 
 
-def _screenshot(url: str, path, wait_s: float = 20.0) -> list[str]:
-    """The page in headless Chromium (Playwright drives Debian's chromium), after ``wait_s``."""
+def _screenshot(url: str, path, ready=None, wait_s: float = 20.0, timeout_s: float = 150.0) -> list[str]:
+    """The page in headless Chromium (Playwright drives Debian's chromium): a screenshot after
+    ``wait_s``, then every 5 s until ``ready(image)`` holds or ``timeout_s`` has passed. A
+    software-rendered viewer on a busy 2-core machine lags the stream by tens of seconds (the
+    recording's JPEG frames are the heavy part), so a fixed wait would only pass on a quiet one."""
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:
@@ -217,7 +220,12 @@ def _screenshot(url: str, path, wait_s: float = 20.0) -> list[str]:
             page.on("console", lambda m: console.append(m.text))
             page.goto(url)
             time.sleep(wait_s)
-            page.screenshot(path=str(path))
+            deadline = time.monotonic() + timeout_s
+            while True:
+                page.screenshot(path=str(path))
+                if ready is None or time.monotonic() > deadline or ready(cv2.imread(str(path))):
+                    break
+                time.sleep(5.0)
         finally:
             browser.close()
     return console
@@ -244,21 +252,28 @@ def test_up_web_serves_the_viewer_and_down_writes_the_recording(tmp_path):
         else:
             shot_reason = ""
             shot = tmp_path / "viewer.png"
-            console = _screenshot(url, shot)
-            if os.environ.get("SKYHERD_SCREENSHOT"):  # somewhere to look at it, when it fails
-                shutil.copy(shot, os.environ["SKYHERD_SCREENSHOT"])
-            img = cv2.imread(str(shot))
-            assert img is not None and img.shape[:2] == (1000, 1600)
-            h, w = img.shape[:2]
-            camera_view = img[h // 10: h // 2, : w * 2 // 5]
-            world_view = img[h // 2:, : w * 2 // 5]
-            hd_view = img[: h // 4, w * 2 // 5: w * 4 // 5]
             # The blueprint's views are where it puts them, with data in them: the robots' colours
             # in the world view's paths, h11's red in the H^d plot, something drawn in the
             # camera view (the frame, or overlays on it: a software-rendered viewer on a busy
             # machine may not have decoded a JPEG yet).
             red = (75, 25, 230)
             robots = [(75, 25, 230), (75, 180, 60), (25, 225, 255), (200, 130, 0)]  # BGR of robots 0-3
+
+            def views(img):
+                h, w = img.shape[:2]
+                return img[h // 10: h // 2, : w * 2 // 5], img[h // 2:, : w * 2 // 5], img[: h // 4, w * 2 // 5: w * 4 // 5]
+
+            def drawn(img) -> bool:
+                _, world_view, hd_view = views(img)
+                return (sum(_fraction_near(world_view, c, 50) for c in robots) > 0.001
+                        and _fraction_near(hd_view, red, 50) > 0.001)
+
+            console = _screenshot(url, shot, ready=drawn)
+            if os.environ.get("SKYHERD_SCREENSHOT"):  # somewhere to look at it, when it fails
+                shutil.copy(shot, os.environ["SKYHERD_SCREENSHOT"])
+            img = cv2.imread(str(shot))
+            assert img is not None and img.shape[:2] == (1000, 1600)
+            camera_view, world_view, hd_view = views(img)
             assert sum(_fraction_near(world_view, c, 50) for c in robots) > 0.001, console[-5:]
             assert _fraction_near(hd_view, red, 50) > 0.001, console[-5:]
             background = np.median(camera_view.reshape(-1, 3), axis=0)
