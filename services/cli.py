@@ -5,22 +5,31 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
+    started = time.perf_counter()  # wall_s and speedup count the whole command from here
+    import msgspec
+
     from skyherd.sim.scenario import load
 
     from .simulation import simulate
 
     sc = with_faults(load(args.scenario), args)
+    if args.duration is not None:
+        if not args.duration > 0:
+            raise SystemExit(f"skyherd simulate: --duration must be > 0, got {args.duration}")
+        sc = msgspec.structs.replace(sc, duration_s=args.duration)
     avoidance = False if args.no_avoidance else None
     progress = not args.json and sys.stderr.isatty()
-    result = simulate(sc, avoidance=avoidance, seed=args.seed, progress=progress)
+    result = simulate(sc, avoidance=avoidance, seed=args.seed, progress=progress, started=started,
+                      method=args.method)
     if args.plot:
         from .plot import plot_run
 
         # The paper's figures compare avoidance on and off; plot the other case alongside.
-        other = simulate(sc, avoidance=not result.avoidance, seed=args.seed, progress=progress)
+        other = simulate(sc, avoidance=not result.avoidance, seed=args.seed, progress=progress, method=args.method)
         path = plot_run(result, args.plot, compare=other)
         if not args.json:
             print(f"plot written to {path}", file=sys.stderr)
@@ -162,6 +171,24 @@ def _cmd_bench_formation(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "formation":
         return _cmd_bench_formation(args)
+    if args.what == "scale":
+        from .bench_scale import bench_scale
+
+        rows = bench_scale(progress=not args.json and sys.stderr.isatty())
+        title = ("headless simulation end to end, one core: the whole `skyherd simulate scale:N` process per "
+                 "simulated second, its speed-up, the controller's share; growth = exponent p of cost ~ N^p")
+        cols = [("robots", "d"), ("method", "s"), ("s_per_sim_s", ".4f"), ("speedup", ".1f"), ("process_s", ".2f"),
+                ("loop_s", ".2f"), ("controller_share", ".2f"), ("tick_ms", ".2f"), ("growth", ".2f")]
+        for r in rows:
+            r.setdefault("growth", None)
+        if args.json:
+            print(json.dumps(rows))
+            return 0
+        print(title)
+        print(" ".join(f"{name:>16}" for name, _ in cols))
+        for r in rows:
+            print(" ".join(f"{r[name]:>16{fmt}}" if r[name] is not None else f"{'-':>16}" for name, fmt in cols))
+        return 0
     if args.what == "controller":
         from .bench import bench_controller
 
@@ -413,9 +440,13 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("simulate", help="run a scenario headless, faster than real time, and report")
-    p.add_argument("scenario", help="a built-in scenario name (see `skyherd scenarios`) or a .toml path")
+    p.add_argument("scenario", help="a built-in scenario name (see `skyherd scenarios`), suite:LABEL, scale:N, "
+                                    "or a .toml path")
     p.add_argument("--no-avoidance", action="store_true", help="switch the collision-avoidance term off")
     p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="simulate S seconds instead of the scenario's")
+    p.add_argument("--method", choices=["cbf", "gyroscopic"], default=None,
+                   help="the avoidance method instead of the scenario's")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     p.add_argument("--plot", metavar="FILE.png", help="write a figure like the paper's Figs. 5-6")
     p.add_argument("--frame", metavar="T:FILE.png",
@@ -424,11 +455,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_simulate)
 
     p = sub.add_parser("bench", help="benchmarks")
-    p.add_argument("what", choices=["controller", "latency", "codec", "vision", "telemetry", "formation"],
+    p.add_argument("what", choices=["controller", "latency", "codec", "vision", "telemetry", "formation", "scale"],
                    help="controller: one tick vs OpenCV's estimator; latency: end to end through the processes vs "
                         "raw Zenoh; codec: the wire encoding; vision: marker detection vs the bare ArUco detector; "
                         "telemetry: the control processes' CPU with Rerun telemetry on vs off; formation: the "
-                        "crowded/crossing suite, one row per case x method")
+                        "crowded/crossing suite, one row per case x method; scale: 100-3000 robots headless, end "
+                        "to end")
     p.add_argument("--json", action="store_true", help="print a JSON list of rows")
     g = p.add_argument_group("formation suite")
     g.add_argument("--cases", help="comma-separated cases (default: all)")

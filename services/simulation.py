@@ -14,9 +14,9 @@ import numpy as np
 
 from skyherd.sim.camera import CameraPose, project
 from skyherd.sim.detection import detect, frame_dropped
-from skyherd.sim.kinematics import pairwise_min_distance, step_unicycle
-from skyherd.sim.metrics import (omega_sign_flips_per_min, settled_path_m, time_limit_assigned_s, time_limit_s,
-                                 wheel_infeasible_fraction)
+from skyherd.sim.kinematics import step_unicycle
+from skyherd.sim.metrics import (Contacts, omega_sign_flips_per_min, settled_path_m, time_limit_assigned_s,
+                                 time_limit_s, wheel_infeasible_fraction)
 from skyherd.sim.scenario import Scenario, World
 
 from .core.avoidance import AvoidanceParams
@@ -81,7 +81,7 @@ class SimResult:
     avoidance: bool
     seed: int
     sim_s: float
-    wall_s: float
+    wall_s: float  # the whole run: world, placement, loop, metrics (from the caller's start)
     formation_error_m: float
     converged_s: float | None
     tolerance_m: float
@@ -101,6 +101,7 @@ class SimResult:
     deadlocked: bool = False
     tick_ms: float = 0.0  # the controller's mean cost per frame (gate + tick)
     at_goal: int = 0  # robots within the tolerance of the target placed on the final positions
+    loop_wall_s: float = 0.0  # the closed loop alone
 
     @property
     def limit_ratio(self) -> float | None:
@@ -119,6 +120,8 @@ class SimResult:
             "path_length_m": self.path_length_m, "frames_dropped": self.frames_dropped,
             "detections_rejected": self.detections_rejected, "sim_s": self.sim_s, "wall_s": self.wall_s,
             "speedup": self.sim_s / self.wall_s if self.wall_s > 0 else None,
+            "loop_wall_s": self.loop_wall_s,
+            "loop_speedup": self.sim_s / self.loop_wall_s if self.loop_wall_s > 0 else None,
             "limit_s": self.limit_s, "limit_ratio": self.limit_ratio, "settled_path_m": self.settled_path_m,
             "omega_flips_per_min": self.omega_flips_per_min, "infeasible_fraction": self.infeasible_fraction,
             "deadlocked": self.deadlocked, "tick_ms": self.tick_ms, "at_goal": self.at_goal,
@@ -137,19 +140,11 @@ def converged_time(t: np.ndarray, error: np.ndarray, tol: float) -> float | None
 
 def count_collisions(pose_trace: np.ndarray, radius: float) -> int:
     """Contacts between footprints (discs of ``radius``) over a run of poses (T, N, 3): each
-    pair counts once per time it starts to overlap."""
-    n = pose_trace.shape[1]
-    i, j = np.triu_indices(n, k=1)
-    limit = (2 * radius) ** 2
-    prev = np.zeros(i.size, dtype=bool)
-    onsets = 0
-    for chunk in np.array_split(pose_trace, max(1, pose_trace.shape[0] * i.size // 2_000_000)):
-        d = chunk[:, i, :2] - chunk[:, j, :2]
-        touching = np.einsum("tmk,tmk->tm", d, d) < limit
-        starts = touching & ~np.vstack([prev[None], touching[:-1]])
-        onsets += int(starts.sum())
-        prev = touching[-1]
-    return onsets
+    pair counts once per time it starts to overlap (:class:`~skyherd.sim.metrics.Contacts`)."""
+    contacts = Contacts(pose_trace.shape[1], radius)
+    for pose in pose_trace:
+        contacts.update(pose[:, :2])
+    return contacts.onsets
 
 
 _PROBE = np.array([[0.0, 0.0], [1.0, 0.0]])
@@ -163,9 +158,13 @@ def frame_motion(prev: CameraPose, now: CameraPose) -> tuple[complex, complex]:
 
 
 def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = None,
-             progress: bool = False, record_pairwise: bool = True, method: str | None = None) -> SimResult:
+             progress: bool = False, record_pairwise: bool = True, method: str | None = None,
+             started: float | None = None) -> SimResult:
     """Run ``sc`` closed-loop for its duration; ``avoidance`` and ``method`` override the
-    scenario's avoidance switch and method."""
+    scenario's avoidance switch and method. ``wall_s`` counts everything from ``started`` (a
+    ``time.perf_counter()`` the caller took, e.g. before loading the scenario; default: this
+    call's start) to the last metric; ``loop_wall_s`` the closed loop alone."""
+    t_start = time.perf_counter() if started is None else started
     world = World.from_scenario(sc, seed)
     run_seed = sc.seed if seed is None else seed
     rng = np.random.default_rng(run_seed + 1)
@@ -191,6 +190,7 @@ def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = Non
     res = None
     tick_s, ticks = 0.0, 0
     shape = world.target_shape_m
+    contacts = Contacts(n, sc.robots.footprint_radius_m)
     for k in range(steps):
         t = k * dt
         cam: CameraPose = world.camera_pose(t)
@@ -228,7 +228,7 @@ def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = Non
         if record_pairwise:
             entries, _ = pairwise_homographies(points, as_real(ctl.target_at(cam.height)))
             tr.pairwise.append(entries)
-        tr.min_distance.append(pairwise_min_distance(pose[:, :2]))
+        tr.min_distance.append(contacts.update(pose[:, :2]))
         tr.formation_error.append(rigid_alignment_rms(pose[:, :2], shape[ctl.perm]))
         tr.held.append(n if res is None else int(np.count_nonzero(res.status >= Hold.NOT_DETECTED)))
         pose = step_unicycle(pose, v, omega, dt)
@@ -236,13 +236,13 @@ def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = Non
             bar.update(1)
             if k % 30 == 0:
                 bar.set_postfix(error_m=f"{tr.formation_error[-1]:.3f}", refresh=False)
-    wall = time.perf_counter() - t0
+    loop_wall = time.perf_counter() - t0
     if bar is not None:
         bar.close()
     # Final state after the last step.
     tr.t.append(steps * dt)
     tr.pose.append(pose)
-    tr.min_distance.append(pairwise_min_distance(pose[:, :2]))
+    tr.min_distance.append(contacts.update(pose[:, :2]))
     tr.formation_error.append(rigid_alignment_rms(pose[:, :2], shape[ctl.perm]))
 
     poses = np.asarray(tr.pose)
@@ -261,18 +261,20 @@ def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = Non
     r = sc.robots
     infeasible = (wheel_infeasible_fraction(vs, ws, r.wheel_base_m, r.wheel_max_mps)
                   if r.wheel_base_m is not None else None)
+    at_goal = int(np.count_nonzero(np.hypot(*(rigid_placement(pose[:, :2], shape[ctl.perm]) - pose[:, :2]).T)
+                                   <= sc.metrics.tolerance_m))
+    settled = float(settled_path_m(t_arr, poses[:, :, :2]).max())
+    flips = float(omega_sign_flips_per_min(t_arr[:-1], ws).max())
     return SimResult(
         scenario=sc.name, robots=n, avoidance=params.avoidance.enabled, seed=run_seed,
-        sim_s=steps * dt, wall_s=wall, formation_error_m=float(err[-1]),
+        sim_s=steps * dt, wall_s=time.perf_counter() - t_start, loop_wall_s=loop_wall,
+        formation_error_m=float(err[-1]),
         converged_s=conv,
         tolerance_m=sc.metrics.tolerance_m, min_distance_m=float(np.min(tr.min_distance)),
         safety_radius_m=sc.avoidance.safety_radius_m,
-        collisions=count_collisions(poses, sc.robots.footprint_radius_m),
+        collisions=contacts.onsets,
         path_length_m=[round(float(x), 3) for x in path], trace=tr, world=world,
         frames_dropped=int(np.sum(tr.dropped)), detections_rejected=int(np.sum(tr.rejected)),
         limit_s=limit, method=params.method if params.avoidance.enabled else "none",
-        settled_path_m=float(settled_path_m(t_arr, poses[:, :, :2]).max()),
-        omega_flips_per_min=float(omega_sign_flips_per_min(t_arr[:-1], ws).max()),
-        infeasible_fraction=infeasible, deadlocked=deadlocked, tick_ms=1e3 * tick_s / max(ticks, 1),
-        at_goal=int(np.count_nonzero(np.hypot(*(rigid_placement(pose[:, :2], shape[ctl.perm]) - pose[:, :2]).T)
-                                     <= sc.metrics.tolerance_m)))
+        settled_path_m=settled, omega_flips_per_min=flips, infeasible_fraction=infeasible,
+        deadlocked=deadlocked, tick_ms=1e3 * tick_s / max(ticks, 1), at_goal=at_goal)

@@ -534,3 +534,41 @@ def wheel_infeasible_fraction(v: np.ndarray, omega: np.ndarray, wheel_base_m: fl
         return 0.0
     bad = moving & (v + w * (0.5 * float(wheel_base_m)) > float(wheel_max_mps) + tol)
     return float(bad.sum()) / n
+
+
+class Contacts:
+    """Footprint contacts and the closest pair, one time step at a time: ``update(xy)`` returns
+    the smallest centre distance of this step and counts each pair once per time it *starts*
+    to overlap (discs of ``radius``). All pairs up to 64 robots, a k-d tree beyond, so a step
+    costs O(N log N) rather than O(N^2)."""
+
+    def __init__(self, n: int, radius: float):
+        self.n, self.limit = n, 2.0 * radius
+        self.onsets = 0
+        self._touching = np.zeros(0, dtype=np.int64)  # pair codes i * n + j, i < j, last step
+
+    def update(self, xy: np.ndarray) -> float:
+        n = self.n
+        if n < 2:
+            return float("inf")
+        if n <= 64:
+            d = np.hypot(xy[:, None, 0] - xy[None, :, 0], xy[:, None, 1] - xy[None, :, 1])
+            i, j = np.triu_indices(n, k=1)
+            dist = d[i, j]
+            closest = float(dist.min())
+            now = (i * n + j)[dist < self.limit]
+        else:
+            from scipy.spatial import cKDTree
+
+            tree = cKDTree(xy, balanced_tree=False, compact_nodes=False)
+            dd, _ = tree.query(xy, k=2)
+            closest = float(dd[:, 1].min())
+            if closest < self.limit:  # some pair touches: find them all
+                pairs = tree.query_pairs(self.limit, output_type="ndarray")
+                now = np.sort(pairs[:, 0] * n + pairs[:, 1])
+            else:
+                now = np.zeros(0, dtype=np.int64)
+        if now.size:
+            self.onsets += int(now.size - np.isin(now, self._touching, assume_unique=True).sum())
+        self._touching = now
+        return closest

@@ -44,6 +44,9 @@ class RenderEffects:
 
 def aruco_dictionary(name: str) -> cv2.aruco.Dictionary:
     """``"DICT_4X4_250"`` -> the predefined dictionary; a clear error for an unknown name."""
+    if name == "none":
+        raise ValueError("this scenario has no marker dictionary (vision.dictionary = \"none\"): it can be "
+                         "simulated from projected detections, not rendered or detected in pixels")
     code = getattr(cv2.aruco, name, None) if name.startswith("DICT_") else None
     if not isinstance(code, int):
         known = sorted(k for k in dir(cv2.aruco) if k.startswith("DICT_"))

@@ -5,6 +5,7 @@ live in ``skyherd/sim/scenarios/*.toml``.
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass
 from importlib import resources
@@ -183,6 +184,13 @@ def builtin_names() -> list[str]:
 def load(name_or_path: str | Path) -> Scenario:
     """Load a built-in scenario by name, a case of the formation suite (``suite:swap8/paper``,
     see :func:`skyherd.sim.suite.from_label`), or a TOML file by path; raise :class:`ScenarioError`."""
+    if isinstance(name_or_path, str) and name_or_path.startswith("scale:"):
+        from .scale import scale_scenario
+
+        try:
+            return scale_scenario(int(name_or_path[len("scale:"):]))
+        except ValueError as exc:
+            raise ScenarioError(f"{name_or_path}: {exc} (scale:N, N robots)") from None
     if isinstance(name_or_path, str) and name_or_path.startswith("suite:"):
         from .suite import from_label
 
@@ -353,11 +361,14 @@ def _check(sc: Scenario, src: str) -> None:
                                 f"frames, got {a.gamma} at {c.rate_hz} Hz")
     v = sc.vision
     size = aruco_dictionary_size(v.dictionary)
-    if size is None:
+    if v.dictionary == "none":
+        pass  # no markers: detections are projected (simulate, --source projection) -- no pixels
+    elif size is None:
         fail("vision.dictionary", f"unknown ArUco dictionary {v.dictionary!r}; e.g. DICT_4X4_50, DICT_4X4_250, "
                                   f"DICT_5X5_1000, DICT_APRILTAG_36h11")
-    if size < n:
-        fail("vision.dictionary", f"{v.dictionary} has {size} ids but there are {n} robots; pick a larger one")
+    elif size < n:
+        fail("vision.dictionary", f"{v.dictionary} has {size} ids but there are {n} robots; pick a larger one "
+                                  f"(or \"none\" for a fleet only ever simulated without pixels)")
     tr = sc.trajectory
     if tr.kind in ("circle", "spiral") and not tr.radius_m > 0:
         fail("trajectory.radius_m", f"a {tr.kind} needs radius_m > 0")
@@ -423,12 +434,11 @@ class World:
                           duration_s=sc.duration_s, speed_mps=tr.speed_mps, phase_deg=tr.phase_deg,
                           clockwise=tr.clockwise, waypoints=tuple(map(tuple, tr.waypoints)), loop=tr.loop,
                           yaw0_deg=tr.yaw_deg, yaw_rate_dps=tr.yaw_rate_dps, yaw_follows_path=tr.yaw_follows_path)
-        rng = np.random.default_rng(sc.seed if seed is None else seed)
         if sc.robots.poses is not None:
             pose = np.array(sc.robots.poses, dtype=float)
             pose[:, 2] = np.radians(pose[:, 2])
         else:
-            pose = random_placement(sc.robots.random, rng)
+            pose = _placed(sc.robots.random, sc.seed if seed is None else seed)
         t = sc.target
         if t.world_points is not None:
             tc = t.camera
@@ -445,17 +455,52 @@ class World:
         return cls(sc, intr, traj, pose, target, height, shape, noise)
 
 
+_PLACEMENTS: dict[tuple[bytes, int], np.ndarray] = {}
+
+
+def _placed(spec: RandomPlacement, seed: int) -> np.ndarray:
+    """:func:`random_placement` with this seed, placed once per process (loading a scenario
+    checks it, and the simulator or a service then builds its world from the same one)."""
+    key = (msgspec.json.encode(spec), seed)
+    if key not in _PLACEMENTS:
+        if len(_PLACEMENTS) > 16:
+            _PLACEMENTS.clear()
+        _PLACEMENTS[key] = random_placement(spec, np.random.default_rng(seed))
+    return _PLACEMENTS[key].copy()
+
+
 def random_placement(spec: RandomPlacement, rng: np.random.Generator, tries: int = 200) -> np.ndarray:
     """``count`` poses uniformly in a ``size_m`` box about ``center``, pairwise at least
     ``min_separation_m`` apart (dart throwing), headings uniform. Raises ScenarioError when the
-    box cannot hold them."""
+    box cannot hold them.
+
+    Each dart is checked against the points already placed in its neighbourhood only (a grid
+    of cells ``min_separation_m / sqrt 2`` wide holds at most one point each), so placing N
+    robots costs O(N), not O(N^2); the darts and their order are those of the plain all-pairs
+    check, so a seed gives the same placement as it always did."""
     cx, cy = spec.center
     w, h = spec.size_m
-    pts: list[np.ndarray] = []
+    sep = spec.min_separation_m
+    sep2 = sep * sep
+    cell = sep / math.sqrt(2.0)
+    grid: dict[tuple[int, int], tuple[float, float]] = {}
+    pts: list[tuple[float, float]] = []
     for _ in range(spec.count * tries):
-        cand = np.array([cx + (rng.random() - 0.5) * w, cy + (rng.random() - 0.5) * h])
-        if all(np.hypot(*(cand - q)) >= spec.min_separation_m for q in pts):
-            pts.append(cand)
+        x = cx + (rng.random() - 0.5) * w
+        y = cy + (rng.random() - 0.5) * h
+        ix, iy = int(math.floor(x / cell)), int(math.floor(y / cell))
+        ok = True
+        for jx in range(ix - 2, ix + 3):
+            for jy in range(iy - 2, iy + 3):
+                q = grid.get((jx, jy))
+                if q is not None and (x - q[0]) ** 2 + (y - q[1]) ** 2 < sep2:
+                    ok = False
+                    break
+            if not ok:
+                break
+        if ok:
+            grid[(ix, iy)] = (x, y)
+            pts.append((x, y))
             if len(pts) == spec.count:
                 heading = rng.uniform(-np.pi, np.pi, spec.count)
                 return np.column_stack([np.array(pts), heading])

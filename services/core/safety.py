@@ -174,7 +174,9 @@ def nearest_neighbours(q: np.ndarray, k: int, reach: float) -> tuple[np.ndarray,
         idx = np.argpartition(dist, k - 1, axis=1)[:, :k] if k < n - 1 else np.argsort(dist, axis=1)[:, :k]
         d = np.take_along_axis(dist, idx, axis=1)
     else:
-        d, idx = cKDTree(as_real(q)).query(as_real(q), k=k + 1, distance_upper_bound=reach)
+        xy = as_real(q)
+        # An unbalanced tree builds about twice as fast and queries as well on spread points.
+        d, idx = cKDTree(xy, balanced_tree=False, compact_nodes=False).query(xy, k=k + 1, distance_upper_bound=reach)
         d, idx = d[:, 1:], idx[:, 1:]
         idx = np.where(np.isfinite(d), idx, 0)
     return idx, d < reach
@@ -243,9 +245,23 @@ def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_
             b[~valid] = 1.0
             va, wa = v[act], lam * w[act]
             # Only robots whose nominal command breaks a constraint need the programme.
-            bad = ((A[..., 0] * va[:, None] + A[..., 1] * wa[:, None]) > b).any(axis=1)
+            ax0 = A[..., 0] * va[:, None] + A[..., 1] * wa[:, None]
+            bad = (ax0 > b).any(axis=1)
             if bad.any():
-                x, viol = qp2_batch(A[bad], b[bad], np.column_stack([va[bad], wa[bad]]))
+                A, b, ax0 = A[bad], b[bad], ax0[bad]
+                x0 = np.column_stack([va[bad], wa[bad]])
+                # Zero is feasible, so the optimum lies within |x0| of x0: a constraint that holds
+                # on that whole disc cannot be active, and only the others enter the programme.
+                r0 = np.hypot(x0[:, 0], x0[:, 1])[:, None]
+                live = ax0 + np.hypot(A[..., 0], A[..., 1]) * r0 > b
+                keep = int(live.sum(axis=1).max())
+                order = np.argsort(~live, axis=1, kind="stable")[:, :keep]  # live ones first
+                A = np.take_along_axis(A, order[..., None], axis=1)
+                b = np.take_along_axis(b, order, axis=1)
+                pad = ~np.take_along_axis(live, order, axis=1)
+                A[pad] = 0.0
+                b[pad] = 1.0
+                x, viol = qp2_batch(A, b, x0)
                 rows = act[bad]
                 v[rows], w[rows] = x[:, 0], x[:, 1] / lam
                 active[rows] = True

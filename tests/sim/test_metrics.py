@@ -275,3 +275,23 @@ def test_wheel_infeasible_fraction():
     assert_allclose(wheel_infeasible_fraction(v, w, 0.5, 1.0), 2 / 5)
     assert wheel_infeasible_fraction(v, w, 0.5, 2.0) == 0.0
     assert wheel_infeasible_fraction(np.zeros((3, 2)), np.full((3, 2), 1e-12), 0.5, 1.0) == 0.0
+
+
+@pytest.mark.parametrize("n", [10, 150])
+def test_contacts_match_all_pairs_over_a_run(n):
+    """The per-step contact counter (all pairs up to 64 robots, a k-d tree beyond) against the
+    plain all-pairs count of overlap onsets and the closest pair."""
+    from skyherd.sim.metrics import Contacts
+
+    rng = np.random.default_rng(n)
+    xy = rng.uniform(0, np.sqrt(n) * 1.2, (n, 2))
+    contacts, onsets, prev = Contacts(n, 0.3), 0, np.zeros((n, n), dtype=bool)
+    for _ in range(40):
+        xy = xy + rng.normal(0, 0.15, xy.shape)
+        d = np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1))
+        d[np.diag_indices(n)] = np.inf
+        touching = np.triu(d < 0.6, k=1)
+        onsets += int((touching & ~prev).sum())
+        prev = touching
+        assert contacts.update(xy) == pytest.approx(d.min())
+    assert contacts.onsets == onsets and onsets > 0
