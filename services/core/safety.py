@@ -174,11 +174,22 @@ def nearest_neighbours(q: np.ndarray, k: int, reach: float) -> tuple[np.ndarray,
         idx = np.argpartition(dist, k - 1, axis=1)[:, :k] if k < n - 1 else np.argsort(dist, axis=1)[:, :k]
         d = np.take_along_axis(dist, idx, axis=1)
     else:
+        # All pairs within reach from one k-d tree (an unbalanced one builds twice as fast), then
+        # the k nearest of each robot's by sorting the directed pairs by robot and distance.
         xy = as_real(q)
-        # An unbalanced tree builds about twice as fast and queries as well on spread points.
-        d, idx = cKDTree(xy, balanced_tree=False, compact_nodes=False).query(xy, k=k + 1, distance_upper_bound=reach)
-        d, idx = d[:, 1:], idx[:, 1:]
-        idx = np.where(np.isfinite(d), idx, 0)
+        pairs = cKDTree(xy, balanced_tree=False, compact_nodes=False).query_pairs(reach, output_type="ndarray")
+        i = np.concatenate([pairs[:, 0], pairs[:, 1]])
+        j = np.concatenate([pairs[:, 1], pairs[:, 0]])
+        dist = np.abs(q[i] - q[j])
+        o = np.argsort(i + dist * (0.999 / reach))  # by robot, then by distance (dist < reach)
+        i, j, dist = i[o], j[o], dist[o]
+        start = np.searchsorted(i, np.arange(n))
+        rank = np.arange(i.size) - start[i]
+        keep = rank < k
+        idx = np.zeros((n, k), dtype=np.int64)
+        d = np.full((n, k), np.inf)
+        idx[i[keep], rank[keep]] = j[keep]
+        d[i[keep], rank[keep]] = dist[keep]
     return idx, d < reach
 
 
@@ -250,18 +261,36 @@ def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_
             if bad.any():
                 A, b, ax0 = A[bad], b[bad], ax0[bad]
                 x0 = np.column_stack([va[bad], wa[bad]])
-                # Zero is feasible, so the optimum lies within |x0| of x0: a constraint that holds
-                # on that whole disc cannot be active, and only the others enter the programme.
+                # Zero is feasible (every b >= 0), so the optimum lies within |x0| of x0: a
+                # constraint that holds on that whole disc cannot be active, and only the others
+                # enter the programme. A robot already inside a barrier (some b < 0) keeps all.
                 r0 = np.hypot(x0[:, 0], x0[:, 1])[:, None]
                 live = ax0 + np.hypot(A[..., 0], A[..., 1]) * r0 > b
-                keep = int(live.sum(axis=1).max())
-                order = np.argsort(~live, axis=1, kind="stable")[:, :keep]  # live ones first
-                A = np.take_along_axis(A, order[..., None], axis=1)
-                b = np.take_along_axis(b, order, axis=1)
-                pad = ~np.take_along_axis(live, order, axis=1)
-                A[pad] = 0.0
-                b[pad] = 1.0
-                x, viol = qp2_batch(A, b, x0)
+                inside = (b < 0).any(axis=1)
+                if inside.any():
+                    live[inside] = (A[inside] != 0).any(axis=-1)
+                count = live.sum(axis=1)
+                x, viol = np.empty_like(x0), np.empty(x0.shape[0])
+                # Most robots have one live constraint: the optimum is then the projection on its
+                # line (it is violated, or the robot would not be here). The rest share one
+                # candidate search with as many constraints as the busiest of them has.
+                one = np.flatnonzero(count == 1)
+                if one.size:
+                    k1 = np.argmax(live[one], axis=1)
+                    a1, b1 = A[one, k1], b[one, k1]
+                    f = (np.einsum("rc,rc->r", a1, x0[one]) - b1) / np.einsum("rc,rc->r", a1, a1)
+                    x[one] = x0[one] - f[:, None] * a1
+                    viol[one] = 0.0
+                many = np.flatnonzero(count > 1)
+                if many.size:
+                    kk = int(count[many].max())
+                    order = np.argsort(~live[many], axis=1, kind="stable")[:, :kk]  # live ones first
+                    Am = np.take_along_axis(A[many], order[..., None], axis=1)
+                    bm = np.take_along_axis(b[many], order, axis=1)
+                    pad = ~np.take_along_axis(live[many], order, axis=1)
+                    Am[pad] = 0.0
+                    bm[pad] = 1.0
+                    x[many], viol[many] = qp2_batch(Am, bm, x0[many])
                 rows = act[bad]
                 v[rows], w[rows] = x[:, 0], x[:, 1] / lam
                 active[rows] = True
