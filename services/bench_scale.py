@@ -51,8 +51,8 @@ def bench_scale(sizes: tuple[int, ...] = SIZES, duration_s: float | None = None,
     for n in sizes:
         if progress:
             print(f"bench scale: {n} robots ...", file=sys.stderr, flush=True)
-        # Long enough to time, short enough to run: the first seconds cost like any others.
-        rows.append(_run(n, duration_s or (20.0 if n <= 300 else 10.0), method))
+        # 60 s simulated, as the run issue 16 timed: the fixed costs (start, load, the limit) count too.
+        rows.append(_run(n, duration_s or 60.0, method))
     for prev, row in zip(rows, rows[1:]):
         row["growth"] = round(math.log(row["s_per_sim_s"] / prev["s_per_sim_s"]) / math.log(row["robots"] / prev["robots"]),
                               2)

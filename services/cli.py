@@ -174,7 +174,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "scale":
         from .bench_scale import bench_scale
 
-        rows = bench_scale(progress=not args.json and sys.stderr.isatty())
+        methods = [m.strip() for m in (args.methods or "cbf").split(",")]
+        bad = [m for m in methods if m not in ("cbf", "gyroscopic")]
+        if bad:
+            raise SystemExit(f"skyherd bench scale: unknown method {', '.join(bad)}; expected cbf, gyroscopic")
+        rows = [r for m in methods for r in bench_scale(method=m, progress=not args.json and sys.stderr.isatty())]
         title = ("headless simulation end to end, one core: the whole `skyherd simulate scale:N` process per "
                  "simulated second, its speed-up, the controller's share; growth = exponent p of cost ~ N^p")
         cols = [("robots", "d"), ("method", "s"), ("s_per_sim_s", ".4f"), ("speedup", ".1f"), ("process_s", ".2f"),
@@ -468,7 +472,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--cameras", help="static,circle,spiral (default: all)")
     g.add_argument("--faults", choices=["both", "on", "off"], default="both", help="detector faults (default: both)")
     g.add_argument("--seeds", type=int, default=1, help="seeds 0..N-1 per case (default 1)")
-    g.add_argument("--methods", help="cbf,gyroscopic (default: both)")
+    g.add_argument("--methods", help="cbf,gyroscopic (formation default: both; scale default: cbf)")
     g.add_argument("--assignment", action="store_true", help="also run cbf with [target] assignment = optimal")
     p.set_defaults(func=_cmd_bench)
 

@@ -11,7 +11,6 @@ straight-line distance ``|start_i - (R q_i + t)|`` at no more than ``v_max``.
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment, minimize_scalar
 
 __all__ = [
     "min_enclosing_circle",
@@ -276,6 +275,8 @@ def _best_rotation(s: np.ndarray, q: np.ndarray, n_grid: int = _TIME_GRID,
     extra = extra[radii[extra] <= best_r + lip * step][: _TIME_REFINE_MAX - _TIME_REFINE]
     for i in np.concatenate([minima[:_TIME_REFINE], extra]):
         th0 = float(grid[i])
+        from scipy.optimize import minimize_scalar  # here, not at the top: services import this module
+
         res = minimize_scalar(lambda u, th0=th0: radius(th0 + u), bounds=(-step, step),
                               method="bounded", options={"xatol": 1e-12, "maxiter": 200})
         if res.fun < best_r:
@@ -347,6 +348,8 @@ def _bottleneck(d: np.ndarray, ub: float = np.inf) -> tuple[float, np.ndarray, n
     sq = d * d
 
     def attempt(c: float) -> tuple[np.ndarray, np.ndarray] | None:
+        from scipy.optimize import linear_sum_assignment
+
         rows, cols = linear_sum_assignment(np.where(d <= c, sq, big))
         return (rows, cols) if d[rows, cols].max() <= c else None
 
@@ -447,6 +450,8 @@ def time_limit_assigned_s(start_xy: np.ndarray, target_shape_xy: np.ndarray, v_m
     radii = np.array([run(th) for th in grid])
     for i in _grid_local_minima(radii)[:_ASSIGN_REFINE]:
         th0 = float(grid[i])
+        from scipy.optimize import minimize_scalar
+
         minimize_scalar(lambda u, th0=th0: run(th0 + u), bounds=(-step, step), method="bounded",
                         options={"xatol": 1e-6, "maxiter": 12})
     for _ in range(_ASSIGN_POLISH_ROUNDS):

@@ -19,7 +19,6 @@ import numpy as np
 from .avoidance import AvoidanceParams, ImageAvoidance, gyroscopic_steering
 from .control import Gains, aligned_law, alignment, control_law, goal_offset, heading_from_motion
 from .safety import Limits, SafetyParams, barrier_filter, saturate
-from .assignment import improve_assignment, initial_assignment
 from .frames import wrap_angle
 from .homography import as_complex, as_real, desired_similarity_c, fit_similarity_c, goal_points_c, similarity_matrix
 
@@ -221,6 +220,8 @@ class FormationController:
         ``assign_every`` frames: a better one, if any (with hysteresis)."""
         if not np.isfinite(z).all():
             return
+        from .assignment import improve_assignment, initial_assignment  # scipy.optimize: only when asked for
+
         self._frames += 1
         if self._frames == 1:
             perm, changed = initial_assignment(z, self._target_named), True
