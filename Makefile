@@ -42,6 +42,8 @@ bench: $(STAMP)
 	$(BIN)/skyherd bench vision
 	$(BIN)/skyherd bench telemetry
 	$(BIN)/skyherd bench latency
+	$(BIN)/skyherd bench formation --assignment
+	$(BIN)/skyherd bench scale --methods cbf,gyroscopic
 
 clean:
 	rm -rf $(VENV) out .pytest_cache .skyherd

@@ -129,3 +129,33 @@ def test_robots_driving_backwards_keep_a_right_heading_from_image_motion():
     r = simulate(sc, record_pairwise=False)
     assert r.converged_s is not None and safe(r), r.summary()
     assert (np.asarray(r.trace.v) < 0).any()  # it did drive backwards
+
+
+def test_scale_scenarios_load_by_name_and_bench_scale_reports_the_whole_process():
+    from skyherd.services.bench_scale import bench_scale
+    from skyherd.sim.scale import scale_scenario
+
+    sc = load("scale:300")
+    assert sc.robots.random.count == 300 and len(sc.target.world_points) == 300
+    assert scale_scenario(3000).vision.dictionary == "none"  # no predefined dictionary has 3000 ids
+    rows = bench_scale(sizes=(100, 200), duration_s=2.0)
+    assert [r["robots"] for r in rows] == [100, 200] and rows[0]["sim_s"] == pytest.approx(2.0)
+    for r in rows:
+        # the process's wall time holds the command's own, which holds the loop
+        assert r["process_s"] >= r["command_wall_s"] >= r["loop_s"] > 0
+        assert 0 < r["controller_share"] < 1
+    assert "growth" in rows[1]
+
+
+def test_simulate_wall_time_counts_the_whole_command(capsys):
+    assert main(["simulate", "scale:200", "--duration", "1", "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["sim_s"] == pytest.approx(1.0) and s["robots"] == 200
+    assert s["wall_s"] > s["loop_wall_s"] > 0 and s["speedup"] == pytest.approx(s["sim_s"] / s["wall_s"])
+
+
+def test_a_scale_label_that_is_not_a_number_is_a_clear_error():
+    from skyherd.sim.scenario import ScenarioError
+
+    with pytest.raises(ScenarioError, match="scale:N"):
+        load("scale:many")

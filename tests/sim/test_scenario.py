@@ -97,3 +97,23 @@ def test_gritsbot_preset_gives_the_wheel_model_and_its_limits():
     r, c = sc.robots, sc.controller
     assert (r.footprint_radius_m, r.wheel_base_m, r.wheel_max_mps) == (0.055, 0.11, 0.2)
     assert c.v_max_mps == 0.2 and c.omega_max_rps == pytest.approx(3.636, abs=1e-3)
+
+
+@pytest.mark.parametrize("seed", [0, 7, 20])
+def test_grid_dart_throwing_places_exactly_what_the_all_pairs_check_did(seed):
+    """Same darts, same order, same verdicts: a seed's placement did not change with the grid."""
+    import numpy as np
+
+    from skyherd.sim.scenario import RandomPlacement, random_placement
+
+    spec = RandomPlacement(count=60, center=(1.0, -2.0), size_m=(14.0, 9.0), min_separation_m=1.3)
+    got = random_placement(spec, np.random.default_rng(seed))
+    rng, pts = np.random.default_rng(seed), []
+    while len(pts) < spec.count:
+        cand = np.array([1.0 + (rng.random() - 0.5) * 14.0, -2.0 + (rng.random() - 0.5) * 9.0])
+        if all(np.hypot(*(cand - q)) >= 1.3 for q in pts):
+            pts.append(cand)
+    heading = rng.uniform(-np.pi, np.pi, spec.count)
+    assert np.array_equal(got, np.column_stack([np.array(pts), heading]))
+    d = np.hypot(*(got[:, None, :2] - got[None, :, :2]).transpose(2, 0, 1))
+    assert d[np.triu_indices(60, 1)].min() >= 1.3
