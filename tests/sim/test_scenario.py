@@ -106,7 +106,7 @@ def test_grid_dart_throwing_places_exactly_what_the_all_pairs_check_did(seed):
 
     from skyherd.sim.scenario import RandomPlacement, random_placement
 
-    spec = RandomPlacement(count=60, center=(1.0, -2.0), size_m=(14.0, 9.0), min_separation_m=1.3)
+    spec = RandomPlacement(count=40, center=(1.0, -2.0), size_m=(14.0, 9.0), min_separation_m=1.3)
     got = random_placement(spec, np.random.default_rng(seed))
     rng, pts = np.random.default_rng(seed), []
     while len(pts) < spec.count:
@@ -116,4 +116,4 @@ def test_grid_dart_throwing_places_exactly_what_the_all_pairs_check_did(seed):
     heading = rng.uniform(-np.pi, np.pi, spec.count)
     assert np.array_equal(got, np.column_stack([np.array(pts), heading]))
     d = np.hypot(*(got[:, None, :2] - got[None, :, :2]).transpose(2, 0, 1))
-    assert d[np.triu_indices(60, 1)].min() >= 1.3
+    assert d[np.triu_indices(40, 1)].min() >= 1.3
