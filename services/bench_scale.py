@@ -33,7 +33,7 @@ def _run(n: int, duration_s: float, method: str | None) -> dict:
     if out.returncode != 0:
         raise RuntimeError(f"skyherd simulate scale:{n} failed: {out.stderr[-2000:]}")
     s = json.loads(out.stdout)
-    ticks = s["sim_s"] * 30.0
+    ticks = s["sim_s"] * 30.0  # scale:N runs the default 30 Hz
     return {
         "robots": n, "method": s["method"], "sim_s": s["sim_s"], "process_s": round(wall, 3),
         "s_per_sim_s": round(wall / s["sim_s"], 4), "speedup": round(s["sim_s"] / wall, 2),
@@ -46,7 +46,7 @@ def _run(n: int, duration_s: float, method: str | None) -> dict:
 def bench_scale(sizes: tuple[int, ...] = SIZES, duration_s: float | None = None, method: str | None = None,
                 progress: bool = False) -> list[dict]:
     """Rows per size; ``growth`` on each row after the first: the exponent p of cost ~ N^p
-    from the previous size (N log N between 1000 and 3000 is p ~ 1.16)."""
+    from the previous size (N log N between 1000 and 3000 is p ~ 1.13)."""
     rows = []
     for n in sizes:
         if progress:

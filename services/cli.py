@@ -150,6 +150,8 @@ def _cmd_bench_formation(args: argparse.Namespace) -> int:
             raise SystemExit(f"skyherd bench formation: unknown {what} {', '.join(bad)}; expected {', '.join(allowed)}")
         return chosen
 
+    if args.seeds < 1:
+        raise SystemExit(f"skyherd bench formation: --seeds must be >= 1, got {args.seeds}")
     cases = suite.cases(names=pick(args.cases, suite.CASES, "case"), scales=pick(args.scales, suite.SCALES, "scale"),
                         cameras=pick(args.cameras, suite.CAMERAS, "camera"),
                         faults={"both": (False, True), "on": (True,), "off": (False,)}[args.faults],

@@ -47,7 +47,9 @@ def controller_params(sc: Scenario, avoidance: bool | None = None, method: str |
     gains = Gains(c.k_v, c.k_omega, c.v_max_mps, c.omega_max_rps, c.goal_deadband_m)
     enabled = a.enabled if avoidance is None else avoidance
     gyro = AvoidanceParams(enabled, a.influence_m, a.eta, a.k_ca, a.safety_radius_m, a.brake_m, a.stop_margin_m)
-    safety = SafetyParams(a.safety_radius_m, a.lookahead_m, a.margin_m, a.gamma, a.neighbours, a.lookahead_m)
+    # weight_m = lookahead_m: a turn costs what moving the look-ahead point as far costs (the
+    # programme is then the nearest look-ahead velocity).
+    safety = SafetyParams(a.safety_radius_m, a.lookahead_m, a.margin_m, a.gamma, a.neighbours, weight_m=a.lookahead_m)
     limits = Limits(c.v_max_mps, c.omega_max_rps, r.wheel_base_m, r.wheel_max_mps)
     return ControllerParams(gains=gains, avoidance=gyro, heading=c.heading, method=method or a.method, safety=safety,
                             deadlock=DeadlockParams(enabled=a.deadlock), limits=limits, noise_band=c.noise_band,

@@ -13,7 +13,7 @@ The cases (robots, start -> target):
 
 * ``crowd20_circle``, ``crowd30_circle``: random starts packed at 1.5 safety radii -> a ring
 * ``crowd50_grid``: 50 random starts -> a 10 x 5 grid
-* ``crowd16_line``: 16 random starts -> a line across the arena (0.22 m apart)
+* ``crowd16_line``: 16 random starts -> a line 0.24 m apart (3.6 m: the camera sees beyond the arena)
 * ``swap8``: two rows of four facing each other, every robot to the other side (head-on)
 * ``square20``: the paper's square of 20, its goals 1.6 safety radii apart (0.24 m in the lab)
 * ``cluster12_ring``: a tight hexagonal cluster (1.5 safety radii) spreading to a ring

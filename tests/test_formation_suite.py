@@ -114,11 +114,24 @@ def test_bench_formation_refuses_an_unknown_case():
         main(["bench", "formation", "--cases", "crowd99"])
 
 
-def test_suite_cases_are_valid_scenarios_at_both_scales():
-    for case in suite.cases(seeds=(0, 1)):
+def test_suite_cases_start_clear_of_the_barrier_and_every_goal_fits_it():
+    """Every case is solvable as posed: robots start outside the barrier radius of each other,
+    and the target's points are far enough apart for robots at their goals to stand there."""
+    from skyherd.sim.scenario import World
+
+    for case in suite.cases(cameras=("static",), faults=(False,)):
         sc = suite.build(case)
-        assert sc.avoidance.safety_radius_m == pytest.approx(0.15 * suite.SCALES[case.scale])
-        assert np.isfinite(sc.metrics.tolerance_m)
+        world = World.from_scenario(sc)
+        a = sc.avoidance
+        assert a.safety_radius_m == pytest.approx(0.15 * suite.SCALES[case.scale])
+        barrier = a.safety_radius_m + 2 * a.lookahead_m + a.margin_m
+
+        def closest(xy):
+            d = np.hypot(*(xy[:, None] - xy[None, :]).transpose(2, 0, 1))
+            return d[np.triu_indices(len(xy), 1)].min()
+
+        assert closest(world.initial_pose[:, :2]) > barrier, case.label
+        assert closest(world.target_shape_m) >= barrier + 2 * a.lookahead_m - 1e-9, case.label
 
 
 def test_robots_driving_backwards_keep_a_right_heading_from_image_motion():

@@ -45,6 +45,8 @@ def initial_assignment(z: np.ndarray, w: np.ndarray, turns: int = 12) -> np.ndar
     cheapest wins. (Starting from the named order alone falls into whatever local optimum that
     order is near.)"""
     zc, wc = z - z.mean(), w - w.mean()
+    # the target may be photographed from another height: compare shapes at the same size
+    wc = wc * (np.sqrt(np.mean(np.abs(zc) ** 2)) / max(np.sqrt(np.mean(np.abs(wc) ** 2)), 1e-300))
     best, best_cost = np.arange(z.size), np.inf
     for k in range(turns):
         slots = wc * np.exp(2j * np.pi * k / turns)

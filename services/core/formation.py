@@ -196,6 +196,7 @@ class FormationController:
         self.filtered = 0  # robots whose command the safety filter changed last tick
         self.goal_band_m = self.params.gains.goal_deadband_m  # the dead-band in use (cbf method)
         self._dir = np.ones(self.n)  # +1 forwards, -1 backwards (cbf method)
+        self._frame_z = np.full(self.n, np.nan, dtype=complex)
         self._yield_s = np.zeros(self.n)  # seconds left backing off to break a lock
         self._room_s = np.zeros(self.n)  # seconds left stepping out of a held robot's path
         self._room_dir = np.zeros(self.n, dtype=complex)  # ...in this image direction
@@ -215,7 +216,7 @@ class FormationController:
             self._scaled_for = height_m
         return self._target_scaled
 
-    def _reassign(self, z: np.ndarray) -> None:
+    def _reassign(self, z: np.ndarray, height_m: float) -> None:
         """The first frame with every robot seen: an assignment from scratch; then every
         ``assign_every`` frames: a better one, if any (with hysteresis)."""
         if not np.isfinite(z).all():
@@ -223,13 +224,19 @@ class FormationController:
         from .assignment import improve_assignment, initial_assignment  # scipy.optimize: only when asked for
 
         self._frames += 1
+        named = self._target_named * (self.target_height_m / height_m)  # as seen from this height
         if self._frames == 1:
-            perm, changed = initial_assignment(z, self._target_named), True
+            perm, changed = initial_assignment(z, named), True
         elif (self._frames - 1) % self.params.assign_every:
             return
         else:
-            perm, changed = improve_assignment(z, self._target_named, self.perm, rounds=2)
+            perm, changed = improve_assignment(z, named, self.perm, rounds=2)
         if changed:
+            moved = perm != self.perm  # robots with a new slot: their goal-bound memory starts again
+            self._err_filt[moved] = np.nan
+            self._parked[moved] = False
+            for state in (self._stuck_s, self._detour, self._yield_s, self._room_s):
+                state[moved] = 0.0
             self.perm = perm
             self._target_c = self._target_named[perm]
             self._scaled_for = None
@@ -270,8 +277,9 @@ class FormationController:
         if not height_m > 0:
             raise ValueError(f"height_m must be > 0, got {height_m}")
         z_all = p.view(np.complex128).reshape(n)
+        self._frame_z = z_all  # every detection of this frame (obstacles for the safety filter)
         if self._assign:
-            self._reassign(z_all)
+            self._reassign(z_all, height_m)
         target = self.target_at(height_m)
         # Fast path: every robot detected and in the target (one reduction tells).
         total = z_all.sum()
@@ -387,7 +395,7 @@ class FormationController:
         band_m = max(gains.goal_deadband_m, p.noise_band * math.sqrt(self._noise_var) * height_m)
         self.goal_band_m = band_m
         # Direction of travel, with hysteresis so a goal abeam does not flip it every frame.
-        sign = self._dir[sel]
+        sign = self._dir[sel] if p.reverse else np.ones(m)
         if p.reverse:
             sign = np.where(np.abs(beta) > 0.5 * np.pi + REVERSE_HYSTERESIS, -1.0,
                             np.where(np.abs(beta) < 0.5 * np.pi - REVERSE_HYSTERESIS, 1.0, sign))
@@ -411,6 +419,7 @@ class FormationController:
         lim = p.limits or Limits(gains.v_max, gains.omega_max)
         if not p.avoidance.enabled:
             v, omega = saturate(v, omega, lim)
+            self._dir[sel] = sign
             return self._finish(v * sign, omega, v, omega, parked, idx, code, 0)
         # Deadlock detours: aim right of the goal while the filter has held the robot.
         dl = p.deadlock
@@ -446,13 +455,18 @@ class FormationController:
         heading_all = heading_t
         if idx is not None:
             self._carry_unseen(image_motion, dt)
-            others = np.setdiff1d(np.flatnonzero(np.isfinite(self._seen_at) & (self._seen_age <= p.obstacle_s)), idx)
-            if others.size:
-                q = np.concatenate([q, self._seen_at[others] * height_m])
-                heading_all = np.concatenate([heading_t, np.full(others.size, np.nan)])
-                movable = np.concatenate([movable, np.zeros(others.size, dtype=bool)])
-                v_nom = np.concatenate([v_nom, np.zeros(others.size)])
-                omega_nom = np.concatenate([omega_nom, np.zeros(others.size)])
+            # Robots not usable now: where they were last seen, or where they are seen now when
+            # they are not in the target (detected, held at zero, still in the way).
+            stray = np.flatnonzero(np.isfinite(self._frame_z) & ~self.in_target)
+            others = np.setdiff1d(np.flatnonzero(np.isfinite(self._seen_at) & (self._seen_age <= p.obstacle_s)),
+                                  np.concatenate([idx, stray]))
+            at = np.concatenate([self._seen_at[others], self._frame_z[stray]])
+            if at.size:
+                q = np.concatenate([q, at * height_m])
+                heading_all = np.concatenate([heading_t, np.full(at.size, np.nan)])
+                movable = np.concatenate([movable, np.zeros(at.size, dtype=bool)])
+                v_nom = np.concatenate([v_nom, np.zeros(at.size)])
+                omega_nom = np.concatenate([omega_nom, np.zeros(at.size)])
             self._seen_at[idx] = z
             self._seen_age[idx] = 0.0
         else:

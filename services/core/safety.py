@@ -44,11 +44,15 @@ for every robot at once and keeps the best feasible one (exact, no iterations). 
 noise or a lost frame has already put a pair inside ``D`` (``b < 0``), the least-violating
 candidate is used: it moves the pair apart.
 
-Discrete time: the barrier condition holds between frames only approximately; ``margin`` (one
-step of travel at v_max plus the position noise) absorbs it, and ``gamma dt`` stays well below 1.
+Discrete time and stale data: the guarantee is the continuous-time one. Between frames the
+condition holds only approximately; ``margin`` (derived: one frame of travel at v_max, at least
+5 % of the safety distance) absorbs that step, and ``gamma dt`` stays well below 1. A robot
+coasted by the outlier gate or a lost frame acts on positions up to 0.2 s old; the margin does
+not cover that in general (the suite under 10 % lost frames and 10 % dropouts never came closer
+than 1.04 safety distances, which is a measurement, not a bound).
 
 All functions take image-frame complex points (see :mod:`.frames`) and work in metres: the caller
-passes the camera height. Pure numpy, no state.
+passes the camera height. Pure numpy and scipy's k-d tree; no I/O, no state between calls.
 """
 
 from __future__ import annotations
@@ -193,6 +197,33 @@ def nearest_neighbours(q: np.ndarray, k: int, reach: float) -> tuple[np.ndarray,
     return idx, d < reach
 
 
+def symmetric(idx: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Neighbour lists (N, K) made symmetric: where i lists j but j does not list i, i is added
+    to j's list (extra columns as needed). k nearest is not a symmetric relation, and the split
+    of a pair's barrier holds only if both robots take their share."""
+    n, k = idx.shape
+    if k == 0:
+        return idx, valid
+    i = np.repeat(np.arange(n), k)[valid.ravel()]
+    j = idx.ravel()[valid.ravel()]
+    codes = np.sort(i * n + j)
+    missing = ~np.isin(j * n + i, codes, assume_unique=False)
+    if not missing.any():
+        return idx, valid
+    rows = np.concatenate([i, j[missing]])
+    cols = np.concatenate([j, i[missing]])
+    o = np.argsort(rows, kind="stable")
+    rows, cols = rows[o], cols[o]
+    start = np.searchsorted(rows, np.arange(n))
+    rank = np.arange(rows.size) - start[rows]
+    width = int(rank.max()) + 1
+    out = np.zeros((n, width), dtype=np.int64)
+    ok = np.zeros((n, width), dtype=bool)
+    out[rows, rank] = cols
+    ok[rows, rank] = True
+    return out, ok
+
+
 @dataclass(slots=True)
 class FilterResult:
     v: np.ndarray
@@ -233,7 +264,7 @@ def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_
         q = np.where(known, p + l * u, p)  # unknown heading: the centre itself
         D = params.radius_m
         reach = reach_m if reach_m is not None else D + 2.0 * (limits.v_max + 1e-9) + 2.0 * l
-        idx, valid = nearest_neighbours(q, params.neighbours, reach)
+        idx, valid = symmetric(*nearest_neighbours(q, params.neighbours, reach))
         if valid.any():
             idx, valid = idx[act], valid[act]
             d = q[act, None] - q[idx]  # (A, K) from each neighbour to the robot
@@ -270,7 +301,8 @@ def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_
                 if inside.any():
                     live[inside] = (A[inside] != 0).any(axis=-1)
                 count = live.sum(axis=1)
-                x, viol = np.empty_like(x0), np.empty(x0.shape[0])
+                # Rows with no live constraint (only degenerate ones: coincident points) keep x0.
+                x, viol = x0.copy(), np.maximum((ax0 - b).max(axis=1), 0.0)
                 # Most robots have one live constraint: the optimum is then the projection on its
                 # line (it is violated, or the robot would not be here). The rest share one
                 # candidate search with as many constraints as the busiest of them has.

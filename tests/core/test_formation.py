@@ -141,3 +141,53 @@ def test_goal_dead_band_follows_the_measured_noise(pixel_std, rng):
     if pixel_std > 0.5:
         assert ctl.goal_band_m == pytest.approx(3.0 * sigma_m, rel=0.35)
     assert moved < 0.05  # metres driven by all robots together over 10 s
+
+
+def test_a_detected_robot_outside_the_target_is_still_an_obstacle():
+    """It is held at zero (NOT_IN_TARGET) but stands where it stands: the others avoid it."""
+    target = project(TARGET_WORLD[:4], TARGET_CAM)
+    target = np.vstack([target, [np.nan, np.nan]])  # robot 4 is not in the formation
+    ctl = FormationController(target, TARGET_CAM.height, ControllerParams())
+    pose = np.column_stack([TARGET_WORLD[:4] + [[0, -3], [0, 3], [0, -3], [0, 3]], np.zeros(4)])
+    pose = np.vstack([pose, [pose[0, 0], pose[0, 1] + 1.0, 0.0]])  # 1 m ahead of robot 0 (facing +y)
+    z, h = see(pose, TARGET_CAM)
+    free = ctl.tick(np.vstack([z[:4], [np.nan, np.nan]]), TARGET_CAM.height, np.append(h[:4], np.nan))
+    ctl2 = FormationController(target, TARGET_CAM.height, ControllerParams())
+    blocked = ctl2.tick(z, TARGET_CAM.height, h)
+    assert blocked.status[4] == Hold.NOT_IN_TARGET and blocked.v[4] == 0.0
+    assert free.v[0] > 0.5 and blocked.v[0] < 0.5 * free.v[0]
+
+
+def test_without_avoidance_the_direction_of_travel_keeps_its_hysteresis():
+    params = ControllerParams(avoidance=AvoidanceParams(enabled=False))
+    target = project(TARGET_WORLD[:2], TARGET_CAM)
+    ctl = FormationController(target, TARGET_CAM.height, params)
+    goals = TARGET_WORLD[:2]
+    signs = []
+    for off_deg in (110.0, 95.0):  # the goal 110, then 95 degrees off the forward axis
+        a = np.radians(off_deg)
+        # heading phi (forward (-sin phi, cos phi)) such that the goal (straight +y) is off_deg away
+        pose = np.column_stack([goals - [0, 2.0], np.full(2, -a)])
+        pose[1] = [goals[1, 0], goals[1, 1], 0.0]  # robot 1 sits on its goal
+        z, h = see(pose, TARGET_CAM)
+        signs.append(np.sign(ctl.tick(z, TARGET_CAM.height, h, 1 / 30).v[0]))
+    assert signs == [-1.0, -1.0]  # backwards at 110, and still at 95 (inside the hysteresis)
+
+
+def test_assignment_with_a_target_photographed_from_another_height():
+    """The slots are compared at the current height's scale: robots already in the shape, named
+    in another order, from a camera at twice the target photo's height, keep still."""
+    from skyherd.services.core.gating import DetectionGate
+
+    target = project(TARGET_WORLD, TARGET_CAM)
+    ctl = FormationController(target, TARGET_CAM.height, ControllerParams(assignment="optimal"))
+    order = np.array([3, 0, 4, 1, 2])
+    pose = np.column_stack([TARGET_WORLD[order], np.zeros(5)])
+    high = CameraPose(TARGET_CAM.x, TARGET_CAM.y, TARGET_CAM.yaw, 2 * TARGET_CAM.height)
+    gate = DetectionGate(5)
+    for _ in range(3):
+        z, h = see(pose, high)
+        g = gate.filter(z, high.height, 1 / 30, h)
+        res = ctl.tick(g.points, high.height, g.heading, 1 / 30, None, g.motion)
+    assert (ctl.perm == order).all()
+    assert np.nanmax(res.rho_m) < 1e-6 and (res.v == 0).all()

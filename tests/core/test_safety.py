@@ -91,6 +91,12 @@ def test_priority_shifts_the_split_but_the_pair_still_meets_the_barrier():
     p, h = _two_facing(1.4)
     res = barrier_filter(p, h, np.ones(2), np.zeros(2), np.ones(2, bool), params, lim, priority=np.array([5.0, 1.0]))
     assert res.v[0] > res.v[1]  # the robot with the right of way gives up less
+    q = p + params.lookahead_m * np.exp(1j * h)
+    u = np.exp(1j * h)
+    qdot = res.v * u + res.omega * params.lookahead_m * (-1j * u)
+    d = q[0] - q[1]
+    hdot = 2 * np.real(np.conj(d) * (qdot[0] - qdot[1]))
+    assert hdot >= -params.gamma * (abs(d) ** 2 - params.radius_m ** 2) - 1e-9
 
 
 @pytest.mark.parametrize("offset", [0.0, 0.02, -0.3])
@@ -132,47 +138,3 @@ def test_every_pair_of_constraints_solved_is_exact_in_the_plane():
     for ax, ay in itertools.product([1.0, -1.0], repeat=2):
         x, viol = qp2_batch(np.array([[[ax, 0.0], [0.0, ay]]]), np.array([[0.0, 0.0]]), np.array([[ax, ay]]))
         assert np.allclose(x, 0.0) and viol[0] == 0.0
-
-
-def test_assignment_finds_the_crossing_free_slots_and_keeps_them_under_noise(rng):
-    from skyherd.services.core.assignment import assignment_cost, improve_assignment, initial_assignment
-
-    w = np.exp(2j * np.pi * np.arange(12) / 12)  # a ring
-    perm_true = rng.permutation(12)
-    z = 1.5 * np.exp(0.7j) * w[perm_true] * (1 / 1.5) + (2 - 1j)  # the ring turned and moved
-    perm = initial_assignment(z, w)
-    assert assignment_cost(z, w, perm) < 1e-20  # a ring: any turn of the true order is as good
-    # Noise that changes nothing real must not make robots swap slots (hysteresis).
-    noisy = z + rng.normal(0, 1e-3, 12) + 1j * rng.normal(0, 1e-3, 12)
-    again, changed = improve_assignment(noisy, w, perm)
-    assert not changed and (again == perm).all()
-
-
-@pytest.mark.parametrize("n", [12, 200])
-def test_filter_equals_the_plain_programme_over_all_neighbours(n, rng):
-    """The filter prunes constraints that cannot be active and solves one-constraint robots by
-    projection: its commands must equal the full programme's on every robot's neighbours."""
-    from skyherd.services.core.safety import nearest_neighbours
-
-    params, lim = SafetyParams(safety_m=0.5, lookahead_m=0.05, margin_m=0.03), Limits(1.0, 3.0)
-    side = np.sqrt(n) * 0.9
-    p = rng.uniform(0, side, n) + 1j * rng.uniform(0, side, n)
-    h = rng.uniform(-np.pi, np.pi, n)
-    v, w = rng.uniform(-1, 1, n), rng.uniform(-3, 3, n)
-    res = barrier_filter(p, h, v, w, np.ones(n, bool), params, lim)
-    # reference: every neighbour constraint, the general candidate search, then the limits
-    u = np.exp(1j * h)
-    q = p + params.lookahead_m * u
-    reach = params.radius_m + 2.0 * (lim.v_max + 1e-9) + 2.0 * params.lookahead_m
-    idx, valid = nearest_neighbours(q, params.neighbours, reach)
-    d = q[:, None] - q[idx]
-    hh = np.abs(d) ** 2 - params.radius_m ** 2
-    du = d.conjugate() * u[:, None]
-    lam = params.weight_m
-    A = np.stack([-2 * du.real, (-2 * params.lookahead_m / lam) * du.imag], axis=-1)
-    b = 0.5 * params.gamma * hh
-    A[~valid], b[~valid] = 0.0, 1.0
-    x, _ = qp2_batch(A, b, np.column_stack([v, lam * w]))
-    v_ref, w_ref = saturate(x[:, 0], x[:, 1] / lam, lim)
-    assert np.allclose(res.v, v_ref, atol=1e-9) and np.allclose(res.omega, w_ref, atol=1e-9)
-    assert res.active.sum() > 0
