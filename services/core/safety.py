@@ -199,28 +199,28 @@ def nearest_neighbours(q: np.ndarray, k: int, reach: float) -> tuple[np.ndarray,
 
 def symmetric(idx: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Neighbour lists (N, K) made symmetric: where i lists j but j does not list i, i is added
-    to j's list (extra columns as needed). k nearest is not a symmetric relation, and the split
-    of a pair's barrier holds only if both robots take their share."""
+    to j's list in extra columns. k nearest is not a symmetric relation, and the split of a
+    pair's barrier holds only if both robots take their share."""
     n, k = idx.shape
     if k == 0:
         return idx, valid
     i = np.repeat(np.arange(n), k)[valid.ravel()]
-    j = idx.ravel()[valid.ravel()]
+    j = idx[valid]
     codes = np.sort(i * n + j)
-    missing = ~np.isin(j * n + i, codes, assume_unique=False)
+    rev = j * n + i
+    pos = np.minimum(np.searchsorted(codes, rev), codes.size - 1)
+    missing = codes[pos] != rev
     if not missing.any():
         return idx, valid
-    rows = np.concatenate([i, j[missing]])
-    cols = np.concatenate([j, i[missing]])
+    rows, cols = j[missing], i[missing]  # row `rows` must also list `cols`
     o = np.argsort(rows, kind="stable")
     rows, cols = rows[o], cols[o]
-    start = np.searchsorted(rows, np.arange(n))
-    rank = np.arange(rows.size) - start[rows]
-    width = int(rank.max()) + 1
-    out = np.zeros((n, width), dtype=np.int64)
-    ok = np.zeros((n, width), dtype=bool)
-    out[rows, rank] = cols
-    ok[rows, rank] = True
+    rank = np.arange(rows.size) - np.searchsorted(rows, rows)
+    extra = int(rank.max()) + 1
+    out = np.concatenate([idx, np.zeros((n, extra), dtype=idx.dtype)], axis=1)
+    ok = np.concatenate([valid, np.zeros((n, extra), dtype=bool)], axis=1)
+    out[rows, k + rank] = cols
+    ok[rows, k + rank] = True
     return out, ok
 
 

@@ -138,3 +138,52 @@ def test_every_pair_of_constraints_solved_is_exact_in_the_plane():
     for ax, ay in itertools.product([1.0, -1.0], repeat=2):
         x, viol = qp2_batch(np.array([[[ax, 0.0], [0.0, ay]]]), np.array([[0.0, 0.0]]), np.array([[ax, ay]]))
         assert np.allclose(x, 0.0) and viol[0] == 0.0
+
+
+@pytest.mark.parametrize("n", [12, 200])
+def test_filter_equals_the_plain_programme_over_all_neighbours(n, rng):
+    """The filter prunes constraints that cannot be active and solves one-constraint robots by
+    projection: its commands must equal the full programme's on every robot's neighbours."""
+    from skyherd.services.core.safety import nearest_neighbours, symmetric
+
+    params, lim = SafetyParams(safety_m=0.5, lookahead_m=0.05, margin_m=0.03), Limits(1.0, 3.0)
+    side = np.sqrt(n) * 0.9
+    p = rng.uniform(0, side, n) + 1j * rng.uniform(0, side, n)
+    h = rng.uniform(-np.pi, np.pi, n)
+    v, w = rng.uniform(-1, 1, n), rng.uniform(-3, 3, n)
+    res = barrier_filter(p, h, v, w, np.ones(n, bool), params, lim)
+    # reference: every neighbour constraint, the general candidate search, then the limits
+    u = np.exp(1j * h)
+    q = p + params.lookahead_m * u
+    reach = params.radius_m + 2.0 * (lim.v_max + 1e-9) + 2.0 * params.lookahead_m
+    idx, valid = symmetric(*nearest_neighbours(q, params.neighbours, reach))
+    d = q[:, None] - q[idx]
+    hh = np.abs(d) ** 2 - params.radius_m ** 2
+    du = d.conjugate() * u[:, None]
+    lam = params.weight_m
+    A = np.stack([-2 * du.real, (-2 * params.lookahead_m / lam) * du.imag], axis=-1)
+    b = 0.5 * params.gamma * hh
+    A[~valid], b[~valid] = 0.0, 1.0
+    x, _ = qp2_batch(A, b, np.column_stack([v, lam * w]))
+    v_ref, w_ref = saturate(x[:, 0], x[:, 1] / lam, lim)
+    assert np.allclose(res.v, v_ref, atol=1e-9) and np.allclose(res.omega, w_ref, atol=1e-9)
+    assert res.active.sum() > 0
+
+
+def test_neighbour_lists_are_made_symmetric(rng):
+    from skyherd.services.core.safety import nearest_neighbours, symmetric
+
+    q = rng.uniform(0, 20, 300) + 1j * rng.uniform(0, 20, 300)
+    idx, valid = symmetric(*nearest_neighbours(q, 3, 5.0))
+    pairs = {(i, int(j)) for i in range(300) for j, ok in zip(idx[i], valid[i]) if ok}
+    assert pairs and all((j, i) in pairs for i, j in pairs)
+    plain = nearest_neighbours(q, 3, 5.0)
+    assert idx.shape[1] > plain[0].shape[1]  # some lists did need the other side added
+
+
+def test_coincident_robots_get_finite_commands():
+    params, lim = SafetyParams(), Limits()
+    p = np.array([0.0, 0.0, 3.0]) + 0j
+    h = np.zeros(3)
+    res = barrier_filter(p, h, np.ones(3), np.zeros(3), np.ones(3, bool), params, lim)
+    assert np.isfinite(res.v).all() and np.isfinite(res.omega).all()
