@@ -304,8 +304,7 @@ def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_
                 # Rows with no live constraint (only degenerate ones: coincident points) keep x0.
                 x, viol = x0.copy(), np.maximum((ax0 - b).max(axis=1), 0.0)
                 # Most robots have one live constraint: the optimum is then the projection on its
-                # line (it is violated, or the robot would not be here). The rest share one
-                # candidate search with as many constraints as the busiest of them has.
+                # line (it is violated, or the robot would not be here).
                 one = np.flatnonzero(count == 1)
                 if one.size:
                     k1 = np.argmax(live[one], axis=1)
@@ -313,8 +312,14 @@ def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_
                     f = (np.einsum("rc,rc->r", a1, x0[one]) - b1) / np.einsum("rc,rc->r", a1, a1)
                     x[one] = x0[one] - f[:, None] * a1
                     viol[one] = 0.0
-                many = np.flatnonzero(count > 1)
-                if many.size:
+                # The candidate search grows with K^2: rows go in bands of live counts, so one
+                # robot with many live constraints does not make every other robot pay for them.
+                lo = 1
+                for hi in (2, 4, int(count.max())):
+                    many = np.flatnonzero((count > lo) & (count <= hi))
+                    lo = max(lo, hi)
+                    if not many.size:
+                        continue
                     kk = int(count[many].max())
                     order = np.argsort(~live[many], axis=1, kind="stable")[:, :kk]  # live ones first
                     Am = np.take_along_axis(A[many], order[..., None], axis=1)
