@@ -187,15 +187,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
                 ("loop_s", ".2f"), ("controller_share", ".2f"), ("tick_ms", ".2f"), ("growth", ".2f")]
         for r in rows:
             r.setdefault("growth", None)
-        if args.json:
-            print(json.dumps(rows))
-            return 0
-        print(title)
-        print(" ".join(f"{name:>16}" for name, _ in cols))
-        for r in rows:
-            print(" ".join(f"{r[name]:>16{fmt}}" if r[name] is not None else f"{'-':>16}" for name, fmt in cols))
-        return 0
-    if args.what == "controller":
+    elif args.what == "controller":
         from .bench import bench_controller
 
         rows = bench_controller()
@@ -237,10 +229,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(rows))
         return 0
+    width = max(14, *(len(name) for name, _ in cols))
     print(title)
-    print(" ".join(f"{name:>14}" for name, _ in cols))
+    print(" ".join(f"{name:>{width}}" for name, _ in cols))
     for r in rows:
-        print(" ".join(f"{r[name]:>14{fmt}}" if r[name] is not None else f"{'-':>14}" for name, fmt in cols))
+        print(" ".join(f"{r[name]:>{width}{fmt}}" if r[name] is not None else f"{'-':>{width}}" for name, fmt in cols))
     return 0
 
 
