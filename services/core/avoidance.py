@@ -92,18 +92,24 @@ def neighbour_pairs(z: np.ndarray, r0: float) -> tuple[np.ndarray, np.ndarray, n
     Up to ``BRUTE_FORCE_MAX`` points from the N x N difference array (a few large numpy calls
     beat a tree there), beyond from a k-d tree, O(N log N + pairs). Points must be finite.
     """
+    i, _, d, r = neighbour_pairs_ij(z, r0)
+    return i, d, r
+
+
+def neighbour_pairs_ij(z: np.ndarray, r0: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`neighbour_pairs` with the neighbour's index too: ``(i, j, d, r)``."""
     n = z.shape[0]
     if n <= BRUTE_FORCE_MAX:
         diff = np.subtract.outer(z, z).ravel()
         dist = np.abs(diff)
         dist[:: n + 1] = np.inf  # the diagonal: a robot is not its own neighbour
         k = (dist < r0).nonzero()[0]
-        return k // n, diff[k], dist[k]
+        return k // n, k % n, diff[k], dist[k]
     pairs = cKDTree(as_real(z)).query_pairs(r0, output_type="ndarray")
     i, j = pairs[:, 0], pairs[:, 1]
     d = z[i] - z[j]
     r = np.abs(d)
-    return np.concatenate([i, j]), np.concatenate([d, -d]), np.concatenate([r, r])
+    return np.concatenate([i, j]), np.concatenate([j, i]), np.concatenate([d, -d]), np.concatenate([r, r])
 
 
 def gyroscopic_steering(z: np.ndarray, heading: np.ndarray, av: ImageAvoidance,

@@ -112,10 +112,11 @@ def alignment(beta: np.ndarray) -> np.ndarray:
 
 
 def aligned_law(rho: np.ndarray, beta: np.ndarray, height_m: float, gains: Gains,
-                parked: np.ndarray | None = None, band_m: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+                parked: np.ndarray | None = None, band_m: float | None = None,
+                judged: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The forward law with the speed aligned to the goal:
     ``v = min(v_max, kv d rho) (1 + cos beta) / 2``, ``omega = -kw beta`` (unsaturated omega; v
-    already within ``v_max``).
+    already within ``v_max``); returns ``(v, omega, at_goal)``.
 
     A robot facing away from its goal turns on the spot instead of driving away at full speed
     while it turns (the plain law's ``v = kv d rho`` does, which costs time and sweeps through
@@ -123,18 +124,22 @@ def aligned_law(rho: np.ndarray, beta: np.ndarray, height_m: float, gains: Gains
     neighbour arcs past it instead of standing there trying to turn through it (measured: the
     ``cos+`` profile stalled crowds that way). With ``c(b) = (1 + cos b) / 2`` the heading
     error obeys ``beta' = -kw beta + kv c(beta) sin(beta)``, still -> 0 from every heading when
-    ``kw > kv`` (``|c(b) sin b| <= |b|``), after which ``rho' = -kv rho`` as before. ``band_m``
-    overrides the dead-band (the controller widens it with the measured noise).
+    ``kw > kv`` (``|c(b) sin b| <= |b|``), after which ``rho' = -kv rho`` as before.
+
+    ``at_goal``: inside the dead-band (``band_m``, default ``goal_deadband_m``; twice it for
+    robots ``parked`` last tick), judged on ``judged`` (default ``rho``: the controller passes a
+    low-passed error for parked robots); there v = omega = 0.
     """
     band = (gains.goal_deadband_m if band_m is None else band_m) / height_m
+    d = rho if judged is None else judged
+    at_goal = d < (band if parked is None else np.where(parked, 2.0 * band, band))
     v = np.minimum((gains.k_v * height_m) * rho, gains.v_max)
     v *= alignment(beta)
     omega = (-gains.k_omega) * beta
-    if rho.min() < 2.0 * band:
-        at_goal = rho < (band if parked is None else np.where(parked, 2.0 * band, band))
-        v[at_goal] = 0.0
-        omega[at_goal] = 0.0
-    return v, omega
+    v[at_goal] = 0.0
+    omega[at_goal] = 0.0
+    return v, omega, at_goal
+
 
 def heading_from_motion(p_prev: np.ndarray, p_now: np.ndarray, min_step: float) -> np.ndarray:
     """Image heading ``arg(p_now - p_prev)`` from the incremental image motion (Sec. III-A's

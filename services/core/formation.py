@@ -196,7 +196,6 @@ class FormationController:
         self.filtered = 0  # robots whose command the safety filter changed last tick
         self.goal_band_m = self.params.gains.goal_deadband_m  # the dead-band in use (cbf method)
         self._dir = np.ones(self.n)  # +1 forwards, -1 backwards (cbf method)
-        self._frame_z = np.full(self.n, np.nan, dtype=complex)
         self._yield_s = np.zeros(self.n)  # seconds left backing off to break a lock
         self._room_s = np.zeros(self.n)  # seconds left stepping out of a held robot's path
         self._room_dir = np.zeros(self.n, dtype=complex)  # ...in this image direction
@@ -277,7 +276,6 @@ class FormationController:
         if not height_m > 0:
             raise ValueError(f"height_m must be > 0, got {height_m}")
         z_all = p.view(np.complex128).reshape(n)
-        self._frame_z = z_all  # every detection of this frame (obstacles for the safety filter)
         if self._assign:
             self._reassign(z_all, height_m)
         target = self.target_at(height_m)
@@ -320,7 +318,7 @@ class FormationController:
             beta[unknown] = 0.0
         if self.params.method == "cbf":
             v, omega, code, omega_ca = self._cbf_commands(z, goals, heading, rho, beta, idx, height_m, dt,
-                                                          all_known, image_motion)
+                                                          all_known, image_motion, z_all)
         else:
             v, omega, code, omega_ca = self._paper_commands(z, heading, u_conj, rho, beta, idx, height_m,
                                                             all_known)
@@ -363,7 +361,7 @@ class FormationController:
         self._store_parked(parked, idx)
         return v, omega, code, omega_ca
 
-    def _cbf_commands(self, z, goals, heading, rho, beta, idx, height_m, dt, all_known, image_motion):
+    def _cbf_commands(self, z, goals, heading, rho, beta, idx, height_m, dt, all_known, image_motion, z_all):
         """The aligned law (both ways), a noise-aware dead-band, deadlock detours, the barrier filter.
 
         Each robot drives towards its goal forwards or, when the goal lies behind it, backwards
@@ -402,11 +400,9 @@ class FormationController:
         travel = np.where(sign < 0, wrap_angle(beta + np.pi), beta)  # goal angle off the travel direction
         heading_t = np.where(sign < 0, heading + np.pi, heading)
         judged = np.where(was_parked, np.abs(ef), rho)
-        v, omega = aligned_law(judged, travel, height_m, gains, was_parked, band_m)
-        parked = (v <= 0.0) & (omega == 0.0)
+        v, omega, parked = aligned_law(rho, travel, height_m, gains, was_parked, band_m, judged)
         moving = ~parked
         speed = np.minimum((gains.k_v * height_m) * rho, gains.v_max)
-        v[moving] = speed[moving] * alignment(travel[moving])
         code = parked.astype(np.int8)  # Hold.ACTIVE = 0, Hold.AT_GOAL = 1
         unknown = None if all_known else np.isnan(heading)
         if unknown is not None:
@@ -457,10 +453,10 @@ class FormationController:
             self._carry_unseen(image_motion, dt)
             # Robots not usable now: where they were last seen, or where they are seen now when
             # they are not in the target (detected, held at zero, still in the way).
-            stray = np.flatnonzero(np.isfinite(self._frame_z) & ~self.in_target)
+            stray = np.flatnonzero(np.isfinite(z_all) & ~self.in_target)
             others = np.setdiff1d(np.flatnonzero(np.isfinite(self._seen_at) & (self._seen_age <= p.obstacle_s)),
                                   np.concatenate([idx, stray]))
-            at = np.concatenate([self._seen_at[others], self._frame_z[stray]])
+            at = np.concatenate([self._seen_at[others], z_all[stray]])
             if at.size:
                 q = np.concatenate([q, at * height_m])
                 heading_all = np.concatenate([heading_t, np.full(at.size, np.nan)])

@@ -60,9 +60,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
-from .homography import as_real
+from .avoidance import neighbour_pairs_ij
 
 
 @dataclass(frozen=True)
@@ -167,34 +166,23 @@ def qp2_batch(a: np.ndarray, b: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray,
 
 def nearest_neighbours(q: np.ndarray, k: int, reach: float) -> tuple[np.ndarray, np.ndarray]:
     """The ``k`` nearest other points within ``reach`` of each complex point (N,): indices
-    (N, k) and a mask of valid entries (N, k). All pairs up to 64 points, a k-d tree beyond."""
+    (N, k) and a mask of valid entries (N, k). The pairs within reach come from the avoidance
+    term's search (all pairs for small N, a k-d tree beyond); each robot's are then sorted by
+    distance and the first k kept."""
     n = q.shape[0]
     k = min(k, n - 1)
+    idx = np.zeros((n, max(k, 0)), dtype=np.int64)
+    ok = np.zeros((n, max(k, 0)), dtype=bool)
     if k <= 0:
-        return np.zeros((n, 0), dtype=int), np.zeros((n, 0), dtype=bool)
-    if n <= 64:
-        dist = np.abs(q[:, None] - q[None, :])
-        dist[np.diag_indices(n)] = np.inf
-        idx = np.argpartition(dist, k - 1, axis=1)[:, :k] if k < n - 1 else np.argsort(dist, axis=1)[:, :k]
-        d = np.take_along_axis(dist, idx, axis=1)
-    else:
-        # All pairs within reach from one k-d tree (an unbalanced one builds twice as fast), then
-        # the k nearest of each robot's by sorting the directed pairs by robot and distance.
-        xy = as_real(q)
-        pairs = cKDTree(xy, balanced_tree=False, compact_nodes=False).query_pairs(reach, output_type="ndarray")
-        i = np.concatenate([pairs[:, 0], pairs[:, 1]])
-        j = np.concatenate([pairs[:, 1], pairs[:, 0]])
-        dist = np.abs(q[i] - q[j])
-        o = np.argsort(i + dist * (0.999 / reach))  # by robot, then by distance (dist < reach)
-        i, j, dist = i[o], j[o], dist[o]
-        start = np.searchsorted(i, np.arange(n))
-        rank = np.arange(i.size) - start[i]
-        keep = rank < k
-        idx = np.zeros((n, k), dtype=np.int64)
-        d = np.full((n, k), np.inf)
-        idx[i[keep], rank[keep]] = j[keep]
-        d[i[keep], rank[keep]] = dist[keep]
-    return idx, d < reach
+        return idx, ok
+    i, j, _, dist = neighbour_pairs_ij(q, reach)
+    o = np.argsort(i + dist * (0.999 / reach), kind="stable")  # by robot, then by distance (dist < reach)
+    i, j = i[o], j[o]
+    rank = np.arange(i.size) - np.searchsorted(i, i)
+    keep = rank < k
+    idx[i[keep], rank[keep]] = j[keep]
+    ok[i[keep], rank[keep]] = True
+    return idx, ok
 
 
 def symmetric(idx: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -229,7 +217,6 @@ class FilterResult:
     v: np.ndarray
     omega: np.ndarray
     active: np.ndarray  # (N,) bool: a constraint changed this robot's command
-    h_min: np.ndarray  # (N,) smallest barrier value over its neighbours, m^2 (inf: none near)
     violation: np.ndarray  # (N,) > 0 when no command met every constraint
 
 
@@ -255,7 +242,6 @@ def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_
     v = np.where(movable & known, v_nom, 0.0)
     w = np.where(movable & known, omega_nom, 0.0)
     active = np.zeros(n, dtype=bool)
-    h_min = np.full(n, np.inf)
     violation = np.zeros(n)
     act = np.flatnonzero(movable & known)
     if n >= 2 and act.size:
@@ -332,6 +318,5 @@ def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_
                 v[rows], w[rows] = x[:, 0], x[:, 1] / lam
                 active[rows] = True
                 violation[rows] = viol
-            h_min[act] = np.where(valid, h, np.inf).min(axis=1)
     v, w = saturate(v, w, limits)
-    return FilterResult(v, w, active, h_min, violation)
+    return FilterResult(v, w, active, violation)
