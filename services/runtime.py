@@ -109,19 +109,24 @@ class _Rejects:
 
 
 class _Rate:
-    """Messages per second over the last few seconds."""
+    """Messages per second over the last few seconds. Counted on the subscriber's threads, read
+    on the health thread: the lock keeps the read from iterating a deque being appended to."""
 
-    __slots__ = ("_stamps",)
+    __slots__ = ("_stamps", "_lock")
 
     def __init__(self) -> None:
         self._stamps: deque[float] = deque(maxlen=4096)
+        self._lock = threading.Lock()
 
     def tick(self) -> None:
-        self._stamps.append(time.monotonic())
+        with self._lock:
+            self._stamps.append(time.monotonic())
 
     def per_s(self, window: float = 3.0) -> float:
         now = time.monotonic()
-        n = sum(1 for t in reversed(self._stamps) if now - t <= window)
+        with self._lock:
+            stamps = list(self._stamps)
+        n = sum(1 for t in reversed(stamps) if now - t <= window)
         return n / window
 
 
