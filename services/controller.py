@@ -184,7 +184,8 @@ class ControllerService:
         if len(self.ids) <= PAIRWISE_RECORD_MAX:
             entries, _ = pairwise_homographies(points, as_real(self.ctl.target_at(height_m)))
             pairwise = [tuple(map(float, e)) for e in entries]
-        tel = ControllerTelemetry(header=header, hd=(Ad.real, -Ad.imag, td.real, td.imag), scale=res.scale,
+        tel = ControllerTelemetry(header=header, hd=(float(Ad.real), float(-Ad.imag), float(td.real), float(td.imag)),
+                                  scale=float(res.scale),
                                   goals_x=goals[:, 0].tolist(), goals_y=goals[:, 1].tolist(), pairwise=pairwise)
         self._tel.put(tel)
         return tel, entries

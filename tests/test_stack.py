@@ -156,3 +156,25 @@ def test_bridge_scales_commands_into_the_limits_keeping_the_curvature():
     assert abs(v) + abs(w) * 0.055 <= 0.2 + 1e-12 and w / v == pytest.approx(10.0)
     assert scale_into_limits(-2.0, 0.5, 1.0, 3.0) == (-1.0, 0.25)  # reverse is limited the same way
     assert scale_into_limits(0.1, 0.2, 1.0, 3.0) == (0.1, 0.2)  # inside: untouched
+
+
+def test_controller_telemetry_is_published_when_robots_are_missed():
+    """Frames that miss a robot take the controller's partial path, whose H^d came out as numpy
+    scalars: encoding ControllerTelemetry raised (``numpy.float64 is unsupported``), counted as
+    an error, 202 times in 100 s with 100 robots and 150 times in a SITL run."""
+    sc = load("fig5")
+    sc = msgspec.structs.replace(sc, noise=msgspec.structs.replace(sc.noise, dropout=0.3))
+    stack = ThreadStack(sc, speed=SPEED).start()
+    rt, mon = observe(stack.endpoint, stack.fleet, stack.world.target_shape_m)
+    from skyherd.protocol.messages import ControllerTelemetry
+
+    got: list[ControllerTelemetry] = []
+    rt.subscribe(stack.keys.controller_telemetry, ControllerTelemetry, lambda m, _k: got.append(m))
+    try:
+        assert mon.wait_for(lambda o: len(o.ack_seqs) > 40, timeout_s=20)
+        counters = stack.running["controller"].runtime.counters
+        assert counters["errors"] == 0, counters
+        assert len(got) > 20 and all(isinstance(x, float) for x in got[-1].hd)
+    finally:
+        rt.close()
+        stack.close()

@@ -59,8 +59,9 @@ def fit_similarity_c(z: np.ndarray, w: np.ndarray, z_mean: complex | None = None
     n = z.shape[0]
     if n < 2:
         return complex("nan"), complex("nan"), 0.0
-    zm = z.sum() / n if z_mean is None else z_mean
-    wm = w.sum() / n if w_mean is None else w_mean
+    # Python complex, not numpy scalars: what this returns ends up in messages.
+    zm = complex(z.sum()) / n if z_mean is None else complex(z_mean)
+    wm = complex(w.sum()) / n if w_mean is None else complex(w_mean)
     # sum|Z|^2 = sum|z|^2 - n|mean z|^2 and sum conj(Z) W = sum conj(z) w - n conj(mean z) mean w
     # save the centring pass; where the spread is small next to |z|^2 the cancellation would
     # cost digits, so centre explicitly.
