@@ -21,12 +21,14 @@ import time
 import numpy as np
 
 from skyherd.protocol.keys import Keys
-from skyherd.protocol.messages import Codec, CommandBatch, ControllerTelemetry, Detections, FrameHeader, Target
+from skyherd.protocol.messages import (Codec, CommandAck, CommandBatch, ControllerTelemetry, Detections, FrameHeader,
+                                       Target)
 from skyherd.sim.scenario import World, load
 
 from .core.formation import FormationController
 from .core.gating import DetectionGate, GateParams
 from .core.homography import as_real, pairwise_homographies
+from .core.latency import LatencyEstimate
 from .telemetry import Telemetry, log_controller, log_series_names
 from .runtime import Runtime, add_common_args, log, serve, setup_logging, zenoh_config
 from .simulation import PAIRWISE_RECORD_MAX, controller_params, gate_params
@@ -49,12 +51,14 @@ class ControllerService:
         self._last_seq = -1
         self._last_time: float | None = None
         self._lock = threading.Lock()
+        self.latency = LatencyEstimate()  # exposure to action, for the safety filter
         self._use(target)
         self._cmd = rt.publisher(rt.keys.commands, CommandBatch)
         self._tel = rt.publisher(rt.keys.controller_telemetry, ControllerTelemetry)
         self._target_codec = Codec(Target)
         rt.subscribe(rt.keys.detections, Detections, self.on_detections)
         rt.subscribe(rt.keys.target_set, Target, self.on_target)
+        rt.subscribe(rt.keys.acks, CommandAck, self._on_ack)
         self._queryable = rt.session.declare_queryable(rt.keys.target, self._on_target_query)
 
     def _use(self, target: Target) -> None:
@@ -87,6 +91,10 @@ class ControllerService:
             self._use(target)
         self.rt.counters["targets_set"] += 1
         log.info("controller: new target from %s: %d robots", target.source or key, len(target.ids))
+
+    def _on_ack(self, ack: CommandAck, _key: str) -> None:
+        with self._lock:
+            self.latency.acked(ack.header.seq, ack.accepted_ns)
 
     def _on_target_query(self, query) -> None:
         try:
@@ -136,14 +144,16 @@ class ControllerService:
                 self.rt.counters["outliers_rejected"] += int(g.rejected.sum())
             if g.coasted.any():
                 self.rt.counters["coasted"] += int(g.coasted.sum())
-            res = self.ctl.tick(g.points, det.height_m, g.heading, dt, motion, g.motion)
             hdr = det.header
+            latency = self.latency.frame(hdr.stamp_ns, hdr.frame_time_s, time.time_ns())
+            res = self.ctl.tick(g.points, det.height_m, g.heading, dt, motion, g.motion, latency_s=latency)
             header = FrameHeader(seq=hdr.seq, stamp_ns=hdr.stamp_ns, frame_time_s=hdr.frame_time_s,
                                  compute_ns=hdr.compute_ns)
             batch = CommandBatch(header=header, ids=self.ids, v=res.v.tolist(), omega=res.omega.tolist(),
                                  status=res.status.tolist())
             header.compute_ns += time.perf_counter_ns() - t0
             self._cmd.put(batch)
+            self.latency.sent(hdr.seq, time.time_ns())
             self.rt.counters["batches"] += 1
             if hdr.seq % self.telemetry_every == 0:
                 tel, entries = self._telemetry(header, res, det.height_m, points)

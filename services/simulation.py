@@ -8,6 +8,7 @@ the ground truth is used to move the robots and to score the run.
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -188,6 +189,9 @@ def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = Non
     gate = DetectionGate(n, gate_params(sc), seed=run_seed)
     prev_cam: CameraPose | None = None
     v, omega = np.zeros(n), np.zeros(n)
+    latency = sc.noise.latency_s
+    lag_steps = int(round(latency / dt))
+    in_flight: deque[tuple[int, np.ndarray, np.ndarray]] = deque()  # (step it acts at, v, omega)
     since_tick = 0.0  # seconds since the controller last saw a frame
     res = None
     tick_s, ticks = 0.0, 0
@@ -208,13 +212,18 @@ def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = Non
             c0 = time.perf_counter()
             g = gate.filter(points, cam.height, since_tick, heading)
             motion = frame_motion(prev_cam, cam) if known_motion and prev_cam is not None else None
-            res = ctl.tick(g.points, cam.height, g.heading, since_tick, motion, g.motion)
+            res = ctl.tick(g.points, cam.height, g.heading, since_tick, motion, g.motion, latency_s=latency)
             tick_s += time.perf_counter() - c0
             ticks += 1
-            v, omega = res.v, res.omega
+            if lag_steps:
+                in_flight.append((k + lag_steps, res.v, res.omega))
+            else:
+                v, omega = res.v, res.omega
             prev_cam = cam
             since_tick = 0.0
             rejected = int(g.rejected.sum())
+        while in_flight and in_flight[0][0] <= k:
+            _, v, omega = in_flight.popleft()
         tr.t.append(t)
         tr.pose.append(pose)
         tr.camera.append((cam.x, cam.y, cam.yaw))

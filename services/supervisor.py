@@ -133,7 +133,10 @@ def up(scenario: str, run_dir: str = DEFAULT_RUN_DIR, port: int = DEFAULT_PORT, 
         os.execv(sys.executable, cmd + ["-n"])  # Ctrl-C stops supervisord and, with it, every service
     subprocess.run(cmd, check=True)
     try:
-        return wait_running(run, wait_s)
+        started = time.monotonic()
+        procs = wait_running(run, wait_s)
+        wait_listening(port, max(wait_s - (time.monotonic() - started), 1.0), run)
+        return procs
     except StackError:
         down(str(run.path))  # do not leave a half-started stack behind
         raise
@@ -149,6 +152,23 @@ def _port_free(port: int) -> bool:
         except OSError:
             return False
     return True
+
+
+def wait_listening(port: int, wait_s: float, run: RunDir) -> None:
+    """Until the router takes connections: RUNNING only means the process has started, and a
+    client opened straight after (``up`` returning) must not find nobody there."""
+    import socket
+
+    end = time.monotonic() + wait_s
+    while True:
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=1.0):
+                return
+        except OSError:
+            if time.monotonic() > end:
+                raise StackError(f"the router is running but not listening on 127.0.0.1:{port} after "
+                                 f"{wait_s:.0f} s; logs in {run.path / 'logs'}") from None
+            time.sleep(0.1)
 
 
 def processes(run: RunDir) -> list[dict]:

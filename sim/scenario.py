@@ -135,6 +135,8 @@ class NoiseSpec(_Spec):
     swap: Annotated[float, msgspec.Meta(ge=0, le=1)] = 0.0
     margin_px: NonNeg = 10.0
     frame_drop: Prob = 0.0
+    latency_s: NonNeg = 0.0  # from a frame's exposure until its commands act on the robots
+
 
 
 class VisionSpec(_Spec):

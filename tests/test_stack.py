@@ -37,8 +37,10 @@ def test_fig5_converges_through_zenoh(fig5_stack):
     rep = mon.report(tol)
     assert rep["formation_error_m"] < tol and rep["min_distance_m"] > stack.scenario.avoidance.safety_radius_m
     assert rep["frames_commanded"] > 50 and rep["latency_p50_ms"] < 50
-    # The controller never sees the ground truth: it subscribes to the detections only.
-    assert stack.running["controller"].runtime.subscribed == [stack.keys.detections, stack.keys.target_set]
+    # The controller never sees the ground truth: detections, targets, and the bridge's
+    # acknowledgements (the second part of its latency) are all it subscribes to.
+    assert stack.running["controller"].runtime.subscribed == [stack.keys.detections, stack.keys.target_set,
+                                                              stack.keys.acks]
 
 
 def _moving(o) -> bool:
@@ -178,3 +180,33 @@ def test_controller_telemetry_is_published_when_robots_are_missed():
     finally:
         rt.close()
         stack.close()
+
+
+def test_up_returns_only_once_the_router_listens(tmp_path):
+    """supervisord says RUNNING as soon as the router's process has started; on a loaded
+    machine a client opened right after ``up`` found nobody listening ("Unable to connect")."""
+    import socket
+    import threading
+
+    from skyherd.services.supervisor import RunDir, StackError, wait_listening
+
+    port = free_port()
+    with pytest.raises(StackError, match=f"not listening on 127.0.0.1:{port}"):
+        wait_listening(port, 0.3, RunDir(tmp_path))
+    server = socket.socket()
+    server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+
+    def listen_late():
+        time.sleep(0.5)
+        server.bind(("127.0.0.1", port))
+        server.listen()
+
+    t = threading.Thread(target=listen_late)
+    t.start()
+    try:
+        started = time.monotonic()
+        wait_listening(port, 10.0, RunDir(tmp_path))
+        assert time.monotonic() - started >= 0.4
+    finally:
+        t.join()
+        server.close()

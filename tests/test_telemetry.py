@@ -208,6 +208,7 @@ def _screenshot(url: str, path, ready=None, wait_s: float = 20.0, timeout_s: flo
     ``wait_s``, then every 5 s until ``ready(image)`` holds or ``timeout_s`` has passed. A
     software-rendered viewer on a busy 2-core machine lags the stream by tens of seconds (the
     recording's JPEG frames are the heavy part), so a fixed wait would only pass on a quiet one."""
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:
@@ -221,11 +222,21 @@ def _screenshot(url: str, path, ready=None, wait_s: float = 20.0, timeout_s: flo
             page.goto(url)
             time.sleep(wait_s)
             deadline = time.monotonic() + timeout_s
+            taken = False
             while True:
-                page.screenshot(path=str(path))
+                try:
+                    # A screenshot waits for the page's next frame: on a loaded machine a
+                    # software-rendered viewer took over 30 s for one; try again until the deadline.
+                    page.screenshot(path=str(path), timeout=60_000)
+                    taken = True
+                except PlaywrightTimeout:
+                    if time.monotonic() > deadline:
+                        raise
+                    continue
                 if ready is None or time.monotonic() > deadline or ready(cv2.imread(str(path))):
                     break
                 time.sleep(5.0)
+            assert taken
         finally:
             browser.close()
     return console

@@ -11,6 +11,7 @@ NaN row. Every robot the law cannot command gets v = omega = 0 and a :class:`Hol
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from enum import IntEnum
 
@@ -18,7 +19,7 @@ import numpy as np
 
 from .avoidance import AvoidanceParams, ImageAvoidance, gyroscopic_steering
 from .control import Gains, aligned_law, alignment, control_law, goal_offset, heading_from_motion
-from .safety import Limits, SafetyParams, barrier_filter, saturate
+from .safety import Limits, SafetyParams, barrier_filter, frame_gamma, saturate
 from .frames import wrap_angle
 from .homography import as_complex, as_real, desired_similarity_c, fit_similarity_c, goal_points_c, similarity_matrix
 
@@ -200,6 +201,12 @@ class FormationController:
         self._room_s = np.zeros(self.n)  # seconds left stepping out of a held robot's path
         self._room_dir = np.zeros(self.n, dtype=complex)  # ...in this image direction
         self._backwards = np.zeros(self.n, dtype=bool)  # commanded v < 0 last tick
+        # Commands sent, as look-ahead point speeds (m/s) stamped on the frame clock: while a
+        # frame travels to the robots they keep moving under these (see ``latency_s``).
+        self._clock = 0.0
+        self._sent: deque[tuple[float, np.ndarray]] = deque(maxlen=32)
+        self._latency_s = 0.0
+        self._period_s = 0.0  # frame period, smoothed upwards: how long a command is held
         if self.params.assignment not in ("fixed", "optimal"):
             raise ValueError(f"assignment must be 'fixed' or 'optimal', got {self.params.assignment!r}")
         self._assign = self.params.assignment == "optimal" and self._all_in_target
@@ -248,12 +255,13 @@ class FormationController:
 
     def _held(self, status: np.ndarray, used: int, height_m: float) -> TickResult:
         n = self.n
+        self._sent.append((self._clock, np.zeros(n)))
         return TickResult(np.zeros(n), np.zeros(n), status, np.full(n, np.nan, dtype=complex), np.zeros(n),
                           np.full(n, np.nan), _NAN_PAIR, _NAN_PAIR, float("nan"), used, height_m)
 
     def tick(self, points: np.ndarray, height_m: float, heading_img: np.ndarray | None = None,
              dt: float = 0.0, frame_motion: tuple[complex, complex] | None = None,
-             image_motion: tuple[complex, complex] | None = None) -> TickResult:
+             image_motion: tuple[complex, complex] | None = None, latency_s: float = 0.0) -> TickResult:
         """One frame. ``points`` (N, 2) calibrated image points (NaN: not detected);
         ``heading_img`` (N,) image-frame headings (NaN: not measured) or None; ``height_m`` the
         camera height above the robots' plane; ``dt`` seconds since the previous tick (used to
@@ -264,8 +272,15 @@ class FormationController:
         estimated from image motion need it whenever the camera turns or moves about as fast as
         the robots; the law itself never does (it is invariant to the camera's planar pose).
         ``image_motion`` ``(A, t)``: the same motion as estimated from the detections (the
-        outlier gate fits it); it carries robots not seen this frame along as obstacles."""
+        outlier gate fits it); it carries robots not seen this frame along as obstacles.
+        ``latency_s``: from this frame's exposure until its commands act on the robots (the
+        service measures it): the safety filter widens each pair's radius by how far the robots
+        can move meanwhile under the commands already sent."""
         n = self.n
+        self._clock += max(dt, 0.0)
+        if dt > 0:
+            self._period_s = max(dt, 0.8 * self._period_s + 0.2 * dt) if self._period_s else dt
+        self._latency_s = latency_s if latency_s > 0 and math.isfinite(latency_s) else 0.0
         if frame_motion is not None:
             A_f, t_f = frame_motion
             self._anchor = A_f * self._anchor + t_f
@@ -449,6 +464,7 @@ class FormationController:
         q = z * height_m
         movable = np.isfinite(heading)
         heading_all = heading_t
+        rows = None  # robot of each row of q beyond the first m (-1: not one of ours)
         if idx is not None:
             self._carry_unseen(image_motion, dt)
             # Robots not usable now: where they were last seen, or where they are seen now when
@@ -458,6 +474,7 @@ class FormationController:
                                   np.concatenate([idx, stray]))
             at = np.concatenate([self._seen_at[others], z_all[stray]])
             if at.size:
+                rows = np.concatenate([others, np.full(stray.size, -1)])
                 q = np.concatenate([q, at * height_m])
                 heading_all = np.concatenate([heading_t, np.full(at.size, np.nan)])
                 movable = np.concatenate([movable, np.zeros(at.size, dtype=bool)])
@@ -473,7 +490,9 @@ class FormationController:
         prio = np.ones(q.shape[0])
         if dl.enabled:
             prio[:m] += dl.priority_per_s * self._stuck_s[sel]
-        res = barrier_filter(q, heading_all, v_nom, omega_nom, movable, p.safety, lim, priority=prio)
+        res = barrier_filter(q, heading_all, v_nom, omega_nom, movable, p.safety, lim, priority=prio,
+                             inflate_m=self._unseen_travel(sel, dt, rows),
+                             gamma=frame_gamma(p.safety, self._period_s))
         v_f, w_f = res.v[:m], res.omega[:m]
         v_nom = v_nom[:m]
         if unknown is not None and unknown.any():
@@ -537,9 +556,29 @@ class FormationController:
         return self._finish(v_f * sign, w_f, v_f, w_f, parked, idx, code, int(np.count_nonzero(res.active[:m])),
                             omega)
 
+    def _unseen_travel(self, sel, dt: float, rows: np.ndarray | None) -> np.ndarray | None:
+        """Metres each row's look-ahead point may travel between this frame's exposure and its
+        command's arrival, under the commands sent over that time: the robots ``sel``, then the
+        robots ``rows`` (obstacles: ours not seen now, or -1, a robot we never command: 0)."""
+        if self._latency_s <= 0.0 or not self._sent:
+            return None
+        since = self._clock - self._latency_s - max(dt, 0.0) - 1e-9  # in force during the latency
+        recent = [speed for t, speed in self._sent if t >= since] or [self._sent[-1][1]]
+        travel = self._latency_s * np.max(recent, axis=0)
+        if rows is None:
+            return travel[sel]
+        return np.concatenate([travel[sel], np.where(rows >= 0, travel[rows], 0.0)])
+
     def _finish(self, v, omega, v_travel, w_travel, parked, idx, code, filtered, omega_law=None):
         """Book-keeping common to every cbf tick; returns ``(v, omega, code, omega_ca)``."""
         self.filtered = filtered
+        speed = np.hypot(v, self.params.safety.lookahead_m * omega)
+        if idx is None:
+            self._sent.append((self._clock, speed))
+        else:
+            full = np.zeros(self.n)
+            full[idx] = speed
+            self._sent.append((self._clock, full))
         still = (v_travel == 0.0) & (w_travel == 0.0)
         if idx is None:
             self._still = still

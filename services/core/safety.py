@@ -46,10 +46,17 @@ candidate is used: it moves the pair apart.
 
 Discrete time and stale data: the guarantee is the continuous-time one. Between frames the
 condition holds only approximately; ``margin`` (derived: one frame of travel at v_max, at least
-5 % of the safety distance) absorbs that step, and ``gamma dt`` stays well below 1. A robot
-coasted by the outlier gate or a lost frame acts on positions up to 0.2 s old; the margin does
-not cover that in general (the suite under 10 % lost frames and 10 % dropouts never came closer
-than 1.04 safety distances, which is a measurement, not a bound).
+5 % of the safety distance) absorbs that step, and ``gamma dt`` stays well below 1. Latency is
+not a step: from the moment a frame is taken until its command acts, every robot keeps moving
+under the commands already sent, up to ``latency x speed`` away from where the frame saw it (a
+loaded 2-core machine running the stack 3x faster than real time saw 0.5 s of latency and 1.5 s
+between frames, simulated time, and the robots came to 0.45 m of 0.8 m). The caller passes
+that distance per robot (``inflate_m``) and each pair's radius grows by it, so the discs round
+the measured points hold the true positions; frames that come seldom lower ``gamma``
+(:func:`frame_gamma`). A robot coasted by the outlier gate or a lost frame acts on positions up
+to 0.2 s old; the margin does not cover that in general (the suite under 10 % lost frames and
+10 % dropouts never came closer than 1.04 safety distances, which is a measurement, not a
+bound).
 
 All functions take image-frame complex points (see :mod:`.frames`) and work in metres: the caller
 passes the camera height. Pure numpy and scipy's k-d tree; no I/O, no state between calls.
@@ -70,7 +77,8 @@ class SafetyParams:
     ``lookahead_m``: ``l`` above; ``margin_m``: added to the barrier radius for the frame step
     and noise; ``gamma``: barrier rate (1/s); ``neighbours``: nearest neighbours constrained per
     robot (six touch a disc in the plane); ``weight_m``: ``lam``, how a turn costs against a
-    change of speed (m per rad)."""
+    change of speed (m per rad); ``step_share``: the largest part of a pair's barrier one frame
+    may use up, ``gamma T <= step_share`` for a frame period ``T`` (see :func:`frame_gamma`)."""
 
     safety_m: float = 0.8
     lookahead_m: float = 0.1
@@ -78,11 +86,26 @@ class SafetyParams:
     gamma: float = 3.0
     neighbours: int = 6
     weight_m: float = 0.1
+    step_share: float = 0.5
 
     @property
     def radius_m(self) -> float:
         """``D``: the distance kept between look-ahead points."""
         return self.safety_m + 2.0 * self.lookahead_m + self.margin_m
+
+
+def frame_gamma(params: SafetyParams, period_s: float) -> float:
+    """The barrier rate for frames ``period_s`` apart: ``gamma``, or less when frames come so
+    seldom that ``gamma T`` would exceed ``step_share``.
+
+    A command is held for a whole frame, so the condition that holds is the discrete one,
+    ``h_{k+1} >= (1 - gamma T) h_k`` to first order: with ``gamma T`` near or above 1 a pair
+    can close its whole gap, or overshoot it, in one frame. At the nominal rate (30 Hz,
+    ``gamma`` 3) ``gamma T`` is 0.1 and nothing changes; a starved camera or controller (1.5 s
+    between frames was measured on a loaded machine) makes the filter wait for it."""
+    if period_s > 0.0 and params.gamma * period_s > params.step_share:
+        return params.step_share / period_s
+    return params.gamma
 
 
 @dataclass(frozen=True)
@@ -222,7 +245,8 @@ class FilterResult:
 
 def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_nom: np.ndarray,
                    movable: np.ndarray, params: SafetyParams, limits: Limits,
-                   reach_m: float | None = None, priority: np.ndarray | None = None) -> FilterResult:
+                   reach_m: float | None = None, priority: np.ndarray | None = None,
+                   inflate_m: np.ndarray | None = None, gamma: float | None = None) -> FilterResult:
     """Filter nominal commands of N robots so that every pair keeps ``params.safety_m``.
 
     ``p`` (N,) complex positions in metres, image frame (the calibrated image point times the
@@ -232,8 +256,12 @@ def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_
     still, and their neighbours take each whole constraint). ``priority`` (N,) > 0: a pair's
     budget ``gamma h`` is split in proportion to the robots' priorities, ``s_ij = p_i / (p_i +
     p_j)`` (equal priorities: halves), so a robot with the right of way may keep closing while
-    its neighbour makes room; the shares of a pair still add to one. Returns commands inside
-    ``limits``.
+    its neighbour makes room; the shares of a pair still add to one. ``inflate_m`` (N,) >= 0:
+    how far each robot may have moved, unseen, since its position was measured (the latency
+    times the speed of its look-ahead point under the commands in force); a pair's radius grows
+    to ``D + inflate_i + inflate_j``, so the measured positions stand for discs that hold the
+    true ones. ``gamma`` overrides ``params.gamma`` (:func:`frame_gamma`). Returns commands
+    inside ``limits``.
 
     In the image, world-left is ``-i u`` (the mirror), so ``q' = v u - i l omega u``.
     """
@@ -250,11 +278,17 @@ def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_
         q = np.where(known, p + l * u, p)  # unknown heading: the centre itself
         D = params.radius_m
         reach = reach_m if reach_m is not None else D + 2.0 * (limits.v_max + 1e-9) + 2.0 * l
+        if inflate_m is not None:
+            reach += 2.0 * float(inflate_m.max(initial=0.0))
         idx, valid = symmetric(*nearest_neighbours(q, params.neighbours, reach))
         if valid.any():
             idx, valid = idx[act], valid[act]
             d = q[act, None] - q[idx]  # (A, K) from each neighbour to the robot
-            h = d.real * d.real + d.imag * d.imag - D * D
+            if inflate_m is None:
+                h = d.real * d.real + d.imag * d.imag - D * D
+            else:
+                r = D + inflate_m[act, None] + inflate_m[idx]
+                h = d.real * d.real + d.imag * d.imag - r * r
             if priority is None:
                 share = np.full(idx.shape, 0.5)
             else:
@@ -268,7 +302,7 @@ def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_
             A = np.empty(idx.shape + (2,))
             A[..., 0] = -2.0 * du.real
             A[..., 1] = (-2.0 * l / lam) * du.imag  # Re(conj(d) (-i u)) = Im(conj(d) u)
-            b = share * params.gamma * h
+            b = share * (params.gamma if gamma is None else gamma) * h
             A[~valid] = 0.0
             b[~valid] = 1.0
             va, wa = v[act], lam * w[act]

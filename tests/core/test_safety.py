@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from skyherd.services.core.safety import Limits, SafetyParams, barrier_filter, feasible_scale, qp2_batch, saturate
+from skyherd.services.core.safety import (Limits, SafetyParams, barrier_filter, feasible_scale, frame_gamma, qp2_batch,
+                                          saturate)
 from skyherd.sim.kinematics import step_unicycle
 
 
@@ -119,6 +120,53 @@ def test_closed_loop_pairs_and_crowds_never_come_inside_the_safety_distance(offs
         closest = min(closest, dist.min())
     assert closest >= params.safety_m
     assert closest < 2.0  # they did come close: the filter was what held them apart
+
+
+def _ring_through_the_middle(period_s: float, latency_s: float, aware: bool) -> float:
+    """The 8-robot ring at full speed through the middle, frames ``period_s`` apart whose
+    commands act ``latency_s`` after the frame (held until the next one arrives); the filter
+    told of both (``aware``) or not. Returns the closest centre distance."""
+    params, lim = SafetyParams(safety_m=0.5, lookahead_m=0.05, margin_m=0.04), Limits(1.0, 3.0)
+    n, dt = 8, 1 / 100
+    ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    world = np.column_stack([3 * np.cos(ang), 3 * np.sin(ang), ang + np.pi / 2])
+    frame_every, lag = round(period_s / dt), round(latency_s / dt)
+    in_force = (np.zeros(n), np.zeros(n))
+    in_flight: list[tuple[int, tuple]] = []
+    sent: list[np.ndarray] = []  # look-ahead point speeds of the commands sent
+    closest = np.inf
+    for k in range(round(6.0 / dt)):
+        if k % frame_every == 0:
+            p = world[:, 0] - 1j * world[:, 1]
+            fwd = -np.sin(world[:, 2]) - 1j * np.cos(world[:, 2])
+            inflate = latency_s * np.max(sent[-(lag // frame_every + 2):], axis=0) if aware and sent else None
+            gamma = frame_gamma(params, period_s) if aware else None
+            res = barrier_filter(p, np.angle(fwd), np.ones(n), np.zeros(n), np.ones(n, bool), params, lim,
+                                 inflate_m=inflate, gamma=gamma)
+            in_flight.append((k + lag, (res.v, res.omega)))
+            sent.append(np.hypot(res.v, params.lookahead_m * res.omega))
+        while in_flight and in_flight[0][0] <= k:
+            in_force = in_flight.pop(0)[1]
+        world = step_unicycle(world, *in_force, dt)
+        dist = np.hypot(*(world[:, None, :2] - world[None, :, :2]).transpose(2, 0, 1))
+        dist[np.diag_indices(n)] = np.inf
+        closest = min(closest, dist.min())
+    return closest
+
+
+@pytest.mark.parametrize("period_s, latency_s", [(0.03, 0.5), (1.0, 0.0), (0.3, 0.3)])
+def test_latency_and_slow_frames_are_allowed_for(period_s, latency_s):
+    """What a loaded machine did to the live stack: commands acting late (robots moving on
+    meanwhile) and frames seldom (a command held long). Told of both, the filter keeps the
+    distance; not told, the same run breaches it (so the case is a real one)."""
+    assert _ring_through_the_middle(period_s, latency_s, aware=False) < 0.5
+    assert _ring_through_the_middle(period_s, latency_s, aware=True) >= 0.5
+
+
+def test_frame_gamma_leaves_the_nominal_rate_alone():
+    params = SafetyParams(gamma=3.0, step_share=0.5)
+    assert frame_gamma(params, 1 / 30) == 3.0 and frame_gamma(params, 0.0) == 3.0
+    assert frame_gamma(params, 1.0) == pytest.approx(0.5)
 
 
 def test_unknown_headings_are_obstacles_not_commanded():
