@@ -287,7 +287,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
                          f"--rerun-connect {plan.connect} instead of --viewer/--web, or another --rerun-port")
     supervisor.up(args.scenario, args.run_dir, args.port, args.fleet, args.speed, args.foreground,
                   drone=not args.no_drone, autopilot=args.autopilot, extra=_stack_extra(args), telemetry=plan,
-                  viewer=viewer, viewer_url=url)
+                  viewer=viewer, viewer_url=url, say=lambda line: print(f"skyherd: {line}", file=sys.stderr, flush=True))
     print(f"skyherd: {args.scenario} is up (run dir {args.run_dir}); `skyherd status` watches it, "
           "`skyherd down` stops it", file=sys.stderr)
     if url:
@@ -297,6 +297,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
     import time
 
     end = time.monotonic() + 10.0  # processes are RUNNING; give them a moment to join Zenoh
+    print("skyherd: waiting for every service's first health report", file=sys.stderr, flush=True)
     while not (ok_rows := supervisor.status(args.run_dir))[0] and time.monotonic() < end:
         time.sleep(0.5)
     ok, rows = ok_rows
@@ -374,7 +375,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
         plan = TelemetryPlan(connect=args.rerun_connect, save_to=str(Path(args.save).resolve()) if args.save else None)
     report = run_stack(args.scenario, args.duration, speed=args.speed, fleet=args.fleet,
-                       progress=not args.json and sys.stderr.isatty(), drone=not args.no_drone,
+                       tty=sys.stderr.isatty(), drone=not args.no_drone,
                        autopilot=args.autopilot, extra=_stack_extra(args), telemetry=plan)
     if args.json:
         print(json.dumps(report))

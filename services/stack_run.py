@@ -10,11 +10,61 @@ from .launcher import ProcessStack
 from .monitor import observe
 
 
-def run_stack(scenario: str, duration_s: float, speed: float = 1.0, fleet: str = "run", progress: bool = False,
+class Progress:
+    """What a running stack is doing, while it does it: the phase (waiting for the stack,
+    the drone's takeoff, converging, in formation), the elapsed time and the formation error.
+    On a terminal one updating line; otherwise a plain line every ``every_s`` seconds (a log
+    or a CI console must show a working stack from a hung one too)."""
+
+    def __init__(self, name: str, duration_s: float, tolerance_m: float, mon, tty: bool, every_s: float = 5.0,
+                 out=None):
+        import sys
+
+        self.name, self.duration_s, self.tolerance_m, self.mon = name, duration_s, tolerance_m, mon
+        self.out = out or sys.stderr
+        self.every_s = every_s
+        self._last_line = -float("inf")
+        self.bar = None
+        if tty:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=round(duration_s), unit="s", desc=f"run {name}", leave=False, file=self.out)
+
+    def phase(self) -> tuple[str, float | None]:
+        o = self.mon.obs
+        err = o.error[-1] if o.error else None
+        drone = o.last_drone
+        if drone is not None and drone.phase != "mission":
+            return f"drone {drone.phase}", err
+        if not o.ack_seqs:
+            return "waiting for the first command", err
+        if err is None:
+            return "waiting for the fleet", err
+        return ("in formation" if err < self.tolerance_m else "converging"), err
+
+    def update(self, elapsed_s: float) -> None:
+        phase, err = self.phase()
+        err_s = "-" if err is None else f"{err:.3f} m"
+        if self.bar is not None:
+            self.bar.set_postfix_str(f"{phase}, error {err_s}", refresh=False)
+            self.bar.n = min(round(elapsed_s), self.bar.total)
+            self.bar.refresh()
+        elif elapsed_s - self._last_line >= self.every_s or elapsed_s >= self.duration_s:
+            self._last_line = elapsed_s
+            print(f"run {self.name}: {elapsed_s:4.0f} / {self.duration_s:.0f} s  {phase}, formation error {err_s}",
+                  file=self.out, flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def run_stack(scenario: str, duration_s: float, speed: float = 1.0, fleet: str = "run", tty: bool = False,
               extra: dict[str, list[str]] | None = None, drone: bool = True, autopilot: str = "ardupilot",
               telemetry=None) -> dict:
     """Start every service as a process on a private port, observe for ``duration_s`` wall
-    seconds, stop them, and report (see :meth:`Monitor.report`). ``telemetry``: a
+    seconds, stop them, and report (see :meth:`Monitor.report`); progress on stderr meanwhile
+    (an updating line when ``tty``, else a line every 5 s). ``telemetry``: a
     TelemetryPlan; with ``save_to`` the services' recordings end up merged there."""
     import tempfile
 
@@ -38,20 +88,12 @@ def run_stack(scenario: str, duration_s: float, speed: float = 1.0, fleet: str =
         stack.close()
         raise
     try:
-        bar = None
-        if progress:
-            from tqdm import tqdm
-
-            bar = tqdm(total=round(duration_s), unit="s", desc=f"run {sc.name}", leave=False)
+        report_progress = Progress(sc.name, duration_s, sc.metrics.tolerance_m, mon, tty=tty)
         end = time.monotonic() + duration_s
         while (left := end - time.monotonic()) > 0:
             time.sleep(min(1.0, left))
-            if bar is not None:
-                err = mon.obs.error[-1] if mon.obs.error else float("nan")
-                bar.set_postfix(error_m=f"{err:.3f}", refresh=False)
-                bar.update(1)
-        if bar is not None:
-            bar.close()
+            report_progress.update(duration_s - max(left - 1.0, 0.0))
+        report_progress.close()
     finally:
         stack.close()  # services send a last health report as they stop
         time.sleep(0.3)

@@ -114,8 +114,9 @@ def write_config(run: RunDir, scenario: str, port: int, fleet: str, speed: float
 def up(scenario: str, run_dir: str = DEFAULT_RUN_DIR, port: int = DEFAULT_PORT, fleet: str = "default",
        speed: float = 1.0, foreground: bool = False, wait_s: float = 20.0, drone: bool = True,
        autopilot: str = "ardupilot", extra: dict[str, list[str]] | None = None, telemetry=None,
-       viewer: list[str] | None = None, viewer_url: str | None = None) -> dict:
-    """Start the stack under supervisord; returns the process table once all are RUNNING."""
+       viewer: list[str] | None = None, viewer_url: str | None = None, say=None) -> dict:
+    """Start the stack under supervisord; returns the process table once all are RUNNING and
+    the router listens. ``say(line)``, if given, hears how the start-up goes meanwhile."""
     from skyherd.sim.scenario import load
 
     load(scenario)  # a bad scenario fails here, with its message, not in five log files
@@ -134,8 +135,10 @@ def up(scenario: str, run_dir: str = DEFAULT_RUN_DIR, port: int = DEFAULT_PORT, 
     subprocess.run(cmd, check=True)
     try:
         started = time.monotonic()
-        procs = wait_running(run, wait_s)
+        procs = wait_running(run, wait_s, say)
         wait_listening(port, max(wait_s - (time.monotonic() - started), 1.0), run)
+        if say is not None:
+            say(f"router listening on 127.0.0.1:{port}")
         return procs
     except StackError:
         down(str(run.path))  # do not leave a half-started stack behind
@@ -175,13 +178,20 @@ def processes(run: RunDir) -> list[dict]:
     return rpc(run).supervisor.getAllProcessInfo()
 
 
-def wait_running(run: RunDir, wait_s: float) -> dict:
+def wait_running(run: RunDir, wait_s: float, say=None) -> dict:
     end = time.monotonic() + wait_s
     last: list[dict] = []
+    told = None
     while time.monotonic() < end:
         try:
             last = processes(run)
-            if last and all(p["statename"] == "RUNNING" for p in last):
+            running = sorted(p["name"] for p in last if p["statename"] == "RUNNING")
+            if say is not None and last and running != told:
+                told = running
+                waiting = sorted(p["name"] for p in last if p["statename"] != "RUNNING")
+                say(f"{len(running)}/{len(last)} services running"
+                    + (f"; starting {', '.join(waiting)}" if waiting else ""))
+            if last and len(running) == len(last):
                 return {p["name"]: p for p in last}
         except (OSError, xmlrpc.client.Fault):
             pass  # socket not there yet

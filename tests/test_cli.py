@@ -57,7 +57,14 @@ def test_scenarios_lists_builtins():
 
 
 def test_run_reports_the_stack_figures():
-    out = json.loads(run("run", "fig5", "--duration", "4", "--speed", "4", "--no-drone", "--json").stdout)
+    proc = run("run", "fig5", "--duration", "4", "--speed", "4", "--no-drone", "--json")
+    out = json.loads(proc.stdout)
+    # Not a terminal: plain progress lines on stderr, the first one right away, the last at the end.
+    lines = [line for line in proc.stderr.splitlines() if line.startswith("run fig5:")]
+    assert len(lines) >= 2, proc.stderr[-2000:]
+    elapsed = [float(line.split()[2]) for line in lines]
+    assert elapsed == sorted(elapsed) and elapsed[0] <= 2 and elapsed[-1] == 4
+    assert "formation error" in lines[-1] and ("converging" in lines[-1] or "in formation" in lines[-1])
     for key in ("formation_error_m", "converged_s", "min_distance_m", "latency_p50_ms", "latency_p99_ms", "rejected"):
         assert key in out
     assert out["frames_commanded"] > 50 and out["latency_p50_ms"] > 0
@@ -81,6 +88,10 @@ def test_up_status_down_through_the_cli(tmp_path):
     try:
         assert up.returncode == 0, up.stderr
         assert "controller" in up.stdout and "RUNNING" in up.stdout
+        # How the start-up went, as it went: services coming up, then the router, then health.
+        said = up.stderr
+        assert "services running" in said and f"router listening on 127.0.0.1:{port}" in said
+        assert said.index("services running") < said.index("router listening") < said.index("health report")
         assert run("up", "fig5", "--run-dir", rd, "--port", port, check=False).returncode == 2  # already up
         busy = run("up", "fig5", "--run-dir", str(tmp_path / "other"), "--port", port, check=False)
         assert busy.returncode == 2 and f"port {port}" in busy.stderr and "in use" in busy.stderr
