@@ -198,18 +198,25 @@ def _cmd_snapshot(args: argparse.Namespace) -> int:
         if not dets:
             raise TargetError(f"no camera frame on {rt.keys.detections} within {args.timeout} s: is the stack up "
                               f"(`skyherd status`), and is --fleet right?")
-        # Prefer a frame whose picture we also have (pixel sources publish a JPEG every few
-        # frames); a camera without pixels gives the detections alone.
-        img = None
-        image_end = time.monotonic() + 1.0
-        while time.monotonic() < image_end:
-            with lock:
-                img = next((i for i in reversed(images) if i.header.seq in dets), None)
-            if img is not None:
-                break
+        # A second of frames, then the one that shows the most robots (one frame can miss a
+        # marker: blur, glare, a robot at the edge), preferring one whose picture we also have
+        # (pixel sources publish a JPEG every few frames; a camera without pixels gives the
+        # detections alone).
+        settle_end = min(time.monotonic() + 1.0, end)
+        while time.monotonic() < settle_end:
             time.sleep(0.02)
         with lock:
-            det = dets[img.header.seq] if img is not None else dets[max(dets)]
+            seen = set().union(*(d.ids for d in dets.values()))
+            most = max(len(d.ids) for d in dets.values())
+            pictured = {i.header.seq for i in images}
+            best = [q for q, d in dets.items() if len(d.ids) == most]
+            seq = max((q for q in best if q in pictured), default=max(best))
+            det = dets[seq]
+            img = next((i for i in reversed(images) if i.header.seq == seq), None)
+        missing = sorted(seen - set(det.ids))
+        if missing:
+            print(f"warning: frame {seq} shows {len(det.ids)} of the {len(seen)} robots seen in the last second "
+                  f"(missing ids {_ids_text(missing)}); no frame showed them all", file=sys.stderr)
         if len(det.ids) < 2:
             raise TargetError(f"the live frame {det.header.seq} shows {len(det.ids)} robot(s); a formation needs "
                               f"at least 2")

@@ -129,3 +129,23 @@ def test_snapshot_without_a_stack_says_so(capsys):
 
     rc = target_main(["snapshot", "--connect", f"tcp/127.0.0.1:{free_port()}", "--timeout", "0.5"])
     assert rc == 2 and "router" in capsys.readouterr().err
+
+
+def test_snapshot_takes_the_frame_that_shows_every_robot(tmp_path):
+    """One frame can miss a marker (CI, loaded: a snapshot of robots 1-3 only). With 20 % of
+    detections missed, most single frames miss one of the four; a second of frames has one that
+    shows them all."""
+    import msgspec
+
+    from skyherd.services.target import main as target_main
+
+    sc = load("fig5")
+    sc = msgspec.structs.replace(sc, noise=msgspec.structs.replace(sc.noise, dropout=0.2))
+    stack = ThreadStack(sc, speed=SPEED).start()
+    try:
+        out = tmp_path / "taught.json"
+        for _ in range(3):  # three snapshots: each must find them all
+            assert target_main(["snapshot", "--connect", stack.endpoint, "--fleet", stack.fleet, "-o", str(out)]) == 0
+            assert load_target(out).ids == [0, 1, 2, 3]
+    finally:
+        stack.close()
