@@ -13,7 +13,10 @@ Figs. 5-6):
 
 * ``camera/image`` (JPEG) and, in calibrated coordinates under ``camera/calibrated`` (a static
   transform to pixels), ``detections`` (ids as labels) and ``goals`` (p^d);
-* ``world/ground/{robots,target,drone,drone/fov,drone/setpoint}``: the top view, north up;
+* ``world/ground/{robots,target,paths,drone,drone/path,drone/fov,drone/setpoint}``: the top
+  view, north up. Every entity shows its latest value; the history is in the paths (each
+  robot's and the drone's last ``TRAIL_S`` seconds, a point every ``TRAIL_EVERY_S``), so the
+  camera's footprint is the current one, not a nest of every footprint so far;
 * ``homography/hd`` (h11 h12 h13 h23 of H^d) and ``homography/pairwise`` (every pair's four
   entries, all h11 first, in the paler colour of the H^d entry they converge to);
 * ``control/v``, ``control/omega`` (one series per robot), ``metrics/min_distance_m``,
@@ -34,7 +37,7 @@ import queue
 import threading
 import time
 import uuid
-from collections import Counter
+from collections import Counter, deque
 from typing import Any, Callable, Final
 
 import numpy as np
@@ -53,8 +56,10 @@ FLUSH_S: Final = 2.0  # rows go out in columns this often: what a live viewer la
 # on their own frame -- and plenty for curves that settle over tens of seconds.
 SERIES_EVERY: Final = 6
 OVERLAY_EVERY: Final = 6
-# The world top view shows where everything has been: robot and drone trails.
-TRAIL_S: Final = 120.0
+# The world top view shows where everything has been: robot and drone paths (each entity latest-at).
+TRAIL_S: Final = 120.0  # the world view's paths: this much history...
+TRAIL_EVERY_S: Final = 0.5  # ...a point this often (and the paths re-logged as often)
+TRAIL_MAX: Final = 300  # robots with a path drawn: beyond, the paths would outweigh the rest
 ROBOT_COLOURS: Final = np.array([[230, 25, 75], [60, 180, 75], [255, 225, 25], [0, 130, 200], [245, 130, 48],
                                  [145, 30, 180], [70, 240, 240], [240, 50, 230], [210, 245, 60], [250, 190, 212]],
                                 dtype=np.uint8)
@@ -92,6 +97,7 @@ class Rows:
         self.flush_s = flush_s
         self._buf: dict[str, dict] = {}
         self._last_flush = time.monotonic()
+        self._trails: dict[str, dict] = {}
 
     def _row(self, path: str, kind: str, seq: int | None, t: float | None, n: int, **fields) -> None:
         b = self._buf.get(path)
@@ -121,6 +127,28 @@ class Rows:
     def strip(self, path: str, points, seq: int | None = None, t: float | None = None) -> None:
         self._row(path, "strip", seq, t, 1, strips=np.asarray(points, dtype=np.float32))
 
+    def trail(self, path: str, ids, xy, colors, t: float | None = None) -> None:
+        """Paths as history drawn latest-at: one strip per id through its positions of the last
+        ``TRAIL_S`` (a point kept every ``TRAIL_EVERY_S``) ending where it is now, logged every
+        ``TRAIL_EVERY_S``. (A view time range would show history too, but for every entity in
+        the view: footprints and targets piled up with the paths.)"""
+        now = time.time()
+        state = self._trails.setdefault(path, {"kept_at": -np.inf, "points": {}})
+        if now - state["kept_at"] < TRAIL_EVERY_S:
+            return
+        state["kept_at"] = now
+        xy = np.asarray(xy, dtype=np.float32).reshape(-1, 2)
+        points = state["points"]
+        strips = []
+        for i, p in zip(ids, xy):
+            q = points.get(i)
+            if q is None:
+                q = points[i] = deque(maxlen=int(TRAIL_S / TRAIL_EVERY_S))
+            q.append(p)
+            strips.append(np.array(q))
+        self._row(path, "strips", None, t, len(strips), strips=strips,
+                  colors=np.broadcast_to(np.asarray(colors, np.uint8), (len(strips), 3)))
+
     def due(self) -> bool:
         return time.monotonic() - self._last_flush >= self.flush_s
 
@@ -145,6 +173,9 @@ class Rows:
                                            labels=[x for row in f["labels"] for x in row],
                                            colors=np.concatenate(f["colors"]),
                                            radii=np.concatenate(f["radii"])).partition(lengths)
+            elif b["kind"] == "strips":
+                cols = rr.LineStrips2D.columns(strips=[x for row in f["strips"] for x in row],
+                                               colors=np.concatenate(f["colors"])).partition(lengths)
             else:
                 cols = rr.LineStrips2D.columns(strips=f["strips"])
             self.rec.send_columns(path, indexes=idx, columns=cols)
@@ -256,14 +287,12 @@ def default_blueprint():
     middle (Figs. 5-6: H^d thick against the pairwise homographies); distance, latency, health."""
     import rerun.blueprint as rrb
 
-    # log_time (wall clock) is the one timeline every service shares; the trail shows paths.
-    trail = rrb.VisibleTimeRange("log_time", start=rrb.TimeRangeBoundary.cursor_relative(seconds=-TRAIL_S),
-                                 end=rrb.TimeRangeBoundary.cursor_relative())
+    # Every view of space shows the latest of each entity: the paths carry the history.
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
                 rrb.Spatial2DView(name="camera: detections and goals p^d", origin="camera"),
-                rrb.Spatial2DView(name="world: paths, drone and its view, target", origin="world", time_ranges=trail),
+                rrb.Spatial2DView(name="world: paths, drone and its view, target", origin="world"),
             ),
             rrb.Vertical(
                 rrb.TimeSeriesView(name="H^d: h11 h12 h13 h23", origin="homography/hd"),
@@ -384,6 +413,8 @@ def log_truth(out: Rows, states, target_shape_m: np.ndarray, radius_m: float) ->
     xy = np.column_stack([states.x, states.y])
     out.points("world/ground/robots", xy, t=t, labels=[str(i) for i in states.ids], colors=_colours(states.ids),
                radii=radius_m)
+    if len(states.ids) <= TRAIL_MAX:
+        out.trail("world/ground/paths", states.ids, xy, _colours(states.ids), t=t)
     finite = np.isfinite(target_shape_m).all(axis=1)
     if finite.sum() >= 2:
         placed = rigid_placement(xy[finite], target_shape_m[finite])
@@ -401,6 +432,7 @@ def log_drone(out: Rows, pose, intr) -> None:
 
     out.points("world/ground/drone", [[pose.x, pose.y]], labels=[f"drone ({pose.phase}, {pose.height_m:.1f} m)"],
                colors=[255, 255, 255], radii=0.3)
+    out.trail("world/ground/drone/path", [0], [[pose.x, pose.y]], [255, 255, 255])
     if intr is not None and pose.height_m > 0:
         fov = footprint_in_view(intr, CameraPose(pose.x, pose.y, pose.yaw, pose.height_m))
         out.strip("world/ground/drone/fov", np.vstack([fov, fov[:1]]))

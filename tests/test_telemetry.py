@@ -73,7 +73,7 @@ def test_every_stage_is_in_one_recording(recording):
     expected = {
         "/camera/image", "/camera/calibrated", "/camera/calibrated/detections", "/camera/calibrated/goals",
         "/world/ground", "/world/ground/robots", "/world/ground/target", "/world/ground/drone",
-        "/world/ground/drone/fov", "/world/ground/drone/setpoint",
+        "/world/ground/drone/fov", "/world/ground/drone/setpoint", "/world/ground/paths", "/world/ground/drone/path",
         "/homography/hd", "/homography/pairwise", "/control/v", "/control/omega",
         "/metrics/min_distance_m", "/metrics/formation_error_m",
         "/latency/camera_detect_ms", "/latency/controller", "/latency/capture_to_bridge_ms",
@@ -119,6 +119,34 @@ def test_recorded_values_make_sense(recording):
     np.testing.assert_allclose(sorted(edges), [16.0, 16.0, 28.44, 28.44], atol=0.6)
     health = [t[0] for t in values(rows["/health/controller"], "TextLog:text")]
     assert health and all(t.startswith("controller: ok") for t in health)
+
+
+def test_the_world_view_shows_the_current_footprint_and_paths_as_history(recording):
+    """During takeoff the world view drew every footprint logged so far (a nest of dozens of
+    rectangles): the view's time range, meant for the paths, applied to everything. Now the
+    view shows each entity's latest value; the history is in the paths."""
+    path, _ = recording
+    _, rows = read_recording(path)
+    fovs = values(rows["/world/ground/drone/fov"], "LineStrips2D:strips")
+    assert len(fovs) > 5 and all(len(row) == 1 and len(row[0]) == 5 for row in fovs)  # one closed box per time
+    paths = values(rows["/world/ground/paths"], "LineStrips2D:strips")
+    assert all(len(row) == 4 for row in paths)  # one strip per robot
+    lengths = [len(row[0]) for row in paths]
+    assert lengths == sorted(lengths) and lengths[-1] >= 5  # growing: the robots' history
+    first, last = np.array(paths[0][0][0]), np.array(paths[-1][0][-1])
+    assert np.linalg.norm(last - first) > 0.5  # robot 0 moved, and its path shows it
+    drone = values(rows["/world/ground/drone/path"], "LineStrips2D:strips")
+    assert len(drone[-1][0]) > len(drone[0][0])
+    from skyherd.services.telemetry import default_blueprint
+
+    def views(node):
+        yield node
+        if isinstance(node.contents, (list, tuple)):  # a container (a view's contents is its query)
+            for child in node.contents:
+                yield from views(child)
+
+    world = [v for v in views(default_blueprint().root_container) if getattr(v, "origin", None) == "world"]
+    assert len(world) == 1 and world[0].properties.get("VisibleTimeRanges") is None
 
 
 def test_a_full_queue_drops_and_counts_and_never_blocks(tmp_path):
