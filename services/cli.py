@@ -250,6 +250,10 @@ def _stack_extra(args: argparse.Namespace) -> dict[str, list[str]]:
     extra: dict[str, list[str]] = {}
     if args.vision:
         extra["camera"] = ["--source", "render"]
+    if getattr(args, "jpeg_rate", None) is not None:
+        if not args.jpeg_rate >= 0:
+            raise SystemExit(f"skyherd: --jpeg-rate must be >= 0, got {args.jpeg_rate}")
+        extra.setdefault("camera", []).extend(["--jpeg-rate", f"{args.jpeg_rate:g}"])
     if args.target:
         path = Path(args.target)
         if not path.is_file():
@@ -501,6 +505,12 @@ def build_parser() -> argparse.ArgumentParser:
                        description=mavlink_vehicle.__doc__.splitlines()[0])
     mavlink_vehicle.build_parser(p)
     p.set_defaults(func=lambda a: mavlink_vehicle.main(args=a))
+    from . import viewer_page
+
+    p = sub.add_parser("viewer-page", help="Rerun's web viewer and its gRPC proxy, the page kept off the internet",
+                       description=viewer_page.__doc__.splitlines()[0])
+    viewer_page.build_parser(p)
+    p.set_defaults(func=lambda a: viewer_page.main(args=a))
 
     from .supervisor import DEFAULT_PORT, DEFAULT_RUN_DIR
 
@@ -511,6 +521,10 @@ def build_parser() -> argparse.ArgumentParser:
                        f"(default {DEFAULT_RUN_DIR})")
 
     def vision_args(p) -> None:
+        p.add_argument("--jpeg-rate", type=float, default=None, metavar="HZ",
+                       help="camera frames per second sent to telemetry as JPEG, 0 for none (default: the "
+                            "scenario's vision.jpeg_rate_hz, 5): the heaviest thing a viewer draws, the lever "
+                            "when it lags")
         p.add_argument("--vision", action="store_true",
                        help="the camera renders frames and detects the ArUco markers in them (default: the simulated "
                             "detector, no pixels)")

@@ -36,6 +36,8 @@ class Progress:
         drone = o.last_drone
         if drone is not None and drone.phase != "mission":
             return f"drone {drone.phase}", err
+        if not o.sim_t and not o.ack_seqs:
+            return "starting the services", err
         if not o.ack_seqs:
             return "waiting for the first command", err
         if err is None:

@@ -524,11 +524,15 @@ def rerun_command(*args: str) -> list[str]:
 
 
 def viewer_command(kind: str, grpc_port: int = GRPC_PORT, web_port: int = WEB_PORT) -> list[str]:
-    """``web``: the web viewer on localhost plus the gRPC proxy; ``native``: the desktop viewer,
-    which hosts the proxy itself."""
+    """``web``: the web viewer on localhost plus the gRPC proxy, its page served offline;
+    ``native``: the desktop viewer, which hosts the proxy itself."""
     if kind == "web":
-        return rerun_command("--serve-web", "--bind", "127.0.0.1", "--port", str(grpc_port),
-                             "--web-viewer-port", str(web_port))
+        # Rerun's own page server behind skyherd's, which keeps the page off the internet
+        # (services/viewer_page.py).
+        import sys
+
+        return [sys.executable, "-m", "skyherd.services.viewer_page", "--port", str(web_port),
+                "--grpc-port", str(grpc_port)]
     if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         raise TelemetryError("no display for the native viewer here (DISPLAY is not set): use --web and open the "
                              "page it prints, or run `rerun` on a machine with a screen and pass --rerun-connect")

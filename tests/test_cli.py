@@ -106,3 +106,17 @@ def test_up_status_down_through_the_cli(tmp_path):
         assert bridge["detail"] == "e-stop engaged (operator)"
     finally:
         run("down", "--run-dir", rd)
+
+
+def test_jpeg_rate_reaches_the_camera_and_is_checked():
+    """``--jpeg-rate`` on up/run is the viewer-lag lever: it must arrive as the camera's own flag."""
+    from skyherd.services import camera
+    from skyherd.services.cli import _stack_extra, build_parser
+
+    for cmd in ("up", "run"):
+        args = build_parser().parse_args([cmd, "fig5", "--vision", "--jpeg-rate", "1"])
+        flags = _stack_extra(args)["camera"]
+        assert flags == ["--source", "render", "--jpeg-rate", "1"]
+        assert camera.build_parser().parse_args(flags).jpeg_rate == 1.0
+    proc = run("run", "fig5", "--jpeg-rate", "-1", check=False)
+    assert proc.returncode != 0 and "--jpeg-rate must be >= 0" in proc.stderr

@@ -245,8 +245,9 @@ def _screenshot(url: str, path, ready=None, wait_s: float = 20.0, timeout_s: flo
             "--disable-background-networking", "--disable-component-update", "--disable-sync", "--disable-quic"])
         try:
             page = browser.new_page(viewport={"width": 1600, "height": 1000})
-            console: list[str] = []
-            page.on("console", lambda m: console.append(m.text))
+            console: list[str] = []  # "type: text", and requests that failed
+            page.on("console", lambda m: console.append(f"{m.type}: {m.text}"))
+            page.on("requestfailed", lambda r: console.append(f"requestfailed: {r.url} ({r.failure})"))
             page.goto(url)
             time.sleep(wait_s)
             deadline = time.monotonic() + timeout_s
@@ -317,6 +318,11 @@ def test_up_web_serves_the_viewer_and_down_writes_the_recording(tmp_path):
             assert _fraction_near(hd_view, red, 50) > 0.001, console[-5:]
             background = np.median(camera_view.reshape(-1, 3), axis=0)
             assert (np.abs(camera_view.astype(int) - background).max(axis=2) > 60).mean() > 0.002, console[-5:]
+            # The page came up clean: nothing fetched off the machine, no error in the console
+            # (Rerun's own page asks Google Fonts, GitHub, its analytics and its examples; offline
+            # each was an error and one a "Data source failed" toast in the README picture).
+            bad = [line for line in console if line.startswith(("error:", "requestfailed:"))]
+            assert not bad, bad[:5]
     finally:
         down = _skyherd("down", "--run-dir", rd, check=False)
     assert down.returncode == 0, down.stderr
