@@ -145,17 +145,44 @@ class Publisher:
         self._rate.tick()
 
 
+ROUTER_WAIT_S: float = 60.0  # a service started before its router waits this long for it
+
+
+def open_session(conf: zenoh.Config, name: str, wait_s: float) -> zenoh.Session:
+    """``zenoh.open``, waiting up to ``wait_s`` for a router that is not listening yet (services
+    start together; crashing with a traceback until the router is up, to be restarted by the
+    supervisor, was the old way). Logs once while it waits; retries with a growing pause."""
+    end = time.monotonic() + wait_s
+    pause, told = 0.05, False
+    while True:
+        try:
+            session = zenoh.open(conf)
+        except zenoh.ZError as exc:
+            if "Unable to connect" not in str(exc) or time.monotonic() + pause > end:
+                raise
+            if not told:
+                log.info("%s: waiting for the Zenoh router (%s)", name, str(exc).split(" at ", 1)[0])
+                told = True
+            time.sleep(pause)
+            pause = min(2 * pause, 1.0)
+            continue
+        if told:
+            log.info("%s: connected to the Zenoh router", name)
+        return session
+
+
 class Runtime:
-    """One service's Zenoh session and bookkeeping. Use as a context manager."""
+    """One service's Zenoh session and bookkeeping. Use as a context manager. ``connect_wait_s``:
+    how long to wait for a router that does not answer yet (0: fail at once, for one-shot tools)."""
 
     def __init__(self, name: str, keys: Keys, conf: zenoh.Config, health_period: float = HEALTH_PERIOD_S,
-                 telemetry=None):
+                 telemetry=None, connect_wait_s: float = ROUTER_WAIT_S):
         from .telemetry import Telemetry
 
         self.name = name
         self.keys = keys
         self.telemetry = telemetry if telemetry is not None else Telemetry(name)  # disabled without a sink
-        self.session = zenoh.open(conf)
+        self.session = open_session(conf, name, connect_wait_s)
         self.counters: Counter = Counter()
         self.detail = ""
         self.degraded = False

@@ -177,7 +177,7 @@ def _cmd_snapshot(args: argparse.Namespace) -> int:
     dets: dict[int, object] = {}  # recent frames by sequence number
     images: list = []
     try:
-        rt = Runtime("target-snapshot", Keys(args.fleet), zenoh_config(args))
+        rt = Runtime("target-snapshot", Keys(args.fleet), zenoh_config(args), connect_wait_s=0.0)
     except Exception as exc:  # zenoh raises its own error type when no router answers
         raise TargetError(f"cannot reach the Zenoh router ({exc}); is the stack up (`skyherd status`)?") from None
 

@@ -35,3 +35,34 @@ def test_rate_can_be_read_while_the_subscriber_thread_counts():
             t.join()
     assert not errors, errors[0]
     assert rate.per_s(window=3.0) > 0.0
+
+
+def test_a_service_started_before_its_router_waits_for_it():
+    """Services start together: they used to die with ``Unable to connect`` and a traceback
+    until the router listened, to be restarted by supervisord (and under load a test lost that
+    race). Now they wait, logging once; a one-shot tool (wait 0) still fails at once."""
+    import time
+
+    import pytest
+    import zenoh
+
+    from skyherd.protocol.keys import Keys
+    from skyherd.services.launcher import free_port, router_config
+    from skyherd.services.runtime import Runtime, client_config
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with pytest.raises(zenoh.ZError, match="Unable to connect"):
+        Runtime("tool", Keys("wait"), client_config(endpoint), connect_wait_s=0.0)
+    got: list = []
+    t = threading.Thread(target=lambda: got.append(Runtime("late", Keys("wait"), client_config(endpoint),
+                                                           connect_wait_s=20.0)))
+    started = time.monotonic()
+    t.start()
+    time.sleep(1.0)
+    router = Runtime("router", Keys("wait"), router_config(endpoint), connect_wait_s=0.0)
+    try:
+        t.join(timeout=20.0)
+        assert got and time.monotonic() - started >= 1.0
+        got[0].close()
+    finally:
+        router.close()
