@@ -20,6 +20,7 @@ from skyherd.protocol.keys import Keys
 from skyherd.protocol.messages import CommandAck, CommandBatch, EStop, VelocityCommand
 from skyherd.sim.scenario import load
 
+from .core.safety import scale_into_limits
 from .telemetry import Telemetry, log_ack
 from .runtime import Publisher, Runtime, add_common_args, log, serve, setup_logging, zenoh_config
 
@@ -45,23 +46,6 @@ class ZenohTransport:
         if pub is None:
             pub = self._pubs[cmd.robot] = self.rt.publisher(self.rt.keys.robot_cmd(cmd.robot), VelocityCommand)
         pub.put(cmd)
-
-
-def scale_into_limits(v: float, w: float, v_max: float, omega_max: float,
-                      wheels: tuple[float, float] | None = None) -> tuple[float, float]:
-    """``(v, omega)`` scaled together into the limits: one factor keeps the curvature, so a
-    robot asked for more than it can do still drives the path the controller planned (clipping
-    each alone would turn it onto another). ``wheels`` = (base m, rim speed m/s) of a
-    differential drive: ``|v| + |omega| base / 2 <= rim``.
-
-    >>> scale_into_limits(2.0, 1.0, 1.0, 3.0)
-    (1.0, 0.5)
-    """
-    use = max(abs(v) / v_max, abs(w) / omega_max, 1.0)
-    if wheels is not None:
-        base, rim = wheels
-        use = max(use, (abs(v) + abs(w) * 0.5 * base) / rim)
-    return v / use, w / use
 
 
 class BridgeService:

@@ -20,6 +20,7 @@ from skyherd.protocol.messages import RobotStates, VelocityCommand
 from skyherd.sim.kinematics import step_unicycle
 from skyherd.sim.scenario import World, load
 
+from .core.safety import scale_into_limits
 from .telemetry import Telemetry, log_truth
 
 TELEMETRY_EVERY: int = 5  # truth goes out at 50 Hz; the world view needs 10
@@ -41,6 +42,11 @@ class FleetService:
         self.step_hz = step_hz
         self.truth_every = max(1, int(round(step_hz / truth_hz)))
         self.ids = list(range(world.n))
+        # What the robots can do, applied here as a robot's firmware would: whatever arrives on
+        # robot/<id>/cmd (a bridge, or anyone else) moves no robot beyond it.
+        c, r = world.scenario.controller, world.scenario.robots
+        self.limits = (c.v_max_mps, c.omega_max_rps,
+                       (r.wheel_base_m, r.wheel_max_mps) if r.wheel_base_m and r.wheel_max_mps else None)
         self.pose = world.initial_pose.copy()
         self.v = np.zeros(world.n)
         self.omega = np.zeros(world.n)
@@ -63,9 +69,12 @@ class FleetService:
         if not (np.isfinite(cmd.v) and np.isfinite(cmd.omega)):
             self.rt.reject(key, f"non-finite velocity for robot {rid}")
             return
+        v, w = scale_into_limits(cmd.v, cmd.omega, *self.limits)
+        if (v, w) != (cmd.v, cmd.omega):
+            self.rt.counters["clamped"] += 1  # the bridge limits too: this counts what got past it
         with self._lock:
-            self._cmd_v[rid] = cmd.v
-            self._cmd_w[rid] = cmd.omega
+            self._cmd_v[rid] = v
+            self._cmd_w[rid] = w
             self._cmd_at[rid] = time.monotonic()
 
     def state(self) -> RobotStates:

@@ -8,6 +8,7 @@ import signal
 import time
 
 import msgspec
+import numpy as np
 import pytest
 import zenoh
 
@@ -210,3 +211,28 @@ def test_up_returns_only_once_the_router_listens(tmp_path):
     finally:
         t.join()
         server.close()
+
+
+def test_the_fleet_itself_keeps_commands_inside_the_robots_limits(fig5_stack):
+    """Issue 11, M1: v = omega = +-1e308 put straight on robot/<id>/cmd (past the bridge)
+    scattered the simulated robots 22 m. A robot's firmware limits what it is told; so does the
+    simulated fleet now, and counts it."""
+    from skyherd.protocol.messages import VelocityCommand
+
+    stack, mon = fig5_stack
+    assert mon.wait_for(lambda o: o.last_truth is not None, timeout_s=10)
+    start = (mon.obs.last_truth.x[0], mon.obs.last_truth.y[0], mon.obs.last_truth.sim_time_s)
+    with zenoh.open(client_config(stack.endpoint)) as session:
+        time.sleep(0.3)
+        for k in range(20):
+            sign = 1.0 if k % 2 == 0 else -1.0
+            cmd = VelocityCommand(robot=0, v=sign * 1e308, omega=-sign * 1e308, issued_ns=time.time_ns())
+            session.put(stack.keys.robot_cmd(0), Codec(VelocityCommand).encode(cmd))
+            time.sleep(0.01)
+        time.sleep(0.3)
+    truth = mon.obs.last_truth
+    moved = float(np.hypot(truth.x[0] - start[0], truth.y[0] - start[1]))
+    v_max = stack.scenario.controller.v_max_mps
+    assert moved <= v_max * (truth.sim_time_s - start[2]) + 1e-6
+    assert max(map(abs, truth.v)) <= v_max + 1e-9
+    assert stack.running["fleet"].runtime.counters["clamped"] >= 1

@@ -119,6 +119,23 @@ class Limits:
     wheel_max_mps: float | None = None
 
 
+def scale_into_limits(v: float, w: float, v_max: float, omega_max: float,
+                      wheels: tuple[float, float] | None = None) -> tuple[float, float]:
+    """``(v, omega)`` scaled together into the limits: one factor keeps the curvature, so a
+    robot asked for more than it can do still drives the path the controller planned (clipping
+    each alone would turn it onto another). ``wheels`` = (base m, rim speed m/s) of a
+    differential drive: ``|v| + |omega| base / 2 <= rim``.
+
+    >>> scale_into_limits(2.0, 1.0, 1.0, 3.0)
+    (1.0, 0.5)
+    """
+    use = max(abs(v) / v_max, abs(w) / omega_max, 1.0)
+    if wheels is not None:
+        base, rim = wheels
+        use = max(use, (abs(v) + abs(w) * 0.5 * base) / rim)
+    return v / use, w / use
+
+
 def feasible_scale(v: np.ndarray, omega: np.ndarray, lim: Limits) -> np.ndarray:
     """Largest ``k`` in [0, 1] per robot with ``k (v, omega)`` inside the limits: one factor for
     both, so the curvature ``omega / v`` is kept."""
