@@ -4,7 +4,9 @@ Command batch in, one velocity per robot out, through each robot's own transport
 is saturated to the bridge's limits; a watchdog gives a robot zero velocity when no fresh
 command has arrived for ``--timeout`` (default 200 ms) and repeats the zero while it stays
 stale; an e-stop (``skyherd estop``) stops every robot until released. Batches older than the
-timeout on arrival, unknown robot ids and non-finite values are dropped and counted.
+timeout on arrival, stamped more than 0.25 s in the future (the camera's and this host's clocks
+must agree that well: chrony/NTP does), unknown robot ids and non-finite values are dropped and
+counted.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from .telemetry import Telemetry, log_ack
 from .runtime import Publisher, Runtime, add_common_args, log, serve, setup_logging, zenoh_config
 
 WATCHDOG_HZ: float = 50.0
+FUTURE_SKEW_S: float = 0.25  # a batch stamped further ahead than this is refused (clock skew allowance)
 STALE_REPEAT_S: float = 0.1  # while stale, the zero is re-sent this often (a lost zero is not final)
 
 
@@ -82,6 +85,12 @@ class BridgeService:
         with self._lock:
             if self.estop_engaged:
                 self.rt.counters["estopped"] += 1
+                return
+            if age_s < -FUTURE_SKEW_S:
+                # Never stale, so never timed out: a batch from the future would hold its command
+                # until the watchdog saw no fresher one (issue 11 M5: accepted 30/30 at v_max).
+                self.rt.reject(key, f"batch for frame {batch.header.seq} is stamped {-age_s:.3f} s in the future "
+                                    f"(clocks more than {FUTURE_SKEW_S * 1e3:.0f} ms apart?)", "future_batch")
                 return
             if age_s > self.timeout_s:
                 self.rt.reject(key, f"batch for frame {batch.header.seq} is {age_s * 1e3:.0f} ms old "

@@ -100,12 +100,17 @@ def test_garbage_on_every_subscribed_key_is_dropped_and_counted(fig5_stack):
         old = FrameHeader(seq=10**9 + 1, stamp_ns=time.time_ns() - 10**9)
         session.put(stack.keys.commands, Codec(CommandBatch).encode(
             CommandBatch(header=old, ids=[0], v=[0.1], omega=[0.0], status=[0])))
+        # ...and one stamped 10 s in the future (never stale: issue 11 M5 accepted them all).
+        future = FrameHeader(seq=10**9 + 2, stamp_ns=time.time_ns() + 10 * 10**9)
+        session.put(stack.keys.commands, Codec(CommandBatch).encode(
+            CommandBatch(header=future, ids=[0], v=[1.0], omega=[0.0], status=[0])))
         time.sleep(0.5)
     for svc in services:
         counters = stack.running[svc].runtime.counters
         assert counters["rejected"] >= len(junk) * len(stack.running[svc].runtime.subscribed), (svc, counters)
     bridge = stack.running["bridge"].runtime.counters
-    assert bridge["unknown_robot"] >= 1 and bridge["stale_batch"] >= 1
+    assert bridge["unknown_robot"] >= 1 and bridge["stale_batch"] >= 1 and bridge["future_batch"] == 1
+    assert 10**9 + 2 not in mon.obs.ack_seqs
     assert stack.running["controller"].runtime.counters["unknown_id"] == 1
     # Valid traffic went on, and the formation still converges.
     n_acks = len(mon.obs.ack_seqs)
