@@ -36,6 +36,7 @@ from .target import TargetError, load_target
 
 
 SEQ_RESTART_GAP: int = 300  # frames; a larger step back in sequence means the camera restarted
+RESYNC_FRAMES: int = 5  # this many frames in order behind the last one: the last one was bogus
 
 
 class ControllerService:
@@ -49,6 +50,7 @@ class ControllerService:
         self.fleet_ids = None if fleet_ids is None else frozenset(int(i) for i in fleet_ids)
         self.telemetry_every = telemetry_every
         self._last_seq = -1
+        self._behind, self._behind_seq = 0, None  # frames in order behind _last_seq, the last of them
         self._last_time: float | None = None
         self._lock = threading.Lock()
         self.latency = LatencyEstimate()  # exposure to action, for the safety filter
@@ -123,14 +125,23 @@ class ControllerService:
         with self._lock:  # one frame at a time, in order
             seq = det.header.seq
             if seq <= self._last_seq:
-                if self._last_seq - seq <= SEQ_RESTART_GAP:
+                # Behind the last frame: late (drop it), unless frame after frame keeps coming
+                # in order from behind -- then that is the real stream, and the last frame was a
+                # bogus one numbered ahead of it (issue 11 M3: one frame at +299 locked out the
+                # next 298 real ones, 10 s without commands). RESYNC_FRAMES of them resynchronise.
+                self._behind = self._behind + 1 if self._behind_seq is not None and seq > self._behind_seq else 1
+                self._behind_seq = seq
+                if self._last_seq - seq <= SEQ_RESTART_GAP and self._behind < RESYNC_FRAMES:
                     self.rt.reject(key, f"frame {seq} arrived after frame {self._last_seq}", "stale")
                     return
-                # A big step back is a restarted camera (or one bogus frame from the future that
-                # must not lock out every real one): start counting again from here.
-                self.rt.reject(key, f"frame sequence restarted at {seq} (was {self._last_seq})", "seq_restarts")
+                # A big step back is a restarted camera; a steady stream behind, a resync: start
+                # counting again from here.
+                reason = "seq_restarts" if self._last_seq - seq > SEQ_RESTART_GAP else "seq_resyncs"
+                self.rt.reject(key, f"frame sequence {'restarted' if reason == 'seq_restarts' else 'resynchronised'} "
+                                    f"at {seq} (was {self._last_seq})", reason)
                 self._last_time = None
                 self.gate.reset()
+            self._behind, self._behind_seq = 0, None
             self._last_seq = det.header.seq
             points, heading = self._by_target_index(det, key)
             dt = 0.0 if self._last_time is None else max(det.header.frame_time_s - self._last_time, 0.0)

@@ -241,3 +241,24 @@ def test_the_fleet_itself_keeps_commands_inside_the_robots_limits(fig5_stack):
     assert moved <= v_max * (truth.sim_time_s - start[2]) + 1e-6
     assert max(map(abs, truth.v)) <= v_max + 1e-9
     assert stack.running["fleet"].runtime.counters["clamped"] >= 1
+
+
+def test_one_frame_numbered_far_ahead_costs_a_few_frames_not_ten_seconds(fig5_stack):
+    """Issue 11, M3: a Detections with seq = current + 299 made the controller drop the next
+    298 real frames as late (9.97 s without commands). A steady stream behind resynchronises."""
+    from skyherd.protocol.messages import Detections
+
+    stack, mon = fig5_stack
+    assert mon.wait_for(lambda o: len(o.ack_seqs) > 10, timeout_s=10)
+    bogus = mon.obs.ack_seqs[-1] + 299
+    with zenoh.open(client_config(stack.endpoint)) as session:
+        time.sleep(0.3)
+        n = len(mon.obs.ack_seqs)
+        det = Detections(header=FrameHeader(seq=bogus, stamp_ns=time.time_ns()), height_m=20.0, ids=[0, 1],
+                         x=[0.0, 0.1], y=[0.0, 0.1], heading=[0.0, 0.0])
+        session.put(stack.keys.detections, Codec(Detections).encode(det))
+        put_at = time.monotonic()
+        assert mon.wait_for(lambda o: sum(1 for s in o.ack_seqs[n:] if s < bogus) >= 3, timeout_s=3)
+        resumed_s = time.monotonic() - put_at
+    assert resumed_s < 1.0, resumed_s
+    assert stack.running["controller"].runtime.counters["seq_resyncs"] == 1
