@@ -195,22 +195,38 @@ MESSAGE_TYPES = (Detections, CommandBatch, VelocityCommand, CommandAck, EStop, R
                  ControllerTelemetry, ServiceHealth, Image, Target)
 
 
+MAX_PAYLOAD: int = 16 * 1024 * 1024  # bytes; a 4K JPEG frame is ~2 MB, the largest real message
+
+
+class _TagRequired(_Msg, tag="never-sent/0"):
+    """Decoded alongside every type so that msgspec requires the tag: decoding a lone tagged
+    type accepts a payload with no ``type`` field at all (issue 11 M8: the version check was
+    bypassed by leaving the field out)."""
+
+
 class Codec:
     """Encoder and a validating decoder for one message type."""
 
-    __slots__ = ("type", "_enc", "_dec")
+    __slots__ = ("type", "_enc", "_dec", "max_bytes")
 
-    def __init__(self, msg_type: type):
+    def __init__(self, msg_type: type, max_bytes: int = MAX_PAYLOAD):
         self.type = msg_type
+        self.max_bytes = max_bytes
         self._enc = msgspec.msgpack.Encoder()
-        self._dec = msgspec.msgpack.Decoder(msg_type)
+        self._dec = msgspec.msgpack.Decoder(msg_type | _TagRequired)
 
     def encode(self, msg) -> bytes:
         return self._enc.encode(msg)
 
     def decode(self, data: bytes):
-        """Raise ``msgspec.DecodeError`` (a ``ValueError``) on anything but a valid message."""
-        return self._dec.decode(data)
+        """Raise ``msgspec.DecodeError`` (a ``ValueError``) on anything but a valid message of
+        this type, tag included; payloads over ``max_bytes`` are refused unread."""
+        if len(data) > self.max_bytes:
+            raise msgspec.DecodeError(f"payload of {len(data)} bytes is over the {self.max_bytes}-byte limit")
+        msg = self._dec.decode(data)
+        if not isinstance(msg, self.type):
+            raise msgspec.DecodeError(f"a {type(msg).__name__}, not a {self.type.__name__}")
+        return msg
 
 
 DecodeError = msgspec.DecodeError

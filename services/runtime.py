@@ -231,6 +231,9 @@ class Runtime:
             self.counters["received"] += 1
             rate.tick()
             try:
+                size = len(sample.payload)
+                if size > codec.max_bytes:  # refused before it is copied out of Zenoh's buffer
+                    raise DecodeError(f"payload of {size} bytes is over the {codec.max_bytes}-byte limit")
                 msg = codec.decode(sample.payload.to_bytes())
             except DecodeError as exc:
                 self.counters["rejected"] += 1

@@ -47,6 +47,23 @@ def test_wrong_type_wrong_version_and_garbage_fail_to_decode():
             det.decode(junk)
 
 
+def test_the_tag_is_mandatory_and_oversize_payloads_are_refused_unread():
+    """Issue 11, M8: a payload without a ``type`` field decoded as whatever type was subscribed,
+    bypassing the version check. And a 32 MB message was read whole before being refused."""
+    from skyherd.protocol.messages import EStop
+
+    codec = Codec(EStop)
+    untagged = msgspec.msgpack.encode({"engaged": True, "source": "x"})
+    with pytest.raises(DecodeError, match="missing required field `type`"):
+        codec.decode(untagged)
+    with pytest.raises(DecodeError, match="not a EStop"):
+        codec.decode(msgspec.msgpack.encode({"type": "never-sent/0"}))
+    assert codec.decode(codec.encode(EStop(engaged=True, source="x"))).engaged
+    small = Codec(EStop, max_bytes=64)
+    with pytest.raises(DecodeError, match="over the 64-byte limit"):
+        small.decode(codec.encode(EStop(engaged=True, source="x" * 100)))
+
+
 def test_parallel_arrays_and_ids_are_checked_on_decode():
     raw = msgspec.to_builtins(SAMPLES[0])
     raw["x"] = [0.1]
