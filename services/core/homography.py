@@ -14,6 +14,9 @@ that is, a planar similarity. In complex form it is ``w = A z + t`` with ``A = h
 
 from __future__ import annotations
 
+import cmath
+import math
+
 import numpy as np
 
 # Below this spread (sum of squared distances to the centroid, image units^2) the points are
@@ -65,9 +68,9 @@ def fit_similarity_c(z: np.ndarray, w: np.ndarray, z_mean: complex | None = None
     # sum|Z|^2 = sum|z|^2 - n|mean z|^2 and sum conj(Z) W = sum conj(z) w - n conj(mean z) mean w
     # save the centring pass; where the spread is small next to |z|^2 the cancellation would
     # cost digits, so centre explicitly.
-    zz = np.vdot(z, z).real
+    zz = float(np.vdot(z, z).real)
     spread = zz - n * (zm.real * zm.real + zm.imag * zm.imag)
-    if spread < 1e-6 * zz:
+    if not (spread >= 1e-6 * zz and spread > MIN_SPREAD):  # also NaN, and all points at the origin
         Z = z - zm
         spread = float(np.vdot(Z, Z).real)
         if not spread > MIN_SPREAD:  # also catches NaN
@@ -75,7 +78,12 @@ def fit_similarity_c(z: np.ndarray, w: np.ndarray, z_mean: complex | None = None
         A = complex(np.vdot(Z, w)) / spread
     else:
         A = (complex(np.vdot(z, w)) - n * zm.conjugate() * wm) / spread
-    return A, complex(wm - A * zm), float(spread)
+    t = wm - A * zm
+    # Overflow (coordinates near 1e308) or a zero scale (target points that coincide): no fit,
+    # rather than a homography eq. (7) cannot normalise.
+    if not (cmath.isfinite(A) and cmath.isfinite(t) and A != 0 and spread < math.inf):
+        return complex("nan"), complex("nan"), float(spread)
+    return A, complex(t), float(spread)
 
 
 def fit_similarity(p: np.ndarray, p_target: np.ndarray) -> np.ndarray | None:

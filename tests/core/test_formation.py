@@ -62,10 +62,28 @@ def _frame(n_missing: int = 0):
     return z, h
 
 
-@pytest.mark.parametrize("case", ["none_visible", "one_visible", "coincident", "nan_and_inf", "absent_from_target"])
+@pytest.mark.parametrize("case", ["none_visible", "one_visible", "coincident", "nan_and_inf", "absent_from_target",
+                                  "all_at_origin", "huge", "partial_at_origin", "tiny_height"])
 def test_degenerate_inputs_hold_with_reason_and_never_raise(case):
+    """Issue 11 M2: coordinates near 1e308 and a height of 5e-324 raised ZeroDivisionError inside
+    the fit; so did every robot at exactly the image origin once the fit returned Python complex."""
     ctl = controller()
     z, h = _frame()
+    height = 20.0
+    if case in ("all_at_origin", "huge", "partial_at_origin", "tiny_height"):
+        if case == "all_at_origin":
+            z[:] = 0.0
+        elif case == "huge":
+            z *= 1e306
+        elif case == "partial_at_origin":
+            z[:] = 0.0
+            z[4] = np.nan  # the fit's partial path, no cached means
+        else:
+            height = 5e-324
+        res = ctl.tick(z, height, h)
+        assert set(res.status.tolist()) <= {Hold.DEGENERATE, Hold.NOT_DETECTED}
+        assert (res.v == 0).all() and (res.omega == 0).all()
+        return
     if case == "none_visible":
         z[:] = np.nan
         expect = {i: Hold.NOT_DETECTED for i in range(5)}
