@@ -26,6 +26,12 @@ class _Msg(msgspec.Struct, tag_field="type", forbid_unknown_fields=True, array_l
     pass
 
 
+# A camera height (m) a message may carry: from a hand-held target photo to a high drone. A
+# height of 5e-324 once made every frame raise (issue 11 M2, M4).
+Height = Annotated[float, msgspec.Meta(ge=1e-3, le=1e5)]
+MAX_CALIBRATED = 100.0  # |x|, |y| of a calibrated image point: 89.4 degrees off the axis
+
+
 def _tag(name: str) -> str:
     return f"{name}/{VERSION}"
 
@@ -46,14 +52,15 @@ class FrameHeader(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     seq: Annotated[int, msgspec.Meta(ge=0)]
     stamp_ns: Annotated[int, msgspec.Meta(ge=0)]  # capture time, wall clock
     frame_time_s: float = 0.0  # camera time base (simulated time in simulation)
-    compute_ns: Annotated[int, msgspec.Meta(ge=0)] = 0  # processing time accumulated by each hop
+    compute_ns: Annotated[int, msgspec.Meta(ge=0, le=10**15)] = 0  # processing time accumulated by each hop
+    # (bounded: 2^64-1 made the bridge's sum overflow on encoding, after it had moved the robots)
 
 
 class Detections(_Msg, tag=_tag("Detections")):
     """camera/vision -> controller: the robots found in one frame."""
 
     header: FrameHeader
-    height_m: Annotated[float, msgspec.Meta(gt=0)]  # camera height above the robots' plane
+    height_m: Height  # camera height above the robots' plane
     ids: list[int]
     x: list[float]  # calibrated image coordinates
     y: list[float]
@@ -167,7 +174,7 @@ class Image(_Msg, tag=_tag("Image")):
     height: Annotated[int, msgspec.Meta(gt=0)]
     data: bytes
     encoding: str = "jpeg"  # "jpeg" | "png" (anything cv2.imdecode reads)
-    height_m: Annotated[float, msgspec.Meta(gt=0)] | None = None  # camera height when known
+    height_m: Height | None = None  # camera height when known
 
 
 class Target(_Msg, tag=_tag("Target")):
@@ -177,7 +184,7 @@ class Target(_Msg, tag=_tag("Target")):
     ids: list[int]
     x: list[float]  # calibrated image coordinates
     y: list[float]
-    height_m: Annotated[float, msgspec.Meta(gt=0)]
+    height_m: Height
     source: str = ""  # where it came from: a photo's path, a scenario, "snapshot of frame N"
     image_width: int | None = None  # the image it was detected in, for drawing
     image_height: int | None = None
@@ -187,6 +194,11 @@ class Target(_Msg, tag=_tag("Target")):
         _same_length(self, "ids", "x", "y")
         if len(self.ids) < 2:
             raise ValueError(f"a formation needs at least 2 robots, got {len(self.ids)}")
+        # One bad target holds every robot until the next: refuse it here (issue 11 M4).
+        if not all(math.isfinite(v) and abs(v) <= MAX_CALIBRATED for v in (*self.x, *self.y)):
+            raise ValueError(f"target points must be finite calibrated coordinates within +-{MAX_CALIBRATED:g}")
+        if max(self.x) - min(self.x) + max(self.y) - min(self.y) <= 1e-9:
+            raise ValueError("target points coincide: no formation")
         if not all(math.isfinite(v) for v in (*self.x, *self.y)):
             raise ValueError("target points must be finite")
 

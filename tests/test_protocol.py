@@ -64,6 +64,25 @@ def test_the_tag_is_mandatory_and_oversize_payloads_are_refused_unread():
         small.decode(codec.encode(EStop(engaged=True, source="x" * 100)))
 
 
+def test_targets_and_headers_that_would_hold_every_frame_are_refused():
+    """Issue 11, M4 and M2: one Target with height 5e-324 raised on every frame, one with
+    x, y = 1e308 gave all-zero commands until the next target; compute_ns = 2^64-1 overflowed the
+    bridge's sum after it had commanded the robots. They no longer decode."""
+    from skyherd.protocol.messages import Target
+
+    codec = Codec(Target)
+    good = dict(type="Target/1", ids=[0, 1], x=[0.0, 0.1], y=[0.0, 0.1], height_m=20.0)
+    assert codec.decode(msgspec.msgpack.encode(good)).height_m == 20.0
+    for bad, why in ((dict(height_m=5e-324), "height_m"), (dict(x=[0.0, 1e308]), "finite calibrated"),
+                     (dict(x=[0.0, float("nan")]), "finite calibrated"), (dict(x=[0.1, 0.1], y=[0.2, 0.2]), "coincide")):
+        with pytest.raises(DecodeError, match=why):
+            codec.decode(msgspec.msgpack.encode({**good, **bad}))
+    raw = msgspec.to_builtins(SAMPLES[1])
+    raw["header"]["compute_ns"] = 2**64 - 1
+    with pytest.raises(DecodeError, match="compute_ns"):
+        Codec(CommandBatch).decode(msgspec.msgpack.encode(raw))
+
+
 def test_parallel_arrays_and_ids_are_checked_on_decode():
     raw = msgspec.to_builtins(SAMPLES[0])
     raw["x"] = [0.1]
