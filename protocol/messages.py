@@ -29,7 +29,11 @@ class _Msg(msgspec.Struct, tag_field="type", forbid_unknown_fields=True, array_l
 # A camera height (m) a message may carry: from a hand-held target photo to a high drone. A
 # height of 5e-324 once made every frame raise (issue 11 M2, M4).
 Height = Annotated[float, msgspec.Meta(ge=1e-3, le=1e5)]
-MAX_CALIBRATED = 100.0  # |x|, |y| of a calibrated image point: 89.4 degrees off the axis
+MAX_CALIBRATED = 100.0
+# Strings are bounded too: each is copied into logs, health and reasons.
+Name = Annotated[str, msgspec.Meta(max_length=64)]  # a service, a source of an e-stop
+Short = Annotated[str, msgspec.Meta(max_length=256)]  # a reason
+Text = Annotated[str, msgspec.Meta(max_length=4096)]  # a detail, a file path  # |x|, |y| of a calibrated image point: 89.4 degrees off the axis
 
 
 def _tag(name: str) -> str:
@@ -92,7 +96,7 @@ class VelocityCommand(_Msg, tag=_tag("VelocityCommand")):
     omega: float
     issued_ns: int  # when the bridge sent it
     header: FrameHeader | None = None  # the frame it derives from; None for watchdog / e-stop zeros
-    reason: str = ""  # why it is zero, when it is
+    reason: Short = ""  # why it is zero, when it is
 
 
 class CommandAck(_Msg, tag=_tag("CommandAck")):
@@ -107,7 +111,7 @@ class EStop(_Msg, tag=_tag("EStop")):
     """Engage (stop every robot until released) or release the emergency stop."""
 
     engaged: bool
-    source: str = ""
+    source: Name = ""  # who: it is repeated in health and command reasons (8 MiB once was)
     stamp_ns: int = 0
 
 
@@ -136,7 +140,7 @@ class DronePose(_Msg, tag=_tag("DronePose")):
     y: float
     yaw: float
     height_m: float
-    source: str = "trajectory"  # "trajectory" (simulated camera flying itself) | "mavlink" (reported)
+    source: Name = "trajectory"  # "trajectory" (simulated camera flying itself) | "mavlink" (reported)
     phase: str = "mission"  # the adapter's flight phase: connecting, configuring, takeoff, mission, lost
     setpoint: tuple[float, float] | None = None  # where the trajectory wants the drone now (world x, y)
 
@@ -155,12 +159,12 @@ class ControllerTelemetry(_Msg, tag=_tag("ControllerTelemetry")):
 class ServiceHealth(_Msg, tag=_tag("ServiceHealth")):
     """A service's periodic self-report."""
 
-    service: str
+    service: Name
     pid: int
     stamp_ns: int
     uptime_s: float
     state: str  # "ok" | "degraded"
-    detail: str = ""
+    detail: Text = ""
     rates: dict[str, float] = {}  # messages per second, by "in:<key>" / "out:<key>"
     counters: dict[str, int] = {}  # received, published, rejected, errors, dropped, ...
 
@@ -185,7 +189,7 @@ class Target(_Msg, tag=_tag("Target")):
     x: list[float]  # calibrated image coordinates
     y: list[float]
     height_m: Height
-    source: str = ""  # where it came from: a photo's path, a scenario, "snapshot of frame N"
+    source: Text = ""  # where it came from: a photo's path, a scenario, "snapshot of frame N"
     image_width: int | None = None  # the image it was detected in, for drawing
     image_height: int | None = None
     pixels: list[tuple[float, float]] = []  # the detected marker centres, pixels

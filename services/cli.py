@@ -419,9 +419,14 @@ def _cmd_estop(args: argparse.Namespace) -> int:
     from .runtime import zenoh_config
 
     keys = Keys(args.fleet)
+    if not 0 < len(args.source) <= 64:  # the schema's bound: a longer name would be refused unseen
+        raise SystemExit(f"skyherd: --source must be 1 to 64 characters, got {len(args.source)}")
     msg = EStop(engaged=not args.release, source=args.source, stamp_ns=time.time_ns())
     with zenoh.open(zenoh_config(args)) as session:
-        pub = session.declare_publisher(keys.estop)
+        # Blocking congestion control and the highest priority: a release sent with the default
+        # (drop) was once lost silently.
+        pub = session.declare_publisher(keys.estop, congestion_control=zenoh.CongestionControl.BLOCK,
+                                        priority=zenoh.Priority.REAL_TIME, express=True)
         time.sleep(0.3)  # let the route to the bridge establish
         for _ in range(3):  # a stop must not hinge on one datagram
             pub.put(Codec(EStop).encode(msg))

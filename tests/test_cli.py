@@ -104,6 +104,10 @@ def test_up_status_down_through_the_cli(tmp_path):
         bridge = next(s for s in json.loads(run("status", "--run-dir", rd, "--json").stdout)["services"]
                       if s["service"] == "bridge")
         assert bridge["detail"] == "e-stop engaged (operator)"
+        # A source name the bridge would refuse is refused here, loudly, not sent to be lost.
+        long = run("estop", "--fleet", "cli", "--connect", f"tcp/127.0.0.1:{port}", "--source", "x" * 65,
+                   check=False)
+        assert long.returncode != 0 and "--source must be 1 to 64 characters" in long.stderr
     finally:
         run("down", "--run-dir", rd)
 

@@ -83,6 +83,17 @@ def test_targets_and_headers_that_would_hold_every_frame_are_refused():
         Codec(CommandBatch).decode(msgspec.msgpack.encode(raw))
 
 
+def test_strings_are_bounded():
+    """Issue 11, M7: an EStop whose source was 8 MiB engaged, and was repeated in every health
+    report (8.4 MB/s) and command reason."""
+    from skyherd.protocol.messages import EStop
+
+    codec = Codec(EStop)
+    with pytest.raises(DecodeError, match="length <= 64"):
+        codec.decode(codec.encode(EStop(engaged=True, source="x" * (8 << 20))))
+    assert codec.decode(codec.encode(EStop(engaged=True, source="operator"))).source == "operator"
+
+
 def test_parallel_arrays_and_ids_are_checked_on_decode():
     raw = msgspec.to_builtins(SAMPLES[0])
     raw["x"] = [0.1]
