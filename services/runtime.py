@@ -18,6 +18,7 @@ import gc
 import json
 import logging
 import os
+import re
 import signal
 import threading
 import time
@@ -86,8 +87,16 @@ def client_config(endpoint: str) -> zenoh.Config:
     return conf
 
 
+_NUMBERED = re.compile(r"/\d+(?=/|$)")
+
+
 class _Rejects:
-    """Counts undecodable payloads per key; logs the first of each burst with its reason."""
+    """Logs the first dropped payload of each burst per kind of key, with its reason, and counts
+    the rest. Kinds, not keys: ``robot/17/cmd`` and ``robot/90210/cmd`` are one kind, so
+    garbage on 100k distinct keys is one line a second and one entry here, not 100k of each
+    (issue 11 M6: 22 MB per 100k keys, and logs rotated away)."""
+
+    MAX_KINDS = 256  # beyond, the oldest are forgotten (a kind per subscription is the norm)
 
     def __init__(self, service: str):
         self.service = service
@@ -97,15 +106,20 @@ class _Rejects:
 
     def __call__(self, key: str, reason: str) -> None:
         now = time.monotonic()
+        kind = _NUMBERED.sub("/*", key)
         with self._lock:
-            last = self._last.get(key)
-            self._last[key] = now
+            last = self._last.pop(kind, None)
+            self._last[kind] = now  # re-inserted: the dict stays ordered by last use
+            if len(self._last) > self.MAX_KINDS:
+                oldest = next(iter(self._last))
+                del self._last[oldest]
+                self._suppressed.pop(oldest, None)
             if last is None or now - last > BURST_QUIET_S:
-                extra = f" ({self._suppressed[key]} more since the last report)" if self._suppressed[key] else ""
-                self._suppressed[key] = 0
+                n = self._suppressed.pop(kind, 0)
+                extra = f" ({n} more on {kind} since the last report)" if n else ""
                 log.warning("%s: dropped a payload on %s: %s%s", self.service, key, reason, extra)
             else:
-                self._suppressed[key] += 1
+                self._suppressed[kind] += 1
 
 
 class _Rate:

@@ -66,3 +66,21 @@ def test_a_service_started_before_its_router_waits_for_it():
         got[0].close()
     finally:
         router.close()
+
+
+def test_garbage_on_many_distinct_keys_is_one_log_line_and_one_entry(caplog):
+    """Issue 11, M6: garbage on 100k distinct robot/<n>/cmd keys grew the fleet ~22 MB and filled
+    15 MB of logs (a line and an entry per key). Rejects are limited per kind of key."""
+    import logging
+
+    from skyherd.services.runtime import _Rejects
+
+    rejects = _Rejects("fleet")
+    with caplog.at_level(logging.WARNING, logger="skyherd"):
+        for n in range(20_000):
+            rejects(f"skyherd/f/robot/{n}/cmd", "not a valid VelocityCommand")
+        for n in range(2_000):  # many kinds: the book-keeping stays bounded anyway
+            rejects(f"skyherd/f/junk{n}", "not a valid VelocityCommand")
+    robot_lines = [r for r in caplog.records if "/robot/" in r.getMessage()]
+    assert len(robot_lines) == 1
+    assert len(rejects._last) <= _Rejects.MAX_KINDS and len(rejects._suppressed) <= _Rejects.MAX_KINDS
