@@ -40,6 +40,9 @@ TELEMETRY_EVERY: int = 5  # poses go out at 50 Hz; the world view needs 10
 from .runtime import Runtime, add_common_args, log, serve, setup_logging, zenoh_config  # noqa: E402
 
 COMPANION_COMPONENT = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
+AUTOPILOT_COMPONENT = 1  # MAV_COMP_ID_AUTOPILOT1: the only component whose mode counts
+RESUME_AFTER_S = 1.0  # paused, the vehicle back in the offboard mode this long: resume
+PAUSE_AFTER_S = 0.5  # on mission, the vehicle out of it over heartbeats this far apart: pause
 LOST_AFTER_S = 3.0
 SETPOINT_HZ = 20.0
 STREAM_INTERVAL_US = 20_000  # 50 Hz pose
@@ -82,6 +85,9 @@ class DroneAdapter:
         self.last_heartbeat = -math.inf
         self.vehicle_mode = ""
         self.armed = False
+        self.ours_since: float | None = None  # heartbeats armed in the offboard mode since
+        self.other_since: float | None = None  # heartbeats in another mode (or disarmed) since
+        self._peer = None  # the vehicle's address, once heard (udpin links)
         self.ned = (0.0, 0.0, 0.0)
         self.yaw_ned = 0.0
         self.have_position = False
@@ -114,32 +120,54 @@ class DroneAdapter:
                             int((now * 1000)) & 0xFFFFFFFF, self.target_system, 1, mav.MAV_FRAME_LOCAL_NED,
                             TYPE_MASK_POS_VEL_YAW, sp[0], sp[1], sp[2], sp[3], sp[4], sp[5], 0, 0, 0, sp[6], 0)
                 next_sp = now + 1.0 / SETPOINT_HZ
+            vehicle = False
             try:
                 m = self.conn.recv_match(blocking=True, timeout=0.01)
+                if m is not None and m.get_type() != "BAD_DATA":
+                    vehicle = self._on_message(m)
             except Exception:  # unsigned or mangled input when signing: refused by pymavlink
-                continue
-            if m is not None and m.get_type() != "BAD_DATA":
-                self._on_message(m)
+                pass
+            # pymavlink's udpin replies to whoever sent the last datagram: one packet from anyone
+            # would redirect our setpoints away from the vehicle (its guided timeout then put
+            # it in LOITER). Only the vehicle's autopilot sets where we send.
+            if hasattr(self.conn, "last_address"):
+                if vehicle:
+                    self._peer = self.conn.last_address
+                elif self._peer is not None and self.conn.last_address != self._peer:
+                    self.conn.last_address = self._peer
 
     def heartbeat(self) -> None:
         with self._send_lock:
             self.conn.mav.heartbeat_send(mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID, 0, 0,
                                          mav.MAV_STATE_ACTIVE)
 
-    def _on_message(self, m) -> None:
-        if m.get_srcSystem() != self.target_system or m.get_srcComponent() == COMPANION_COMPONENT:
-            self.ignored += 1  # another vehicle, a GCS, or our own echo
-            return
+    def _on_message(self, m) -> bool:
+        """Take in one message; True when it came from the vehicle's autopilot."""
+        if m.get_srcSystem() != self.target_system or m.get_srcComponent() != AUTOPILOT_COMPONENT:
+            # Another vehicle, a GCS, a camera or gimbal of the same vehicle, our own echo: only
+            # the vehicle's autopilot says what mode it is in (issue 11 M11: a HEARTBEAT from
+            # any component of system 1 could pause the adapter).
+            self.ignored += 1
+            return False
         kind = m.get_type()
         if kind == "HEARTBEAT":
             if m.type in (mav.MAV_TYPE_GCS, mav.MAV_TYPE_ONBOARD_CONTROLLER):
-                return
+                return False
             self.last_heartbeat = time.monotonic()
             if self.forced_flavour is None:
                 self.flavour = flavour_of(m.autopilot)
             self.armed = bool(m.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
             if self.flavour is not None:
                 self.vehicle_mode = self.flavour.mode_name(m.custom_mode)
+                ours = self.armed and self.vehicle_mode == self.flavour.offboard
+                if not ours:
+                    self.ours_since = None
+                    if self.other_since is None:
+                        self.other_since = self.last_heartbeat
+                else:
+                    self.other_since = None
+                    if self.ours_since is None:
+                        self.ours_since = self.last_heartbeat
         elif kind == "COMMAND_ACK":
             with self._ack_event:
                 self._acks[m.command] = m.result
@@ -152,6 +180,7 @@ class DroneAdapter:
             self.yaw_ned = m.yaw
         elif kind == "STATUSTEXT":
             log.info("drone: vehicle says: %s", m.text)
+        return True
 
     def _publish_pose(self) -> None:
         x, y, h = ned_to_world(*self.ned)
@@ -283,6 +312,12 @@ class DroneAdapter:
                         held = False
                     last = mission_since = time.monotonic()
                 if self.phase == "paused":
+                    # Back in the companion's mode, armed, for RESUME_AFTER_S of heartbeats (a
+                    # pilot handing control back, or one stray heartbeat that paused us): fly on.
+                    if self.ours_since is not None and time.monotonic() - self.ours_since >= RESUME_AFTER_S:
+                        self._set_phase("mission", f"vehicle back in {self.vehicle_mode}, armed: mission resumed")
+                        last = mission_since = time.monotonic()
+                        continue
                     stop.wait(0.1)
                     continue
                 if self.last_heartbeat > mission_since + 0.1 and self._taken_over():
@@ -301,7 +336,13 @@ class DroneAdapter:
     def _taken_over(self) -> bool:
         """On mission, a heartbeat shows the vehicle disarmed or in another mode: a pilot or the
         autopilot's own failsafe has taken control. Never fight it: pause (no frames, so the
-        robots stop) until restarted."""
+        robots stop) until the vehicle is back in the offboard mode, armed, for RESUME_AFTER_S (the
+        pilot handing control back), or the adapter is restarted."""
+        # Two heartbeats agreeing, not one: a single stray (or spoofed) heartbeat would pause the
+        # adapter, the setpoints would stop, and the vehicle's own timeout would then really
+        # leave GUIDED. Setpoints streamed meanwhile are ignored outside the offboard mode.
+        if self.other_since is None or self.last_heartbeat - self.other_since < PAUSE_AFTER_S:
+            return False
         if not self.armed:
             self._set_phase("paused", "vehicle disarmed")
         elif self.vehicle_mode != self.flavour.offboard:

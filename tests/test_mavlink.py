@@ -274,3 +274,40 @@ def test_adapter_never_fights_a_pilot_taking_over(flight):
     time.sleep(1.5)
     assert v.mode == v.flavour.hold  # not switched back
     assert a.setpoint is None
+
+
+def test_a_spoofed_heartbeat_cannot_pause_the_adapter(flight):
+    """Issue 11, M11: one HEARTBEAT (system 1, LOITER) sent to the adapter's UDP port put it in
+    `paused` for good (and redirected its setpoints to the sender: the vehicle's guided timeout
+    then really left GUIDED). A heartbeat from another component of the vehicle does not count,
+    one from the autopilot's own ids is outvoted by the next real one, and the setpoints keep
+    going to the vehicle."""
+    from pymavlink import mavutil
+
+    v, a = flight.vehicle, flight.adapter
+    assert flight.wait(lambda: a.phase == "mission", 25)
+    port = int(a.conn.port.getsockname()[1])
+    loiter = v.flavour.custom_mode(v.flavour.hold)
+    phases = set()
+    for component in (154, 1):  # a gimbal of system 1, then the autopilot's own ids
+        spoof = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1, source_component=component)
+        try:
+            spoof.mav.heartbeat_send(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                     mav.MAV_MODE_FLAG_SAFETY_ARMED | mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                     loiter, mav.MAV_STATE_ACTIVE)
+        finally:
+            spoof.close()
+        end = time.monotonic() + 3.0
+        while time.monotonic() < end:
+            phases.add(a.phase)
+            time.sleep(0.02)
+    assert phases == {"mission"} and v.mode == v.flavour.offboard and a.setpoint is not None
+
+
+def test_a_pilot_handing_back_control_resumes_the_mission(flight):
+    v, a = flight.vehicle, flight.adapter
+    assert flight.wait(lambda: a.phase == "mission", 25)
+    v._set_mode(v.flavour.hold)
+    assert flight.wait(lambda: a.phase == "paused", 4)
+    v._set_mode(v.flavour.offboard)  # the pilot hands control back
+    assert flight.wait(lambda: a.phase == "mission", 5) and flight.wait(lambda: a.setpoint is not None, 1)
