@@ -123,24 +123,34 @@ class _Rejects:
 
 
 class _Rate:
-    """Messages per second over the last few seconds. Counted on the subscriber's threads, read
-    on the health thread: the lock keeps the read from iterating a deque being appended to."""
+    """Messages per second over the last few seconds, exact at any rate: counts in quarter-second
+    buckets (a deque of stamps capped at 4096 read 1365/s for a fleet receiving 2998/s, issue
+    11 M9). Counted on the subscriber's threads, read on the health thread, under a lock."""
 
-    __slots__ = ("_stamps", "_lock")
+    __slots__ = ("_buckets", "_lock")
+    PER_S = 4  # buckets per second
+    KEEP_S = 10.0  # the longest window asked for
 
     def __init__(self) -> None:
-        self._stamps: deque[float] = deque(maxlen=4096)
+        self._buckets: deque[list[int]] = deque()  # [bucket number, messages in it], oldest first
         self._lock = threading.Lock()
 
     def tick(self) -> None:
+        bucket = int(time.monotonic() * self.PER_S)
         with self._lock:
-            self._stamps.append(time.monotonic())
+            b = self._buckets
+            if b and b[-1][0] == bucket:
+                b[-1][1] += 1
+                return
+            b.append([bucket, 1])
+            oldest = bucket - int(self.KEEP_S * self.PER_S)
+            while b[0][0] < oldest:
+                b.popleft()
 
     def per_s(self, window: float = 3.0) -> float:
-        now = time.monotonic()
+        since = int((time.monotonic() - window) * self.PER_S)
         with self._lock:
-            stamps = list(self._stamps)
-        n = sum(1 for t in reversed(stamps) if now - t <= window)
+            n = sum(count for bucket, count in self._buckets if bucket > since)
         return n / window
 
 

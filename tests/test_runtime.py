@@ -84,3 +84,12 @@ def test_garbage_on_many_distinct_keys_is_one_log_line_and_one_entry(caplog):
     robot_lines = [r for r in caplog.records if "/robot/" in r.getMessage()]
     assert len(robot_lines) == 1
     assert len(rejects._last) <= _Rejects.MAX_KINDS and len(rejects._suppressed) <= _Rejects.MAX_KINDS
+
+
+def test_rates_are_exact_above_a_thousand_messages_a_second():
+    """Issue 11, M9: rates were capped at 1365/s (a 4096-stamp deque over 3 s): the fleet showed
+    1365/s while receiving 2998/s."""
+    rate = _Rate()
+    for _ in range(20_000):
+        rate.tick()
+    assert rate.per_s(window=3.0) * 3.0 == 20_000
