@@ -3,7 +3,8 @@
 Command batch in, one velocity per robot out, through each robot's own transport. Every command
 is saturated to the bridge's limits; a watchdog gives a robot zero velocity when no fresh
 command has arrived for ``--timeout`` (default 200 ms) and repeats the zero while it stays
-stale; an e-stop (``skyherd estop``) stops every robot until released. Batches older than the
+stale; an e-stop (``skyherd estop``) stops every robot until released, across restarts: the sources
+holding it are kept in a latch file (``--estop-latch``), read before the first command. Batches older than the
 timeout on arrival, stamped more than 0.25 s in the future (the camera's and this host's clocks
 must agree that well: chrony/NTP does), unknown robot ids and non-finite values are dropped and
 counted.
@@ -51,11 +52,53 @@ class ZenohTransport:
         pub.put(cmd)
 
 
+def read_latch(path: str) -> set[str]:
+    """The sources holding the e-stop when the last bridge stopped. A latch that cannot be
+    read holds the stop (as the operator's): a bridge must not start moving robots because its
+    memory of an e-stop is damaged."""
+    import json
+
+    try:
+        with open(path) as f:
+            holding = json.load(f)["holding"]
+        if not (isinstance(holding, list) and all(isinstance(h, str) and 0 < len(h) <= 64 for h in holding)):
+            raise ValueError("'holding' must be a list of source names")
+        return set(holding)
+    except FileNotFoundError:
+        return set()
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        log.error("bridge: e-stop latch %s unreadable (%s): e-stop ENGAGED as the operator's; "
+                  "`skyherd estop --release` releases it", path, exc)
+        return {"operator"}
+
+
+def write_latch(path: str, holding: set[str]) -> None:
+    """Atomically: a crash mid-write leaves the old state, never half a file."""
+    import json
+    import os
+
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = f"{path}.{os.getpid()}.tmp"
+    with open(tmp, "w") as f:
+        json.dump({"holding": sorted(holding), "stamp_ns": time.time_ns()}, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def default_latch(fleet: str) -> str:
+    import os
+
+    state = os.environ.get("XDG_STATE_HOME") or os.path.join(os.path.expanduser("~"), ".local", "state")
+    return os.path.join(state, "skyherd", f"estop-{fleet}.json")
+
+
 class BridgeService:
     name = "bridge"
 
     def __init__(self, rt: Runtime, robot_ids: list[int], v_max: float, omega_max: float, timeout_s: float = 0.2,
-                 transport: RobotTransport | None = None, wheels: tuple[float, float] | None = None):
+                 transport: RobotTransport | None = None, wheels: tuple[float, float] | None = None,
+                 latch: str | None = None):
         if not (v_max > 0 and omega_max > 0 and timeout_s > 0):
             raise ValueError("v_max, omega_max and timeout_s must be > 0")
         if wheels is not None and not (wheels[0] > 0 and wheels[1] > 0):
@@ -66,6 +109,12 @@ class BridgeService:
         self.v_max, self.omega_max, self.timeout_s = v_max, omega_max, timeout_s
         self.transport = transport or ZenohTransport(rt)
         self.estops: set[str] = set()  # sources holding the e-stop; engaged while any does
+        self.latch = latch  # where the e-stop state outlives this process (None: it does not)
+        if latch is not None:
+            self.estops = read_latch(latch)
+            if self.estops:
+                log.warning("bridge: e-stop LATCHED from %s: held by %s until released", latch,
+                            ", ".join(sorted(self.estops)))
         self._fresh_at = {rid: -math.inf for rid in self.robots}  # monotonic time of the last fresh command
         self._zero_sent_at = {rid: -math.inf for rid in self.robots}
         self._lock = threading.Lock()
@@ -139,6 +188,8 @@ class BridgeService:
             else:
                 self.estops.discard(source)
             holding = sorted(self.estops)
+            if changed and self.latch is not None:
+                write_latch(self.latch, self.estops)  # before anyone is told it changed
         if changed:
             log.warning("bridge: e-stop %s by %s%s", "ENGAGED" if msg.engaged else "released", source,
                         f"; still held by {', '.join(holding)}" if holding and not msg.engaged else "")
@@ -178,6 +229,9 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
                         help="watchdog: zero a robot after this long without a fresh command (default 0.2 s)")
     parser.add_argument("--v-max", type=float, default=None, help="speed limit, m/s (default: the scenario's)")
     parser.add_argument("--omega-max", type=float, default=None, help="turn-rate limit, rad/s (default: the scenario's)")
+    parser.add_argument("--estop-latch", default=None, metavar="FILE",
+                        help="where the e-stop state survives a restart (default $XDG_STATE_HOME/skyherd/"
+                             "estop-FLEET.json, i.e. ~/.local/state/...; 'none': it does not)")
     return parser
 
 
@@ -192,8 +246,10 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
         with Runtime("bridge", Keys(args.fleet), zenoh_config(args), telemetry=telemetry) as rt:
             r = sc.robots
             wheels = (r.wheel_base_m, r.wheel_max_mps) if r.wheel_base_m is not None else None
+            latch = args.estop_latch or default_latch(args.fleet)
             BridgeService(rt, list(range(n)), args.v_max or sc.controller.v_max_mps,
-                          args.omega_max or sc.controller.omega_max_rps, args.timeout, wheels=wheels).run(stop)
+                          args.omega_max or sc.controller.omega_max_rps, args.timeout, wheels=wheels,
+                          latch=None if latch == "none" else latch).run(stop)
 
     return serve(run)
 

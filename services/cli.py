@@ -294,6 +294,12 @@ def _cmd_up(args: argparse.Namespace) -> int:
                   viewer=viewer, viewer_url=url, say=lambda line: print(f"skyherd: {line}", file=sys.stderr, flush=True))
     print(f"skyherd: {args.scenario} is up (run dir {args.run_dir}); `skyherd status` watches it, "
           "`skyherd down` stops it", file=sys.stderr)
+    from .bridge import read_latch
+
+    holding = read_latch(str(Path(args.run_dir).resolve() / "estop.json"))
+    if holding:
+        print(f"skyherd: the e-stop is LATCHED (held by {', '.join(sorted(holding))}): the robots stay at zero "
+              f"until `skyherd estop --release --source NAME` for each", file=sys.stderr)
     if url:
         print(f"skyherd: Rerun {'web viewer: open ' if args.web else 'viewer on '}{url}", file=sys.stderr)
     if plan is not None and plan.save_to:

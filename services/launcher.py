@@ -168,10 +168,11 @@ class ThreadStack:
 
 def service_command(service: str, scenario: str, endpoint: str, fleet: str, speed: float = 1.0,
                     mavlink_port: int | None = None, autopilot: str = "ardupilot",
-                    extra: dict[str, list[str]] | None = None, telemetry=None) -> list[str]:
+                    extra: dict[str, list[str]] | None = None, telemetry=None, estop_latch: str = "none") -> list[str]:
     """The command line of one service process (also what the supervisor config runs).
     ``mavlink_port`` set: the drone is flown over MAVLink on that UDP port of the loopback;
-    ``telemetry`` a TelemetryPlan: the service's Rerun flags."""
+    ``telemetry`` a TelemetryPlan: the service's Rerun flags; ``estop_latch``: the bridge's latch
+    file (``none`` for a stack that lives as long as its command, like ``skyherd run``)."""
     if service == "vehicle":
         cmd = [sys.executable, "-m", "skyherd.sim.mavlink_vehicle", "--mavlink", f"udpout:127.0.0.1:{mavlink_port}",
                "--scenario", scenario, "--autopilot", autopilot]
@@ -183,6 +184,8 @@ def service_command(service: str, scenario: str, endpoint: str, fleet: str, spee
         cmd += ["--connect", endpoint, "--scenario", scenario]
     if service == "fleet":
         cmd += ["--speed", repr(speed)]
+    if service == "bridge":
+        cmd += ["--estop-latch", estop_latch]
     if service == "drone":
         cmd += ["--mavlink", f"udpin:127.0.0.1:{mavlink_port}"]
     if service == "camera" and mavlink_port is not None:

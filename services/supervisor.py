@@ -99,7 +99,8 @@ def write_config(run: RunDir, scenario: str, port: int, fleet: str, speed: float
         if name == "viewer":
             cmd = viewer
         else:
-            cmd = service_command(name, scenario, endpoint, fleet, speed, mavlink_port, autopilot, extra, telemetry)
+            cmd = service_command(name, scenario, endpoint, fleet, speed, mavlink_port, autopilot, extra, telemetry,
+                                  estop_latch=str(run.path / "estop.json"))
         programs.append(prog_tpl.format(name=name, command=shlex.join(cmd).replace("%", "%%"),
                                         priority=priority * 10, run_dir=run.path))
     run.conf.write_text(main_tpl.format(run_dir=run.path, cwd=Path.cwd(), fleet=fleet, programs="\n".join(programs)))

@@ -104,6 +104,9 @@ def test_up_status_down_through_the_cli(tmp_path):
         bridge = next(s for s in json.loads(run("status", "--run-dir", rd, "--json").stdout)["services"]
                       if s["service"] == "bridge")
         assert bridge["detail"] == "e-stop engaged (operator)"
+        # Latched in the run dir: a restarted bridge (or the next `up`) starts engaged.
+        with open(f"{rd}/estop.json") as f:
+            assert json.load(f)["holding"] == ["operator"]
         # A source name the bridge would refuse is refused here, loudly, not sent to be lost.
         long = run("estop", "--fleet", "cli", "--connect", f"tcp/127.0.0.1:{port}", "--source", "x" * 65,
                    check=False)

@@ -262,3 +262,46 @@ def test_one_frame_numbered_far_ahead_costs_a_few_frames_not_ten_seconds(fig5_st
         resumed_s = time.monotonic() - put_at
     assert resumed_s < 1.0, resumed_s
     assert stack.running["controller"].runtime.counters["seq_resyncs"] == 1
+
+
+def test_the_estop_holds_across_a_bridge_restart(tmp_path):
+    """Issue 11, E3 (and the safety rule: an e-stop holds until an authorised release, across
+    restarts): SIGKILL the bridge while engaged and the robots moved again 1.3-2.3 s after its
+    restart. The sources holding it are latched in a file the next bridge reads first."""
+    from skyherd.protocol.keys import Keys
+    from skyherd.services.bridge import BridgeService
+    from skyherd.services.launcher import router_config
+    from skyherd.services.runtime import Runtime
+
+    latch = str(tmp_path / "state" / "estop.json")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    sent = []
+
+    class Robots:
+        def send(self, cmd):
+            sent.append(cmd)
+
+    def batch(seq):
+        return CommandBatch(header=FrameHeader(seq=seq, stamp_ns=time.time_ns()), ids=[0, 1], v=[0.5, 0.5],
+                            omega=[0.0, 0.0], status=[0, 0])
+
+    with Runtime("bridge", Keys("latch"), router_config(endpoint), connect_wait_s=0.0) as rt:
+        first = BridgeService(rt, [0, 1], 1.0, 3.0, transport=Robots(), latch=latch)
+        first.on_estop(EStop(engaged=True, source="operator"), "k")
+        first.on_estop(EStop(engaged=True, source="drone"), "k")
+        first.on_estop(EStop(engaged=False, source="drone"), "k")
+        # ...killed here. The next bridge, same latch:
+        second = BridgeService(rt, [0, 1], 1.0, 3.0, transport=Robots(), latch=latch)
+        assert second.estop_engaged and second.estops == {"operator"}
+        sent.clear()
+        second.on_batch(batch(1), "k")
+        assert not any(c.v for c in sent) and rt.counters["estopped"] == 1
+        second.on_estop(EStop(engaged=False, source="operator"), "k")
+        third = BridgeService(rt, [0, 1], 1.0, 3.0, transport=Robots(), latch=latch)
+        assert not third.estop_engaged
+        third.on_batch(batch(2), "k")
+        assert [c.v for c in sent[-2:]] == [0.5, 0.5]
+        # A latch that cannot be read holds the stop rather than forget it.
+        with open(latch, "w") as f:
+            f.write("{not json")
+        assert BridgeService(rt, [0, 1], 1.0, 3.0, transport=Robots(), latch=latch).estops == {"operator"}
