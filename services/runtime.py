@@ -17,6 +17,7 @@ import argparse
 import gc
 import json
 import logging
+import math
 import os
 import re
 import signal
@@ -169,6 +170,7 @@ class Publisher:
         self._rate.tick()
 
 
+ERRORS_WINDOW_S: float = 30.0  # handler errors this recent make health "degraded"
 ROUTER_WAIT_S: float = 60.0  # a service started before its router waits this long for it
 
 
@@ -217,6 +219,7 @@ class Runtime:
         self._local = threading.local()
         self._started = time.monotonic()
         self._health_period = health_period
+        self._errors_seen, self._errors_at = 0, -math.inf  # handler errors, when the count last grew
         self._health_stop = threading.Event()
         self._token = self.session.liveliness().declare_token(keys.liveliness(name))
         self._health_pub = Publisher(self, keys.status(name), Codec(ServiceHealth))
@@ -283,12 +286,23 @@ class Runtime:
         self._rejects(key, reason)
 
     def health(self) -> ServiceHealth:
+        """The report. Handler errors in the last ERRORS_WINDOW_S make it ``degraded`` whatever
+        the service says (issue 11: exceptions were counted while health said "ok")."""
         counters = dict(self.counters)
         counters.update(self.telemetry.counters)
+        now = time.monotonic()
+        errors = counters.get("errors", 0)
+        if errors != self._errors_seen:
+            self._errors_seen, self._errors_at = errors, now
+        recent = now - self._errors_at <= ERRORS_WINDOW_S
+        detail = self.detail
+        if recent:
+            note = f"handler errors ({errors} so far, the last {now - self._errors_at:.0f} s ago; see the log)"
+            detail = f"{detail}; {note}" if detail else note
         return ServiceHealth(
             service=self.name, pid=os.getpid(), stamp_ns=time.time_ns(),
-            uptime_s=round(time.monotonic() - self._started, 3),
-            state="degraded" if self.degraded else "ok", detail=self.detail,
+            uptime_s=round(now - self._started, 3),
+            state="degraded" if self.degraded or recent else "ok", detail=detail[:4096],
             rates={k: round(r.per_s(), 2) for k, r in list(self._rates.items())},
             counters=counters)
 

@@ -93,3 +93,32 @@ def test_rates_are_exact_above_a_thousand_messages_a_second():
     for _ in range(20_000):
         rate.tick()
     assert rate.per_s(window=3.0) * 3.0 == 20_000
+
+
+def test_handler_errors_make_health_degraded_with_the_reason():
+    """Issue 11, M2: exceptions inside handlers were counted as `errors` while health said ok."""
+    import time
+
+    import msgspec
+
+    from skyherd.protocol.keys import Keys
+    from skyherd.protocol.messages import Codec, EStop
+    from skyherd.services.launcher import free_port, router_config
+    from skyherd.services.runtime import Runtime
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with Runtime("svc", Keys("h"), router_config(endpoint), connect_wait_s=0.0) as rt:
+        assert rt.health().state == "ok"
+
+        def broken(msg, key):
+            raise ZeroDivisionError("a bug")
+
+        rt.subscribe(rt.keys.estop, EStop, broken)
+        time.sleep(0.3)
+        rt.session.put(rt.keys.estop, Codec(EStop).encode(EStop(engaged=True, source="t")))
+        deadline = time.monotonic() + 3
+        while rt.counters["errors"] == 0 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        h = rt.health()
+        assert rt.counters["errors"] == 1 and h.state == "degraded" and "handler errors (1 so far" in h.detail
+        assert msgspec.msgpack.decode(Codec(type(h)).encode(h))["state"] == "degraded"
