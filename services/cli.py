@@ -433,11 +433,21 @@ def _cmd_estop(args: argparse.Namespace) -> int:
         # (drop) was once lost silently.
         pub = session.declare_publisher(keys.estop, congestion_control=zenoh.CongestionControl.BLOCK,
                                         priority=zenoh.Priority.REAL_TIME, express=True)
-        time.sleep(0.3)  # let the route to the bridge establish
+        # Put as soon as a subscriber (the bridge) is matched, not after a fixed pause (0.3 s was
+        # most of the 0.8-0.9 s from the call to the wire).
+        end = time.monotonic() + 2.0
+        while not pub.matching_status.matching and time.monotonic() < end:
+            time.sleep(0.005)
+        matched = pub.matching_status.matching
         for _ in range(3):  # a stop must not hinge on one datagram
             pub.put(Codec(EStop).encode(msg))
-            time.sleep(0.05)
-    print(f"skyherd: e-stop {'released' if args.release else 'ENGAGED'} on {keys.estop}", file=sys.stderr)
+            time.sleep(0.02)
+    what = "released" if args.release else "ENGAGED"
+    if not matched:
+        print(f"skyherd: e-stop {what} on {keys.estop}, but no bridge is listening there (is the stack up, and "
+              f"--fleet right?): not delivered, and a bridge that starts later will not know of it", file=sys.stderr)
+        return 1
+    print(f"skyherd: e-stop {what} on {keys.estop}", file=sys.stderr)
     return 0
 
 

@@ -111,6 +111,9 @@ def test_up_status_down_through_the_cli(tmp_path):
         long = run("estop", "--fleet", "cli", "--connect", f"tcp/127.0.0.1:{port}", "--source", "x" * 65,
                    check=False)
         assert long.returncode != 0 and "--source must be 1 to 64 characters" in long.stderr
+        # No bridge on that fleet: said, and a failure, not a silent success.
+        nobody = run("estop", "--fleet", "nosuchfleet", "--connect", f"tcp/127.0.0.1:{port}", check=False)
+        assert nobody.returncode == 1 and "no bridge is listening" in nobody.stderr
     finally:
         run("down", "--run-dir", rd)
 
