@@ -14,6 +14,7 @@ one on ``.../controller/target/set`` (``skyherd target snapshot --apply``).
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import threading
 import time
@@ -49,6 +50,7 @@ class ControllerService:
         self.gate_params = gate or GateParams(v_max=params.gains.v_max)
         self.fleet_ids = None if fleet_ids is None else frozenset(int(i) for i in fleet_ids)
         self.telemetry_every = telemetry_every
+        self.keep_target: str | None = None  # where a target set at run time is kept across restarts
         self._last_seq = -1
         self._behind, self._behind_seq = 0, None  # frames in order behind _last_seq, the last of them
         self._last_time: float | None = None
@@ -91,8 +93,22 @@ class ControllerService:
             return
         with self._lock:
             self._use(target)
+            if self.keep_target is not None:
+                self._keep(target)
         self.rt.counters["targets_set"] += 1
         log.info("controller: new target from %s: %d robots", target.source or key, len(target.ids))
+
+    def _keep(self, target: Target) -> None:
+        """Write the target set at run time where the next controller finds it (atomically)."""
+        import os
+
+        from .target import save_target
+
+        path = self.keep_target
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        tmp = f"{path}.{os.getpid()}.tmp"
+        save_target(target, tmp)
+        os.replace(tmp, path)
 
     def _on_ack(self, ack: CommandAck, _key: str) -> None:
         with self._lock:
@@ -218,12 +234,32 @@ class ControllerService:
             self._queryable.undeclare()
 
 
+def kept_target(path: str, n: int) -> Target | None:
+    """The target set at run time before a restart, if ``path`` holds a usable one: a restart must
+    not silently go back to the start-up target."""
+    if not os.path.exists(path):
+        return None
+    try:
+        kept = load_target(path)
+        stray = sorted(set(kept.ids) - set(range(n)))
+        if stray:
+            raise TargetError(f"robot id(s) {stray} are not in the fleet of {n}")
+    except TargetError as exc:
+        log.error("controller: kept target %s unusable (%s): using the start-up target", path, exc)
+        return None
+    log.warning("controller: driving to the target set at run time, kept in %s (%s)", path, kept.source or "no source")
+    return kept
+
+
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
     parser = parser or argparse.ArgumentParser(prog="skyherd controller", description=__doc__.splitlines()[0])
     add_common_args(parser)
     parser.add_argument("--no-avoidance", action="store_true", help="switch the collision-avoidance term off")
     parser.add_argument("--target", default=None, metavar="FILE.json",
                         help="drive to this target file (from `skyherd target ...`) instead of the scenario's target")
+    parser.add_argument("--keep-target", default=None, metavar="FILE.json",
+                        help="keep a target set at run time (target/set) here, and drive to it after a restart "
+                             "instead of --target or the scenario's")
     return parser
 
 
@@ -241,11 +277,15 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
         except TargetError as exc:
             print(f"skyherd controller: {exc}", file=sys.stderr)
             return 2
+    if args.keep_target:
+        target = kept_target(args.keep_target, world.n) or target
 
     def run(stop: threading.Event) -> None:
         telemetry = Telemetry.from_args("controller", args)
         with Runtime("controller", Keys(args.fleet), zenoh_config(args), telemetry=telemetry) as rt:
-            ControllerService.from_world(rt, world, False if args.no_avoidance else None, target).run(stop)
+            svc = ControllerService.from_world(rt, world, False if args.no_avoidance else None, target)
+            svc.keep_target = args.keep_target
+            svc.run(stop)
 
     return serve(run)
 

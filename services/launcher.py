@@ -168,11 +168,13 @@ class ThreadStack:
 
 def service_command(service: str, scenario: str, endpoint: str, fleet: str, speed: float = 1.0,
                     mavlink_port: int | None = None, autopilot: str = "ardupilot",
-                    extra: dict[str, list[str]] | None = None, telemetry=None, estop_latch: str = "none") -> list[str]:
+                    extra: dict[str, list[str]] | None = None, telemetry=None, estop_latch: str = "none",
+                    keep_target: str | None = None) -> list[str]:
     """The command line of one service process (also what the supervisor config runs).
     ``mavlink_port`` set: the drone is flown over MAVLink on that UDP port of the loopback;
     ``telemetry`` a TelemetryPlan: the service's Rerun flags; ``estop_latch``: the bridge's latch
-    file (``none`` for a stack that lives as long as its command, like ``skyherd run``)."""
+    file (``none`` for a stack that lives as long as its command, like ``skyherd run``);
+    ``keep_target``: where the controller keeps a target set at run time across restarts."""
     if service == "vehicle":
         cmd = [sys.executable, "-m", "skyherd.sim.mavlink_vehicle", "--mavlink", f"udpout:127.0.0.1:{mavlink_port}",
                "--scenario", scenario, "--autopilot", autopilot]
@@ -186,6 +188,8 @@ def service_command(service: str, scenario: str, endpoint: str, fleet: str, spee
         cmd += ["--speed", repr(speed)]
     if service == "bridge":
         cmd += ["--estop-latch", estop_latch]
+    if service == "controller" and keep_target is not None:
+        cmd += ["--keep-target", keep_target]
     if service == "drone":
         cmd += ["--mavlink", f"udpin:127.0.0.1:{mavlink_port}"]
     if service == "camera" and mavlink_port is not None:

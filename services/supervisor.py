@@ -100,7 +100,7 @@ def write_config(run: RunDir, scenario: str, port: int, fleet: str, speed: float
             cmd = viewer
         else:
             cmd = service_command(name, scenario, endpoint, fleet, speed, mavlink_port, autopilot, extra, telemetry,
-                                  estop_latch=str(run.path / "estop.json"))
+                                  estop_latch=str(run.path / "estop.json"), keep_target=str(run.path / "target.json"))
         programs.append(prog_tpl.format(name=name, command=shlex.join(cmd).replace("%", "%%"),
                                         priority=priority * 10, run_dir=run.path))
     run.conf.write_text(main_tpl.format(run_dir=run.path, cwd=Path.cwd(), fleet=fleet, programs="\n".join(programs)))
@@ -128,6 +128,7 @@ def up(scenario: str, run_dir: str = DEFAULT_RUN_DIR, port: int = DEFAULT_PORT, 
     if not _port_free(port):
         raise StackError(f"tcp port {port} on 127.0.0.1 is already in use (another stack?); pass --port")
     run.path.mkdir(parents=True, exist_ok=True)
+    (run.path / "target.json").unlink(missing_ok=True)  # kept across controller restarts, not across stacks
     write_config(run, scenario, port, fleet, speed, drone, autopilot, extra=extra, telemetry=telemetry, viewer=viewer,
                  viewer_url=viewer_url)
     cmd = [sys.executable, "-m", "supervisor.supervisord", "-c", str(run.conf)]

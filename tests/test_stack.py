@@ -305,3 +305,25 @@ def test_the_estop_holds_across_a_bridge_restart(tmp_path):
         with open(latch, "w") as f:
             f.write("{not json")
         assert BridgeService(rt, [0, 1], 1.0, 3.0, transport=Robots(), latch=latch).estops == {"operator"}
+
+
+def test_a_target_set_at_run_time_outlives_a_controller_restart(tmp_path):
+    """Issue 11: a target set through target/set was forgotten when the controller restarted:
+    the robots then drove back to the start-up formation."""
+    from skyherd.protocol.keys import Keys
+    from skyherd.protocol.messages import Target
+    from skyherd.services.controller import ControllerService, kept_target
+    from skyherd.services.launcher import router_config
+    from skyherd.services.runtime import Runtime
+
+    world = World.from_scenario(load("fig5"))
+    keep = str(tmp_path / "run" / "target.json")
+    taught = Target(ids=[0, 1, 2, 3], x=[0.0, 0.1, 0.0, 0.1], y=[0.0, 0.0, 0.1, 0.1], height_m=20.0, source="taught")
+    assert kept_target(keep, world.n) is None  # nothing kept yet: the start-up target
+    with Runtime("controller", Keys("keep"), router_config(f"tcp/127.0.0.1:{free_port()}"), connect_wait_s=0.0) as rt:
+        svc = ControllerService.from_world(rt, world)
+        svc.keep_target = keep
+        svc.on_target(taught, "k")
+        svc._queryable.undeclare()
+    assert kept_target(keep, world.n) == taught  # what the restarted controller drives to
+    assert kept_target(keep, 3) is None  # ...unless it names robots the fleet does not have
