@@ -88,7 +88,8 @@ def write_config(run: RunDir, scenario: str, port: int, fleet: str, speed: float
     """Fill deploy/supervisord.conf.in for this run; returns what was started (stack.json).
     ``telemetry``: a TelemetryPlan; ``viewer``: the Rerun viewer's command, started first."""
     endpoint = f"tcp/127.0.0.1:{port}"
-    services = (("viewer",) if viewer else ()) + stack_services(drone, telemetry is not None and telemetry.recorder)
+    services = ((("viewer",) if viewer else ()) + stack_services(drone, telemetry is not None and telemetry.recorder)
+                + ("health-watch",))  # last: restarts a service that runs but no longer reports
     mavlink_port = (mavlink_port or free_udp_port()) if drone else None
     deploy = resources.files("skyherd.deploy")
     main_tpl = (deploy / "supervisord.conf.in").read_text()
@@ -98,6 +99,9 @@ def write_config(run: RunDir, scenario: str, port: int, fleet: str, speed: float
     for priority, name in enumerate(services, start=1):
         if name == "viewer":
             cmd = viewer
+        elif name == "health-watch":
+            cmd = [sys.executable, "-m", "skyherd.services.health_watch", "--fleet", fleet, "--connect", endpoint,
+                   "--run-dir", str(run.path)]
         else:
             cmd = service_command(name, scenario, endpoint, fleet, speed, mavlink_port, autopilot, extra, telemetry,
                                   estop_latch=str(run.path / "estop.json"), keep_target=str(run.path / "target.json"))

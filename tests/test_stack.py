@@ -327,3 +327,58 @@ def test_a_target_set_at_run_time_outlives_a_controller_restart(tmp_path):
         svc._queryable.undeclare()
     assert kept_target(keep, world.n) == taught  # what the restarted controller drives to
     assert kept_target(keep, 3) is None  # ...unless it names robots the fleet does not have
+
+
+def test_health_watch_picks_the_silent_service_only():
+    from skyherd.services.health_watch import HealthWatch
+
+    hw = HealthWatch(silent_s=5.0, grace_s=15.0)
+    now = 1000.0
+    hw.heard = {"camera": now - 1.0, "controller": now - 6.0, "bridge": now - 0.5}
+    procs = [dict(name="camera", statename="RUNNING", now=now, start=now - 100, pid=1),
+             dict(name="controller", statename="RUNNING", now=now, start=now - 100, pid=2),
+             dict(name="fleet", statename="RUNNING", now=now, start=now - 5, pid=3),  # just started: grace
+             dict(name="vehicle", statename="RUNNING", now=now, start=now - 100, pid=4),  # no Zenoh health
+             dict(name="bridge", statename="STARTING", now=now, start=now - 100, pid=5)]
+    assert [p["name"] for p in hw.frozen(procs, now)] == ["controller"]
+    hw.heard = {k: now - 60.0 for k in hw.heard}  # nobody heard: the network, not a service
+    assert hw.frozen(procs, now) == []
+
+
+def test_a_frozen_service_is_replaced(tmp_path):
+    """Issue 11: a SIGSTOPped controller was never restarted (status said alive for ~10 s, then
+    NO, forever). The stack's health watcher kills it after 5 s of silence; supervisord restarts
+    it; the new one commands again."""
+    from skyherd.services import supervisor
+
+    run_dir = str(tmp_path / "run")
+    port = free_port()
+    procs = supervisor.up("fig5", run_dir=run_dir, port=port, fleet="frz", speed=SPEED, drone=False)
+    pid = procs["controller"]["pid"]
+    assert "health-watch" in procs
+    try:
+        world = World.from_scenario(load("fig5"))
+        rt, mon = observe(f"tcp/127.0.0.1:{port}", "frz", world.target_shape_m)
+        assert mon.wait_for(lambda o: len(o.ack_seqs) > 10, timeout_s=20)
+        time.sleep(max(0.0, 16.0 - procs["controller"].get("now", 0) + procs["controller"].get("start", 0)))
+        os.kill(pid, signal.SIGSTOP)
+        frozen_at = time.monotonic()
+        deadline = frozen_at + 30
+        while time.monotonic() < deadline:
+            info = {p["name"]: p for p in supervisor.processes(supervisor.RunDir(tmp_path / "run"))}
+            if info["controller"]["statename"] == "RUNNING" and info["controller"]["pid"] != pid:
+                break
+            time.sleep(0.2)
+        else:
+            pytest.fail(f"frozen controller was not replaced: {info['controller']}")
+        replaced_s = time.monotonic() - frozen_at
+        n = len(mon.obs.ack_seqs)
+        assert mon.wait_for(lambda o: len(o.ack_seqs) > n + 10, timeout_s=15)  # the new controller commands
+        assert replaced_s < 15, replaced_s
+        rt.close()
+    finally:
+        try:
+            os.kill(pid, signal.SIGCONT)
+        except ProcessLookupError:
+            pass
+        supervisor.down(run_dir)
