@@ -372,6 +372,7 @@ def test_a_frozen_service_is_replaced(tmp_path):
         else:
             pytest.fail(f"frozen controller was not replaced: {info['controller']}")
         replaced_s = time.monotonic() - frozen_at
+        print(f"frozen controller replaced in {replaced_s:.1f} s")
         n = len(mon.obs.ack_seqs)
         assert mon.wait_for(lambda o: len(o.ack_seqs) > n + 10, timeout_s=15)  # the new controller commands
         assert replaced_s < 15, replaced_s
