@@ -234,7 +234,8 @@ class DroneAdapter:
         self.phase = phase
         if self.rt is not None:
             self.rt.detail = f"{phase}{': ' + detail if detail else ''}"
-            self.rt.degraded = phase in ("lost", "connecting", "failed")
+            # paused: somebody else flies it and no frames come, so the robots stand (issue 11)
+            self.rt.degraded = phase in ("lost", "connecting", "failed", "paused")
 
     def _estop(self, engaged: bool, why: str) -> None:
         if self._estop_pub is not None:

@@ -257,7 +257,10 @@ def status(run_dir: str = DEFAULT_RUN_DIR, listen_s: float = 1.5) -> tuple[bool,
             "uptime_s": (p["now"] - p["start"]) if p.get("statename") == "RUNNING" else None,
             # the simulated autopilot speaks MAVLink only: no liveliness token to look for
             "alive": None if name in ZENOH_LESS else name in alive,
-            "health": h.state if h else None, "detail": h.detail if h else "",
+            # RUNNING but no report while we listened: hung (health-watch will replace it)
+            "health": h.state if h else ("silent" if p.get("statename") == "RUNNING" and name not in ZENOH_LESS
+                                         else None),
+            "detail": h.detail if h else "",
             "rates": dict(h.rates) if h else {}, "counters": dict(h.counters) if h else {},
         })
     ok = all(r["state"] == "RUNNING" and r["alive"] is not False for r in rows)

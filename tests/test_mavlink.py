@@ -311,3 +311,22 @@ def test_a_pilot_handing_back_control_resumes_the_mission(flight):
     assert flight.wait(lambda: a.phase == "paused", 4)
     v._set_mode(v.flavour.offboard)  # the pilot hands control back
     assert flight.wait(lambda: a.phase == "mission", 5) and flight.wait(lambda: a.setpoint is not None, 1)
+
+
+def test_a_paused_adapter_says_so_in_its_health():
+    """Issue 11: a drone stuck in `paused` (no frames, the robots standing) reported health "ok"."""
+    from types import SimpleNamespace
+
+    from skyherd.services.launcher import free_udp_port
+
+    rt = SimpleNamespace(detail="", degraded=False)
+    adapter = DroneAdapter(None, f"udpin:127.0.0.1:{free_udp_port()}", World.from_scenario(load("fig5")).trajectory,
+                           20.0)
+    try:
+        adapter.rt = rt
+        adapter._set_phase("mission")
+        assert not rt.degraded
+        adapter._set_phase("paused", "vehicle switched to LOITER: pilot or failsafe in control")
+        assert rt.degraded and rt.detail.startswith("paused: vehicle switched to LOITER")
+    finally:
+        adapter.conn.close()

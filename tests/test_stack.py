@@ -363,6 +363,9 @@ def test_a_frozen_service_is_replaced(tmp_path):
         time.sleep(max(0.0, 16.0 - procs["controller"].get("now", 0) + procs["controller"].get("start", 0)))
         os.kill(pid, signal.SIGSTOP)
         frozen_at = time.monotonic()
+        time.sleep(0.3)
+        _, rows = supervisor.status(run_dir)  # meanwhile, status says so
+        assert next(r for r in rows if r["service"] == "controller")["health"] == "silent"
         deadline = frozen_at + 30
         while time.monotonic() < deadline:
             info = {p["name"]: p for p in supervisor.processes(supervisor.RunDir(tmp_path / "run"))}
