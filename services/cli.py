@@ -187,6 +187,19 @@ def _cmd_bench(args: argparse.Namespace) -> int:
                 ("loop_s", ".2f"), ("controller_share", ".2f"), ("tick_ms", ".2f"), ("growth", ".2f")]
         for r in rows:
             r.setdefault("growth", None)
+    elif args.what == "robustness":
+        from .bench_robustness import bench_robustness
+
+        rows = bench_robustness(progress=not args.json)
+        title = ("a live stack (fig5, 3x, under the supervisor) under every kind of bad input, then a kill and a freeze "
+                 "of each control service and the router: targets 0 exceptions, zero within 200 ms, formation "
+                 "again within 15 s")
+        cols = [("case", "s"), ("payloads", "d"), ("exceptions", "d"), ("refused", "d"), ("rss_growth_mb", ".1f"),
+                ("log_growth_kb", ".1f"), ("formation_after", "s"), ("to_zero_ms", "d"), ("to_commands_s", ".1f"),
+                ("to_formation_s", ".1f")]
+        for r in rows:
+            for c, _ in cols:
+                r.setdefault(c, None)
     elif args.what == "controller":
         from .bench import bench_controller
 
@@ -480,12 +493,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_simulate)
 
     p = sub.add_parser("bench", help="benchmarks")
-    p.add_argument("what", choices=["controller", "latency", "codec", "vision", "telemetry", "formation", "scale"],
+    p.add_argument("what", choices=["controller", "latency", "codec", "vision", "telemetry", "formation", "scale",
+                                    "robustness"],
                    help="controller: one tick vs OpenCV's estimator; latency: end to end through the processes vs "
                         "raw Zenoh; codec: the wire encoding; vision: marker detection vs the bare ArUco detector; "
                         "telemetry: the control processes' CPU with Rerun telemetry on vs off; formation: the "
                         "crowded/crossing suite, one row per case x method; scale: 100-3000 robots headless, end "
-                        "to end")
+                        "to end; robustness: a live stack under bad input, kills and freezes")
     p.add_argument("--json", action="store_true", help="print a JSON list of rows")
     g = p.add_argument_group("formation suite")
     g.add_argument("--cases", help="comma-separated cases (default: all)")

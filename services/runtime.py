@@ -158,8 +158,12 @@ class _Rate:
 class Publisher:
     """A declared Zenoh publisher that encodes typed messages and counts them."""
 
-    def __init__(self, rt: "Runtime", key: str, codec: Codec):
-        self._pub = rt.session.declare_publisher(key)
+    def __init__(self, rt: "Runtime", key: str, codec: Codec, must_arrive: bool = False):
+        # must_arrive: blocking congestion control at a high priority, for low-rate messages
+        # whose loss is read as a fault (health: a dropped report looks like a hung service).
+        self._pub = (rt.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
+                                                  priority=zenoh.Priority.INTERACTIVE_HIGH)
+                     if must_arrive else rt.session.declare_publisher(key))
         self._codec = codec
         self._rt = rt
         self._rate = rt._rate(f"out:{key}")
@@ -222,7 +226,7 @@ class Runtime:
         self._errors_seen, self._errors_at = 0, -math.inf  # handler errors, when the count last grew
         self._health_stop = threading.Event()
         self._token = self.session.liveliness().declare_token(keys.liveliness(name))
-        self._health_pub = Publisher(self, keys.status(name), Codec(ServiceHealth))
+        self._health_pub = Publisher(self, keys.status(name), Codec(ServiceHealth), must_arrive=True)
         self._health_thread = threading.Thread(target=self._health_loop, name=f"{name}-health", daemon=True)
         self._health_thread.start()
         # Start-up is over: everything allocated so far (modules, numpy, zenoh, rerun) lives as

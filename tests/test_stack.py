@@ -386,3 +386,49 @@ def test_a_frozen_service_is_replaced(tmp_path):
         except ProcessLookupError:
             pass
         supervisor.down(run_dir)
+
+
+def test_soak_a_flood_of_bad_input_leaves_memory_logs_and_the_formation_alone(tmp_path):
+    """Issue 11, bounded resources: every kind of bad payload on every key, and garbage on many
+    distinct robot keys, for a bounded time against the stack as processes (RSS per process):
+    no handler exception, RSS and logs flat, the formation kept."""
+    import zenoh as z
+
+    from skyherd.services import supervisor
+    from skyherd.services.bench_robustness import Watcher, _dir_bytes, _rss_mb, malformed
+    from skyherd.services.runtime import client_config
+
+    run_dir = str(tmp_path / "run")
+    port = free_port()
+    supervisor.up("fig5", run_dir=run_dir, port=port, fleet="soak", speed=SPEED, drone=False)
+    try:
+        world = World.from_scenario(load("fig5"))
+        tol = world.scenario.metrics.tolerance_m
+        with z.open(client_config(f"tcp/127.0.0.1:{port}")) as session:
+            from skyherd.protocol.keys import Keys
+
+            keys = Keys("soak")
+            w = Watcher(session, keys, world.target_shape_m)
+            assert w.wait(lambda o: o.truth and o.truth[-1][2] < tol, 40)
+            pids = {p["name"]: p["pid"] for p in supervisor.processes(supervisor.RunDir(tmp_path / "run"))}
+            # Warm-up: the first floods size the buffers and arenas to the largest payloads (a 20 MB
+            # one, an 8 MiB string); RSS then stays where it is (measured: flat over 8 floods).
+            for _ in range(2):
+                malformed(session, keys, seconds=3.0, distinct=2000)
+            time.sleep(1.0)
+            rss0 = {n: _rss_mb(p) for n, p in pids.items()}
+            logs0 = _dir_bytes(tmp_path / "run" / "logs")
+            sent = sum(malformed(session, keys, seconds=4.0, distinct=2000) for _ in range(2))
+            time.sleep(2.0)
+            grown = {n: _rss_mb(p) - rss0[n] for n, p in pids.items()}
+            logs = _dir_bytes(tmp_path / "run" / "logs") - logs0
+            assert w.wait(lambda o: o.truth and o.truth[-1][2] < tol, 20)
+        _, rows = supervisor.status(run_dir)
+        assert sent > 10_000
+        assert all(r["counters"].get("errors", 0) == 0 for r in rows), [(r["service"], r["counters"]) for r in rows]
+        assert max(grown.values()) < 10.0, grown  # MB: flat (before: 22 MB per 100k distinct keys, linearly)
+        assert logs < 64 * 1024, logs  # a line per kind and burst, not per payload
+        assert all(pids[n] == p["pid"] for n, p in
+                   {p["name"]: p for p in supervisor.processes(supervisor.RunDir(tmp_path / "run"))}.items())
+    finally:
+        supervisor.down(run_dir)
