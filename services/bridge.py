@@ -194,6 +194,8 @@ class BridgeService:
             log.warning("bridge: e-stop %s by %s%s", "ENGAGED" if msg.engaged else "released", source,
                         f"; still held by {', '.join(holding)}" if holding and not msg.engaged else "")
             self.rt.counters["estop_engaged" if msg.engaged else "estop_released"] += 1
+            self.watchdog()  # detail and state now, and a report at once: `skyherd estop` waits for it
+            self.rt.report_now()
 
     def watchdog(self) -> int:
         """One watchdog pass: zero every stale robot (re-sent every STALE_REPEAT_S while stale).

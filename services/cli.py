@@ -448,19 +448,41 @@ def _cmd_estop(args: argparse.Namespace) -> int:
                                         priority=zenoh.Priority.REAL_TIME, express=True)
         # Put as soon as a subscriber (the bridge) is matched, not after a fixed pause (0.3 s was
         # most of the 0.8-0.9 s from the call to the wire).
+        from skyherd.protocol.messages import ServiceHealth
+
+        reports: list = []
+        health = Codec(ServiceHealth)
+        sub = session.declare_subscriber(keys.status("bridge"), lambda s: reports.append(health.decode(
+            s.payload.to_bytes())))
         end = time.monotonic() + 2.0
         while not pub.matching_status.matching and time.monotonic() < end:
             time.sleep(0.005)
         matched = pub.matching_status.matching
+        sent_at = time.time_ns()
         for _ in range(3):  # a stop must not hinge on one datagram
             pub.put(Codec(EStop).encode(msg))
             time.sleep(0.02)
+
+        def confirms(h) -> bool:  # the bridge's own word on the state it now holds
+            held = (h.detail.startswith("e-stop engaged (")
+                    and args.source in h.detail[len("e-stop engaged ("):].split(")", 1)[0].split(", "))
+            return h.stamp_ns >= sent_at and held != args.release
+
+        end = time.monotonic() + 2.0
+        while matched and not any(confirms(h) for h in list(reports)) and time.monotonic() < end:
+            time.sleep(0.01)
+        confirmed = any(confirms(h) for h in list(reports))
+        sub.undeclare()
     what = "released" if args.release else "ENGAGED"
+    if matched and not confirmed:
+        print(f"skyherd: e-stop {what.lower()} sent on {keys.estop}, but the bridge did not confirm it within 2 s: "
+              f"check `skyherd status`", file=sys.stderr)
+        return 1
     if not matched:
         print(f"skyherd: e-stop {what} on {keys.estop}, but no bridge is listening there (is the stack up, and "
               f"--fleet right?): not delivered, and a bridge that starts later will not know of it", file=sys.stderr)
         return 1
-    print(f"skyherd: e-stop {what} on {keys.estop}", file=sys.stderr)
+    print(f"skyherd: e-stop {what} on {keys.estop} (confirmed by the bridge)", file=sys.stderr)
     return 0
 
 

@@ -310,6 +310,13 @@ class Runtime:
             rates={k: round(r.per_s(), 2) for k, r in list(self._rates.items())},
             counters=counters)
 
+    def report_now(self) -> None:
+        """Publish a health report at once (a state change someone waits to see confirmed)."""
+        try:
+            self._health_pub.put(self.health())
+        except Exception:
+            log.exception("%s: could not publish health", self.name)
+
     def _health_loop(self) -> None:
         from .telemetry import log_health
 

@@ -97,7 +97,8 @@ def test_up_status_down_through_the_cli(tmp_path):
         assert busy.returncode == 2 and f"port {port}" in busy.stderr and "in use" in busy.stderr
         status = json.loads(run("status", "--run-dir", rd, "--json").stdout)
         assert status["ok"] and {s["service"] for s in status["services"]} >= {"controller", "bridge"}
-        run("estop", "--fleet", "cli", "--connect", f"tcp/127.0.0.1:{port}")
+        engaged = run("estop", "--fleet", "cli", "--connect", f"tcp/127.0.0.1:{port}")
+        assert "confirmed by the bridge" in engaged.stderr  # the bridge's own report, not hope
         import time
 
         time.sleep(1.5)
