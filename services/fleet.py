@@ -53,6 +53,7 @@ class FleetService:
         self._cmd_v = np.zeros(world.n)
         self._cmd_w = np.zeros(world.n)
         self._cmd_at = np.full(world.n, -np.inf)  # monotonic time of the last command
+        self._clamped_at = -np.inf  # the last command beyond the robots' limits
         self._lock = threading.Lock()
         self.sim_time = 0.0
         self._truth = rt.publisher(rt.keys.truth, RobotStates)
@@ -72,6 +73,7 @@ class FleetService:
         v, w = scale_into_limits(cmd.v, cmd.omega, *self.limits)
         if (v, w) != (cmd.v, cmd.omega):
             self.rt.counters["clamped"] += 1  # the bridge limits too: this counts what got past it
+            self._clamped_at = time.monotonic()
         with self._lock:
             self._cmd_v[rid] = v
             self._cmd_w[rid] = w
@@ -102,6 +104,13 @@ class FleetService:
             self.step(period)
             k += 1
             if k % self.truth_every == 0:
+                # Health: commands beyond what the robots can do mean a bridge set up with other
+                # limits, or someone else on robot/<id>/cmd (issue 11 M1 looked "ok").
+                recent = time.monotonic() - self._clamped_at < 10.0
+                self.rt.degraded = recent
+                self.rt.detail = (f"commands beyond the robots' limits arrived ({self.rt.counters['clamped']} "
+                                  "clamped): another publisher on robot/<id>/cmd, or a bridge with other limits?"
+                                  if recent else "")
                 state = self.state()
                 self._truth.put(state)
                 if k % (self.truth_every * TELEMETRY_EVERY) == 0:

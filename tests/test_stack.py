@@ -241,6 +241,8 @@ def test_the_fleet_itself_keeps_commands_inside_the_robots_limits(fig5_stack):
     assert moved <= v_max * (truth.sim_time_s - start[2]) + 1e-6
     assert max(map(abs, truth.v)) <= v_max + 1e-9
     assert stack.running["fleet"].runtime.counters["clamped"] >= 1
+    health = stack.running["fleet"].runtime.health()
+    assert health.state == "degraded" and "beyond the robots' limits" in health.detail
 
 
 def test_one_frame_numbered_far_ahead_costs_a_few_frames_not_ten_seconds(fig5_stack):
