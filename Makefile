@@ -43,6 +43,7 @@ bench: $(STAMP)
 	$(BIN)/skyherd bench telemetry
 	$(BIN)/skyherd bench latency
 	$(BIN)/skyherd bench formation --assignment
+	$(BIN)/skyherd bench robustness
 	$(BIN)/skyherd bench scale --methods cbf,gyroscopic
 
 clean:

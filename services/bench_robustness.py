@@ -49,18 +49,25 @@ class Watcher:
         self.shape = shape
         self.truth: list[tuple[int, float, float]] = []  # (stamp_ns, max |v|, formation error)
         self.acks: list[int] = []  # accepted_ns
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()  # wait()'s predicates call first_after() under it
         tc, ac = Codec(RobotStates), Codec(CommandAck)
 
         def on_truth(s):
-            m = tc.decode(s.payload.to_bytes())
+            try:
+                m = tc.decode(s.payload.to_bytes())
+            except msgspec.DecodeError:  # this bench's own junk on the truth key
+                return
             xy = np.column_stack([m.x, m.y])
             with self._lock:
                 self.truth.append((m.stamp_ns, float(np.max(np.abs(m.v))), float(self._rms(xy, self.shape))))
 
         def on_ack(s):
+            try:
+                accepted = ac.decode(s.payload.to_bytes()).accepted_ns
+            except msgspec.DecodeError:
+                return
             with self._lock:
-                self.acks.append(ac.decode(s.payload.to_bytes()).accepted_ns)
+                self.acks.append(accepted)
 
         self._subs = [session.declare_subscriber(keys.truth, on_truth), session.declare_subscriber(keys.acks, on_ack)]
 

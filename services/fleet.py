@@ -3,7 +3,10 @@
 Integrates eq. (8) at a fixed rate in real time (or ``--speed`` times faster) and publishes the
 ground truth, which only the simulated camera and telemetry read, never the controller. Like
 real robot firmware, a robot whose last command is older than ``--firmware-timeout`` stops on its
-own; the bridge's watchdog is the first line, this is the second.
+own; the bridge's watchdog is the first line, this is the second, and the only one when the
+bridge itself (or the router) is lost: 0.15 s, so that every robot is at zero within 200 ms of
+any control loss (the bridge sends at least every 0.1 s while it lives: commands at the frame
+rate, zeros every 0.1 s while they are stale).
 """
 
 from __future__ import annotations
@@ -27,13 +30,14 @@ TELEMETRY_EVERY: int = 5  # truth goes out at 50 Hz; the world view needs 10
 from .runtime import Runtime, add_common_args, log, serve, setup_logging, zenoh_config
 
 STEP_HZ: float = 100.0
+FIRMWARE_TIMEOUT_S: float = 0.15  # was 0.5: a lost bridge left the robots moving 480 ms
 TRUTH_HZ: float = 50.0
 
 
 class FleetService:
     name = "fleet"
 
-    def __init__(self, rt: Runtime, world: World, speed: float = 1.0, firmware_timeout_s: float = 0.5,
+    def __init__(self, rt: Runtime, world: World, speed: float = 1.0, firmware_timeout_s: float = FIRMWARE_TIMEOUT_S,
                  step_hz: float = STEP_HZ, truth_hz: float = TRUTH_HZ):
         self.rt = rt
         self.world = world
@@ -129,8 +133,8 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     add_common_args(parser)
     parser.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second (default 1)")
     parser.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
-    parser.add_argument("--firmware-timeout", type=float, default=0.5, metavar="S",
-                        help="a robot stops by itself when its last command is older (default 0.5 s)")
+    parser.add_argument("--firmware-timeout", type=float, default=FIRMWARE_TIMEOUT_S, metavar="S",
+                        help=f"a robot stops by itself when its last command is older (default {FIRMWARE_TIMEOUT_S} s)")
     return parser
 
 

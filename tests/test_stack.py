@@ -57,7 +57,9 @@ def test_watchdog_stops_every_robot_when_the_controller_stops(fig5_stack):
     assert mon.wait_for(lambda o: o.last_truth.stamp_ns > 0 and max(map(abs, o.last_truth.v)) == 0
                         and max(map(abs, o.last_truth.omega)) == 0, timeout_s=2 * timeout)
     assert time.monotonic() - t_stop <= 2 * timeout + 0.05
-    assert stack.running["bridge"].runtime.counters["watchdog_stops"] >= 1
+    # The robots' own firmware timeout (0.15 s) may stop them first; the bridge's watchdog
+    # (0.2 s) must still engage, and hold them.
+    assert mon.wait_for(lambda o: stack.running["bridge"].runtime.counters["watchdog_stops"] >= 1, timeout_s=timeout)
 
 
 def test_estop_holds_every_robot_until_released(fig5_stack):
