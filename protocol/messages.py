@@ -29,11 +29,15 @@ class _Msg(msgspec.Struct, tag_field="type", forbid_unknown_fields=True, array_l
 # A camera height (m) a message may carry: from a hand-held target photo to a high drone. A
 # height of 5e-324 once made every frame raise (issue 11 M2, M4).
 Height = Annotated[float, msgspec.Meta(ge=1e-3, le=1e5)]
-MAX_CALIBRATED = 100.0
+MAX_CALIBRATED = 100.0  # |x|, |y| of a calibrated image point: 89.4 degrees off the axis
 # Strings are bounded too: each is copied into logs, health and reasons.
 Name = Annotated[str, msgspec.Meta(max_length=64)]  # a service, a source of an e-stop
 Short = Annotated[str, msgspec.Meta(max_length=256)]  # a reason
-Text = Annotated[str, msgspec.Meta(max_length=4096)]  # a detail, a file path  # |x|, |y| of a calibrated image point: 89.4 degrees off the axis
+Text = Annotated[str, msgspec.Meta(max_length=4096)]  # a detail, a file path
+# Arrays as well: per robot, and a fleet is far smaller than this (3000 is the largest scale run).
+MAX_ROBOTS = 100_000
+Ints = Annotated[list[int], msgspec.Meta(max_length=MAX_ROBOTS)]
+Floats = Annotated[list[float], msgspec.Meta(max_length=MAX_ROBOTS)]
 
 
 def _tag(name: str) -> str:
@@ -65,10 +69,10 @@ class Detections(_Msg, tag=_tag("Detections")):
 
     header: FrameHeader
     height_m: Height  # camera height above the robots' plane
-    ids: list[int]
-    x: list[float]  # calibrated image coordinates
-    y: list[float]
-    heading: list[float]  # image angle atan2(dy, dx) of the robot's forward axis; NaN: unknown
+    ids: Ints
+    x: Floats  # calibrated image coordinates
+    y: Floats
+    heading: Floats  # image angle atan2(dy, dx) of the robot's forward axis; NaN: unknown
     frame_motion: tuple[float, float, float, float] | None = None  # (Re A, Im A, Re t, Im t) prev->this
 
     def __post_init__(self) -> None:
@@ -79,10 +83,10 @@ class CommandBatch(_Msg, tag=_tag("CommandBatch")):
     """controller -> bridge: one velocity command per robot for one frame."""
 
     header: FrameHeader
-    ids: list[int]
-    v: list[float]  # m/s
-    omega: list[float]  # rad/s
-    status: list[int]  # skyherd.services.core.formation.Hold codes
+    ids: Ints
+    v: Floats  # m/s
+    omega: Floats  # rad/s
+    status: Ints  # skyherd.services.core.formation.Hold codes
 
     def __post_init__(self) -> None:
         _same_length(self, "ids", "v", "omega", "status")
@@ -120,12 +124,12 @@ class RobotStates(_Msg, tag=_tag("RobotStates")):
 
     sim_time_s: float
     stamp_ns: int
-    ids: list[int]
-    x: list[float]
-    y: list[float]
-    phi: list[float]  # paper's heading: counter-clockwise from +y
-    v: list[float]  # applied velocities
-    omega: list[float]
+    ids: Ints
+    x: Floats
+    y: Floats
+    phi: Floats  # paper's heading: counter-clockwise from +y
+    v: Floats  # applied velocities
+    omega: Floats
 
     def __post_init__(self) -> None:
         _same_length(self, "ids", "x", "y", "phi", "v", "omega")
@@ -151,9 +155,10 @@ class ControllerTelemetry(_Msg, tag=_tag("ControllerTelemetry")):
     header: FrameHeader
     hd: tuple[float, float, float, float]  # h11, h12, h13, h23 of H^d
     scale: float
-    goals_x: list[float]
-    goals_y: list[float]
-    pairwise: list[tuple[float, float, float, float]] = []  # only for small fleets
+    goals_x: Floats
+    goals_y: Floats
+    pairwise: Annotated[list[tuple[float, float, float, float]],
+                        msgspec.Meta(max_length=MAX_ROBOTS)] = []  # only for small fleets
 
 
 class ServiceHealth(_Msg, tag=_tag("ServiceHealth")):
@@ -185,14 +190,15 @@ class Target(_Msg, tag=_tag("Target")):
     """The desired formation as one image shows it: robot ids and their calibrated image points,
     and the camera height the image was taken from. Also the target file's content (JSON)."""
 
-    ids: list[int]
-    x: list[float]  # calibrated image coordinates
-    y: list[float]
+    ids: Ints
+    x: Floats  # calibrated image coordinates
+    y: Floats
     height_m: Height
     source: Text = ""  # where it came from: a photo's path, a scenario, "snapshot of frame N"
     image_width: int | None = None  # the image it was detected in, for drawing
     image_height: int | None = None
-    pixels: list[tuple[float, float]] = []  # the detected marker centres, pixels
+    pixels: Annotated[list[tuple[float, float]],
+                      msgspec.Meta(max_length=MAX_ROBOTS)] = []  # the detected marker centres, pixels
 
     def __post_init__(self) -> None:
         _same_length(self, "ids", "x", "y")

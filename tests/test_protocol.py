@@ -92,6 +92,14 @@ def test_strings_are_bounded():
     with pytest.raises(DecodeError, match="length <= 64"):
         codec.decode(codec.encode(EStop(engaged=True, source="x" * (8 << 20))))
     assert codec.decode(codec.encode(EStop(engaged=True, source="operator"))).source == "operator"
+    # ...and so are arrays (a fleet is far smaller than MAX_ROBOTS).
+    from skyherd.protocol.messages import MAX_ROBOTS
+
+    raw = msgspec.to_builtins(SAMPLES[1])
+    n = MAX_ROBOTS + 1
+    raw.update(ids=list(range(n)), v=[0.0] * n, omega=[0.0] * n, status=[0] * n)
+    with pytest.raises(DecodeError, match=f"length <= {MAX_ROBOTS}"):
+        Codec(CommandBatch).decode(msgspec.msgpack.encode(raw))
 
 
 def test_parallel_arrays_and_ids_are_checked_on_decode():
