@@ -177,7 +177,7 @@ def bench_robustness(progress: bool = False) -> list[dict]:
         run_dir = str(Path(tmp) / "run")
         port = free_port()
         say("starting the stack")
-        procs = supervisor.up("fig5", run_dir=run_dir, port=port, fleet=FLEET, speed=SPEED, drone=False)
+        supervisor.up("fig5", run_dir=run_dir, port=port, fleet=FLEET, speed=SPEED, drone=False)
         keys = Keys(FLEET)
         try:
             from .runtime import client_config
