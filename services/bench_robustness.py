@@ -225,9 +225,10 @@ def bench_robustness(progress: bool = False) -> list[dict]:
                     w.wait(lambda o: o.first_after(t_loss, "truth", lambda v, e: v == 0.0) is not None, 5)
                     zero = w.first_after(t_loss, "truth", lambda v, e: v == 0.0)
                     back = None
-                    if w.wait(lambda o: o.first_after(t_loss + int(((zero or 0) + 0.1) * 1e9), "acks",
-                                                      lambda v, e: True) is not None, 40):
-                        back = w.first_after(t_loss + int(((zero or 0) + 0.1) * 1e9), "acks", lambda v, e: True)
+                    after = (zero or 0.0) + 0.1  # commands again: the first ack once the robots were at zero
+                    if w.wait(lambda o: o.first_after(t_loss + int(after * 1e9), "acks", lambda v, e: True) is not None,
+                              40):
+                        back = after + w.first_after(t_loss + int(after * 1e9), "acks", lambda v, e: True)
                     again = None
                     if w.wait(lambda o: o.first_after(t_loss, "truth", lambda v, e: e < tol) is not None, 60):
                         again = w.first_after(t_loss, "truth", lambda v, e: e < tol)
