@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import os
 import signal
+import sys
 import tempfile
 import threading
 import time
@@ -164,7 +165,7 @@ def bench_robustness(progress: bool = False) -> list[dict]:
 
     def say(msg):
         if progress:
-            print(f"bench robustness: {msg}", flush=True, file=__import__("sys").stderr)
+            print(f"bench robustness: {msg}", flush=True, file=sys.stderr)
 
     world = World.from_scenario(load("fig5"))
     tol = world.scenario.metrics.tolerance_m
@@ -221,7 +222,6 @@ def bench_robustness(progress: bool = False) -> list[dict]:
                     pid = {p["name"]: p["pid"] for p in supervisor.processes(supervisor.RunDir(Path(run_dir)))}[service]
                     t_loss = time.time_ns()
                     os.kill(pid, signal.SIGKILL if how == "kill" else signal.SIGSTOP)
-                    zero = None
                     w.wait(lambda o: o.first_after(t_loss, "truth", lambda v, e: v == 0.0) is not None, 5)
                     zero = w.first_after(t_loss, "truth", lambda v, e: v == 0.0)
                     back = None

@@ -13,7 +13,9 @@ counted.
 from __future__ import annotations
 
 import argparse
+import json
 import math
+import os
 import sys
 import threading
 import time
@@ -25,7 +27,8 @@ from skyherd.sim.scenario import load
 
 from .core.safety import scale_into_limits
 from .telemetry import Telemetry, log_ack
-from .runtime import Publisher, Runtime, add_common_args, log, serve, setup_logging, zenoh_config
+from .runtime import (Publisher, Runtime, add_common_args, log, serve, setup_logging, write_atomically,
+                      zenoh_config)
 
 WATCHDOG_HZ: float = 50.0
 FUTURE_SKEW_S: float = 0.25  # a batch stamped further ahead than this is refused (clock skew allowance)
@@ -56,8 +59,6 @@ def read_latch(path: str) -> set[str]:
     """The sources holding the e-stop when the last bridge stopped. A latch that cannot be
     read holds the stop (as the operator's): a bridge must not start moving robots because its
     memory of an e-stop is damaged."""
-    import json
-
     try:
         with open(path) as f:
             holding = json.load(f)["holding"]
@@ -73,22 +74,25 @@ def read_latch(path: str) -> set[str]:
 
 
 def write_latch(path: str, holding: set[str]) -> None:
-    """Atomically: a crash mid-write leaves the old state, never half a file."""
-    import json
-    import os
+    write_atomically(path, json.dumps({"holding": sorted(holding), "stamp_ns": time.time_ns()}).encode())
 
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = f"{path}.{os.getpid()}.tmp"
-    with open(tmp, "w") as f:
-        json.dump({"holding": sorted(holding), "stamp_ns": time.time_ns()}, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+
+ESTOP_DETAIL = "e-stop engaged ("
+
+
+def estop_detail(holding: set[str]) -> str:
+    """The bridge's health detail while the e-stop is engaged; :func:`estop_holders` reads it."""
+    return f"{ESTOP_DETAIL}{', '.join(sorted(holding))})"
+
+
+def estop_holders(detail: str) -> set[str]:
+    """The sources holding the e-stop, from a bridge's health detail (empty: not engaged)."""
+    if not detail.startswith(ESTOP_DETAIL):
+        return set()
+    return set(detail[len(ESTOP_DETAIL):].split(")", 1)[0].split(", "))
 
 
 def default_latch(fleet: str) -> str:
-    import os
-
     state = os.environ.get("XDG_STATE_HOME") or os.path.join(os.path.expanduser("~"), ".local", "state")
     return os.path.join(state, "skyherd", f"estop-{fleet}.json")
 
@@ -211,7 +215,7 @@ class BridgeService:
                             self.rt.counters["watchdog_stops"] += 1  # a transition, not a repeat
                         self._zero(rid, "e-stop" if self.estop_engaged else "watchdog: no fresh command")
             self.rt.degraded = self.estop_engaged or stale > 0
-            self.rt.detail = (f"e-stop engaged ({', '.join(sorted(self.estops))})" if self.estop_engaged
+            self.rt.detail = (estop_detail(self.estops) if self.estop_engaged
                               else f"{stale} robot(s) without fresh commands" if stale else "")
         return stale
 

@@ -463,10 +463,10 @@ def _cmd_estop(args: argparse.Namespace) -> int:
             pub.put(Codec(EStop).encode(msg))
             time.sleep(0.02)
 
+        from .bridge import estop_holders
+
         def confirms(h) -> bool:  # the bridge's own word on the state it now holds
-            held = (h.detail.startswith("e-stop engaged (")
-                    and args.source in h.detail[len("e-stop engaged ("):].split(")", 1)[0].split(", "))
-            return h.stamp_ns >= sent_at and held != args.release
+            return h.stamp_ns >= sent_at and (args.source in estop_holders(h.detail)) != args.release
 
         end = time.monotonic() + 2.0
         while matched and not any(confirms(h) for h in list(reports)) and time.monotonic() < end:

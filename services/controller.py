@@ -31,9 +31,9 @@ from .core.gating import DetectionGate, GateParams
 from .core.homography import as_real, pairwise_homographies
 from .core.latency import LatencyEstimate
 from .telemetry import Telemetry, log_controller, log_series_names
-from .runtime import Runtime, add_common_args, log, serve, setup_logging, zenoh_config
+from .runtime import Runtime, add_common_args, log, serve, setup_logging, write_atomically, zenoh_config
 from .simulation import PAIRWISE_RECORD_MAX, controller_params, gate_params
-from .target import TargetError, load_target
+from .target import TargetError, load_target, target_json
 
 
 SEQ_RESTART_GAP: int = 300  # frames; a larger step back in sequence means the camera restarted
@@ -99,16 +99,8 @@ class ControllerService:
         log.info("controller: new target from %s: %d robots", target.source or key, len(target.ids))
 
     def _keep(self, target: Target) -> None:
-        """Write the target set at run time where the next controller finds it (atomically)."""
-        import os
-
-        from .target import save_target
-
-        path = self.keep_target
-        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-        tmp = f"{path}.{os.getpid()}.tmp"
-        save_target(target, tmp)
-        os.replace(tmp, path)
+        """Write the target set at run time where the next controller finds it."""
+        write_atomically(self.keep_target, target_json(target))
 
     def _on_ack(self, ack: CommandAck, _key: str) -> None:
         with self._lock:

@@ -31,7 +31,7 @@ class HealthWatch:
     """Decides, from health arrival times and supervisord's table, whom to restart."""
 
     def __init__(self, silent_s: float = 5.0, grace_s: float = 15.0):
-        self.silent_s, self.grace_s = silent_s, grace_s
+        self.silent_after_s, self.grace_s = silent_s, grace_s
         self.heard: dict[str, float] = {}  # service -> monotonic time of its last report
         self._lock = threading.Lock()
 
@@ -39,13 +39,22 @@ class HealthWatch:
         with self._lock:
             self.heard[msg.service] = time.monotonic()
 
+    def silence(self, name: str, now: float) -> float:
+        with self._lock:
+            return now - self.heard.get(name, -float("inf"))
+
+    def forget(self, name: str) -> None:
+        """A restarted service starts its silence afresh (after the grace period)."""
+        with self._lock:
+            self.heard.pop(name, None)
+
     def frozen(self, procs: list[dict], now: float | None = None) -> list[dict]:
         """The supervised processes to restart: RUNNING for longer than the grace period, silent
-        for ``silent_s`` while some other service was heard within it."""
+        for ``silent_after_s`` while some other service was heard within it."""
         now = time.monotonic() if now is None else now
         with self._lock:
             heard = dict(self.heard)
-        someone_fresh = any(now - t < self.silent_s for t in heard.values())
+        someone_fresh = any(now - t < self.silent_after_s for t in heard.values())
         out = []
         for p in procs:
             name = p["name"]
@@ -54,7 +63,7 @@ class HealthWatch:
             if p["now"] - p["start"] < self.grace_s:  # just (re)started: give it time to report
                 continue
             last = heard.get(name, -float("inf"))
-            if now - last >= self.silent_s and someone_fresh:
+            if now - last >= self.silent_after_s and someone_fresh:
                 out.append(p)
         return out
 
@@ -73,17 +82,17 @@ def watch(rt: Runtime, run_dir: Path, stop: threading.Event, silent_s: float, gr
             procs = processes(run)
         except OSError:
             continue  # supervisord busy or going down
-        for p in hw.frozen(procs):
+        now = time.monotonic()
+        for p in hw.frozen(procs, now):
             log.warning("health-watch: %s (pid %s) RUNNING but silent for %.0f s: killing it for supervisord to "
-                        "restart", p["name"], p["pid"], time.monotonic() - hw.heard.get(p["name"], 0.0))
+                        "restart", p["name"], p["pid"], min(hw.silence(p["name"], now), 1e9))
             try:
                 os.killpg(os.getpgid(p["pid"]), signal.SIGKILL)
             except (ProcessLookupError, PermissionError) as exc:
                 log.warning("health-watch: could not kill %s: %s", p["name"], exc)
                 continue
             rt.counters["restarts"] += 1
-            with hw._lock:
-                hw.heard.pop(p["name"], None)
+            hw.forget(p["name"])
 
 
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:

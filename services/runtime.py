@@ -174,6 +174,18 @@ class Publisher:
         self._rate.tick()
 
 
+def write_atomically(path: str, data: bytes) -> None:
+    """Replace ``path`` with ``data`` so that a crash mid-write leaves the old file, never half
+    of one (state that must outlive a restart: the e-stop latch, a kept target)."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = f"{path}.{os.getpid()}.tmp"
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
 ERRORS_WINDOW_S: float = 30.0  # handler errors this recent make health "degraded"
 ROUTER_WAIT_S: float = 60.0  # a service started before its router waits this long for it
 

@@ -33,9 +33,14 @@ class TargetError(ValueError):
 
 
 # -- the file ---------------------------------------------------------------------------------
+def target_json(target: Target) -> bytes:
+    """A target file's content."""
+    return msgspec.json.format(msgspec.json.encode(target), indent=2) + b"\n"
+
+
 def save_target(target: Target, path: str | Path) -> Path:
     path = Path(path)
-    path.write_bytes(msgspec.json.format(msgspec.json.encode(target), indent=2) + b"\n")
+    path.write_bytes(target_json(target))
     return path
 
 
