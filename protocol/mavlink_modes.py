@@ -66,7 +66,10 @@ class Flavour:
         return next((k for k, (m, s) in PX4.items() if m == int(p2) and (s == int(p3) or m != 4)), None)
 
 
-ARDUPILOT_FLAVOUR = Flavour("ardupilot", MAV_AUTOPILOT_ARDUPILOTMEGA, "GUIDED", "LOITER", "LAND", False, True)
+# The hold must hold with nobody on the sticks: ArduCopter's LOITER takes its climb rate from the
+# throttle stick, and with no RC (a lab, SITL) that sits at minimum -- it sinks at 2.5 m/s and
+# lands. BRAKE holds position and height by itself. PX4's Hold (AUTO.LOITER) needs no pilot.
+ARDUPILOT_FLAVOUR = Flavour("ardupilot", MAV_AUTOPILOT_ARDUPILOTMEGA, "GUIDED", "BRAKE", "LAND", False, True)
 PX4_FLAVOUR = Flavour("px4", MAV_AUTOPILOT_PX4, "OFFBOARD", "LOITER", "LAND", True, False)
 FLAVOURS = {"ardupilot": ARDUPILOT_FLAVOUR, "px4": PX4_FLAVOUR}
 

@@ -44,6 +44,10 @@ AUTOPILOT_COMPONENT = 1  # MAV_COMP_ID_AUTOPILOT1: the only component whose mode
 RESUME_AFTER_S = 1.0  # paused, the vehicle back in the offboard mode this long: resume
 PAUSE_AFTER_S = 0.5  # on mission, the vehicle out of it over heartbeats this far apart: pause
 LOST_AFTER_S = 3.0
+READY_TIMEOUT_S = 180.0  # configuring this long: a clear error (SITL's EKF alone takes ~40 s)
+TRANSIT_MIN_M = 0.5  # farther than this from the trajectory once on station: fly there first
+RECONNECT_MIN_S = 0.5  # a TCP or serial link that went away is reopened after this, doubling...
+RECONNECT_MAX_S = 5.0  # ...up to this
 SETPOINT_HZ = 20.0
 STREAM_INTERVAL_US = 20_000  # 50 Hz pose
 # Position + velocity feed-forward + yaw; ignore acceleration and yaw rate.
@@ -58,13 +62,36 @@ def ned_to_world(n: float, e: float, d: float) -> tuple[float, float, float]:
     return e, n, -d
 
 
+class LinkDown(ConnectionError):
+    """The link to the vehicle went away: the TCP peer closed it or the serial device vanished."""
+
+
+def open_link(connection: str, source_system: int, signing_key: bytes | None = None):
+    """A pymavlink connection that *says* when it breaks. pymavlink's TCP link prints "EOF on
+    TCP socket" and returns nothing, forever, once the autopilot restarts (404 MB of log in
+    90 s, issue 13); here its EOF and reset raise :class:`LinkDown` and the caller reopens it.
+    TCP connects once (no pymavlink retry loop sleeping inside our link thread)."""
+    kw = {"retries": 0} if connection.startswith("tcp:") else {}
+    conn = mavutil.mavlink_connection(connection, source_system=source_system, source_component=COMPANION_COMPONENT,
+                                      dialect="ardupilotmega", **kw)
+    if hasattr(conn, "handle_eof"):
+        def broken(*_args):
+            raise LinkDown(f"{connection}: the vehicle closed the connection")
+
+        conn.handle_eof = conn.handle_disconnect = broken
+    if signing_key is not None:
+        conn.setup_signing(signing_key, sign_outgoing=True)
+    return conn
+
+
 class DroneAdapter:
     name = "drone"
 
     def __init__(self, rt: Runtime | None, connection: str, trajectory: Trajectory, height_m: float,
                  autopilot: str = "auto", target_system: int = 1, signing_key: bytes | None = None,
                  on_exit: str = "hold", lost_after_s: float = LOST_AFTER_S, source_system: int | None = None,
-                 intrinsics=None):
+                 intrinsics=None, origin="takeoff", transit_speed_mps: float = 2.0,
+                 ready_timeout_s: float = READY_TIMEOUT_S):
         self.rt = rt
         self.intrinsics = intrinsics  # only to draw the camera's field of view in telemetry
         self._poses = 0
@@ -75,13 +102,38 @@ class DroneAdapter:
         self.target_system = target_system
         self.on_exit = on_exit
         self.lost_after_s = lost_after_s
+        self.ready_timeout_s = ready_timeout_s
+        self.transit_speed_mps = transit_speed_mps
+        # world = local - offset (x east, y north): where the trajectory sits in the vehicle's frame
+        if origin == "home":
+            self.offset: tuple[float, float] | None = (0.0, 0.0)
+        elif origin == "takeoff":
+            self.offset = None  # fixed when the vehicle's position is first known
+        else:
+            self.offset = (float(origin[0]), float(origin[1]))
+        self.origin = origin
+        self.transit_s = 0.0  # time spent flying to the trajectory (not the mission's tracking)
+        self.vehicle_says = ""  # the vehicle's last STATUSTEXT
+        self._says_at = -math.inf
+        self._why = ""  # why the vehicle is not on station yet
+        self._configuring_since = time.monotonic()
         # A companion computer usually shares the vehicle's system id (component 191, onboard computer).
         self.source_system = target_system if source_system is None else source_system
-        self.conn = mavutil.mavlink_connection(connection, source_system=self.source_system,
-                                               source_component=COMPANION_COMPONENT, dialect="ardupilotmega")
-        if signing_key is not None:
-            self.conn.setup_signing(signing_key, sign_outgoing=True)
+        self.connection = connection
+        self._signing_key = signing_key
+        self.conn = None  # the open link, None while it is down (TCP peer gone, serial unplugged)
+        self.link_drops = 0
+        self._link_error = ""
+        self._retry_in = RECONNECT_MIN_S
+        self._retry_at = 0.0
+        self._attempts = 0
+        try:
+            self.conn = self._open()  # udpin binds at once: the vehicle's first datagrams are not lost
+        except OSError as exc:
+            self._link_down(exc)
         self.phase = "connecting"
+        self._why_logged = ""
+        self._said: set[str] = set()  # STATUSTEXTs logged since the last mission start
         self.last_heartbeat = -math.inf
         self.vehicle_mode = ""
         self.armed = False
@@ -89,6 +141,7 @@ class DroneAdapter:
         self.other_since: float | None = None  # heartbeats in another mode (or disarmed) since
         self._peer = None  # the vehicle's address, once heard (udpin links)
         self.ned = (0.0, 0.0, 0.0)
+        self.speed = 0.0  # horizontal, m/s
         self.yaw_ned = 0.0
         self.have_position = False
         self.mission_t = 0.0  # trajectory time, frozen while the vehicle is lost
@@ -104,42 +157,111 @@ class DroneAdapter:
         self._estop_pub = rt.publisher(rt.keys.estop, EStop) if rt else None
 
     # ------------------------------------------------------------------ link thread
+    def _open(self):
+        return open_link(self.connection, self.source_system, self._signing_key)
+
+    def _link_down(self, exc: BaseException) -> None:
+        """The link broke (or would not open): drop it and reopen it later, backing off."""
+        with self._send_lock:
+            conn, self.conn = self.conn, None
+        if conn is not None:
+            self.link_drops += 1
+            try:
+                conn.close()
+            except OSError:
+                pass
+            log.warning("drone: link to the vehicle down (%s): reopening it", exc)
+            self._retry_in = RECONNECT_MIN_S
+            self._attempts = 0
+        self._link_error = str(exc) or type(exc).__name__
+        self._retry_at = time.monotonic() + self._retry_in
+        self._retry_in = min(2.0 * self._retry_in, RECONNECT_MAX_S)
+
+    def _reopen(self) -> None:
+        self._attempts += 1
+        try:
+            conn = self._open()
+        except OSError as exc:
+            if self._attempts in (1, 10) or self._attempts % 60 == 0:
+                log.warning("drone: cannot open %s (%s); attempt %d, retrying every %.0f s at most", self.connection,
+                            exc, self._attempts, RECONNECT_MAX_S)
+            self._link_down(exc)
+            return
+        with self._send_lock:
+            self.conn = conn
+        self._peer = None
+        self._retry_in = RECONNECT_MIN_S
+        self._link_error = ""
+        log.info("drone: link to %s open%s", self.connection, f" after {self._attempts} attempts" if self._attempts > 1 else "")
+
+    def _send(self, method: str, *args) -> bool:
+        """One message out; False (and the link marked down) when it cannot go."""
+        with self._send_lock:
+            conn = self.conn
+            if conn is None:
+                return False
+            try:
+                getattr(conn.mav, method)(*args)
+                return True
+            except OSError as exc:
+                error = exc
+        self._link_down(error)
+        return False
+
+    @property
+    def link_state(self) -> str:
+        if self.conn is not None:
+            return "up"
+        return f"down ({self._link_error}), reopening in {max(self._retry_at - time.monotonic(), 0.0):.1f} s"
+
+    # ------------------------------------------------------------------ link thread
     def _link(self) -> None:
-        """Heartbeat out at 1 Hz, setpoints out at 20 Hz while streaming, everything in."""
+        """Heartbeat out at 1 Hz, setpoints out at 20 Hz while streaming, everything in; a link
+        that breaks is reopened with backoff (TCP, serial; UDP never breaks)."""
         next_hb = next_sp = time.monotonic()
         while not self._link_stop.is_set():
             now = time.monotonic()
+            if self.conn is None:
+                if now >= self._retry_at:
+                    self._reopen()
+                if self.conn is None:
+                    self._link_stop.wait(0.05)
+                    continue
             if now >= next_hb:
                 self.heartbeat()
                 next_hb = now + 1.0
             if now >= next_sp:
                 sp = self.setpoint
                 if sp is not None:
-                    with self._send_lock:
-                        self.conn.mav.set_position_target_local_ned_send(
-                            int((now * 1000)) & 0xFFFFFFFF, self.target_system, 1, mav.MAV_FRAME_LOCAL_NED,
-                            TYPE_MASK_POS_VEL_YAW, sp[0], sp[1], sp[2], sp[3], sp[4], sp[5], 0, 0, 0, sp[6], 0)
+                    self._send("set_position_target_local_ned_send",
+                               int((now * 1000)) & 0xFFFFFFFF, self.target_system, 1, mav.MAV_FRAME_LOCAL_NED,
+                               TYPE_MASK_POS_VEL_YAW, sp[0], sp[1], sp[2], sp[3], sp[4], sp[5], 0, 0, 0, sp[6], 0)
                 next_sp = now + 1.0 / SETPOINT_HZ
+            conn = self.conn
+            if conn is None:
+                continue
             vehicle = False
             try:
-                m = self.conn.recv_match(blocking=True, timeout=0.01)
+                m = conn.recv_match(blocking=True, timeout=0.01)
                 if m is not None and m.get_type() != "BAD_DATA":
                     vehicle = self._on_message(m)
+            except OSError as exc:  # LinkDown, a reset, a serial device gone
+                self._link_down(exc)
+                continue
             except Exception:  # unsigned or mangled input when signing: refused by pymavlink
                 pass
             # pymavlink's udpin replies to whoever sent the last datagram: one packet from anyone
             # would redirect our setpoints away from the vehicle (its guided timeout then put
             # it in LOITER). Only the vehicle's autopilot sets where we send.
-            if hasattr(self.conn, "last_address"):
+            if hasattr(conn, "last_address"):
                 if vehicle:
-                    self._peer = self.conn.last_address
-                elif self._peer is not None and self.conn.last_address != self._peer:
-                    self.conn.last_address = self._peer
+                    self._peer = conn.last_address
+                elif self._peer is not None and conn.last_address != self._peer:
+                    conn.last_address = self._peer
 
     def heartbeat(self) -> None:
-        with self._send_lock:
-            self.conn.mav.heartbeat_send(mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID, 0, 0,
-                                         mav.MAV_STATE_ACTIVE)
+        self._send("heartbeat_send", mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID, 0, 0,
+                   mav.MAV_STATE_ACTIVE)
 
     def _on_message(self, m) -> bool:
         """Take in one message; True when it came from the vehicle's autopilot."""
@@ -174,20 +296,26 @@ class DroneAdapter:
                 self._ack_event.notify_all()
         elif kind == "LOCAL_POSITION_NED":
             self.ned = (m.x, m.y, m.z)
+            self.speed = math.hypot(m.vx, m.vy)
             self.have_position = True
             self._publish_pose()
         elif kind == "ATTITUDE":
             self.yaw_ned = m.yaw
         elif kind == "STATUSTEXT":
-            log.info("drone: vehicle says: %s", m.text)
+            text = str(m.text).strip()
+            if text not in self._said:  # ArduPilot repeats its pre-arm failures every few seconds: once
+                if len(self._said) < 256:
+                    self._said.add(text)
+                log.info("drone: vehicle says: %s", text)
+            self.vehicle_says, self._says_at = text, time.monotonic()
         return True
 
     def _publish_pose(self) -> None:
-        x, y, h = ned_to_world(*self.ned)
+        x, y, h = self._to_world(*self.ned)
         sp = self.setpoint if self.phase == "mission" else None
         target = None
         if sp is not None:
-            tx, ty, _ = ned_to_world(sp[0], sp[1], sp[2])
+            tx, ty, _ = self._to_world(sp[0], sp[1], sp[2])
             target = (tx, ty)
             self.tracking_errors.append(math.hypot(x - tx, y - ty))
         if self._pose_pub is not None:
@@ -205,8 +333,8 @@ class DroneAdapter:
         for attempt in range(tries):
             with self._ack_event:
                 self._acks.pop(command, None)
-            with self._send_lock:
-                self.conn.mav.command_long_send(self.target_system, 1, command, attempt, *p)
+            if not self._send("command_long_send", self.target_system, 1, command, attempt, *p):
+                return None
             end = time.monotonic() + timeout_s
             with self._ack_event:
                 while command not in self._acks and time.monotonic() < end:
@@ -221,17 +349,35 @@ class DroneAdapter:
     def _alive(self) -> bool:
         return time.monotonic() - self.last_heartbeat < self.lost_after_s
 
+    def _to_world(self, n: float, e: float, d: float) -> tuple[float, float, float]:
+        x, y, h = ned_to_world(n, e, d)
+        ox, oy = self.offset or (0.0, 0.0)
+        return x - ox, y - oy, h
+
+    def _anchor(self) -> None:
+        """``origin = "takeoff"``: the trajectory starts where the vehicle is (fixed once)."""
+        if self.offset is None:
+            x, y, _ = ned_to_world(*self.ned)
+            x0, y0, _ = self.trajectory.pose(0.0)
+            self.offset = (x - x0, y - y0)
+            log.info("drone: trajectory anchored at the take-off point (local %.1f m east, %.1f m north)", x, y)
+
     def _trajectory_setpoint(self, t: float):
         x, y, yaw = self.trajectory.pose(t)
         x2, y2, _ = self.trajectory.pose(t + 0.05)
-        n, e, d = world_to_ned(x, y, self.height_m)
+        ox, oy = self.offset or (0.0, 0.0)
+        n, e, d = world_to_ned(x + ox, y + oy, self.height_m)
         vn, ve = (y2 - y) / 0.05, (x2 - x) / 0.05
         return (n, e, d, vn, ve, 0.0, -yaw)
 
-    def _set_phase(self, phase: str, detail: str = "") -> None:
+    def _set_phase(self, phase: str, detail: str = "", why: str | None = None) -> None:
+        """``why``: what makes the detail news (default the detail): logged once per change."""
+        why = detail if why is None else why
         if phase != self.phase:
             log.info("drone: %s -> %s%s", self.phase, phase, f" ({detail})" if detail else "")
-        self.phase = phase
+        elif why and why != self._why_logged:
+            log.info("drone: %s: %s", phase, detail)  # why it still waits: once per change
+        self.phase, self._why_logged = phase, why
         if self.rt is not None:
             self.rt.detail = f"{phase}{': ' + detail if detail else ''}"
             # paused: somebody else flies it and no frames come, so the robots stand (issue 11)
@@ -250,17 +396,17 @@ class DroneAdapter:
         self.heartbeat()  # the vehicle hears us before we ask it for anything (its failsafe counts heartbeats)
         for msg_id in (mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mav.MAVLINK_MSG_ID_ATTITUDE):
             if self.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, STREAM_INTERVAL_US) != mav.MAV_RESULT_ACCEPTED:
-                self._set_phase("configuring", "SET_MESSAGE_INTERVAL not accepted")
-                return False
+                return self._refused("SET_MESSAGE_INTERVAL not accepted")
         end = time.monotonic() + 3.0
         while not self.have_position and time.monotonic() < end and not stop.is_set():
             time.sleep(0.05)
         if not self.have_position:
-            return False
+            return self._refused("no LOCAL_POSITION_NED from the vehicle (no position estimate yet)")
+        self._anchor()
         n, e, d = self.ned
         airborne = -d > 0.5 * self.height_m
-        if self.mission_t > 0 and airborne:
-            self.setpoint = self._trajectory_setpoint(self.mission_t)  # resume where we were
+        if airborne:  # hold here; the transit then flies back to where the mission left off
+            self.setpoint = (n, e, d, 0, 0, 0, self.yaw_ned)
         else:
             self.setpoint = (n, e, -self.height_m if f.needs_stream_before_offboard else d, 0, 0, 0, self.yaw_ned)
         if not f.needs_stream_before_offboard and not airborne:
@@ -268,23 +414,64 @@ class DroneAdapter:
         if f.needs_stream_before_offboard:
             time.sleep(1.0)  # PX4 takes OFFBOARD only with setpoints already streaming
         if self.vehicle_mode != f.offboard and not self.set_mode(f.offboard):
-            self._set_phase("configuring", f"{f.offboard} refused")
-            return False
+            return self._refused(f"{f.offboard} refused")
         if not self.armed:
             if self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) != mav.MAV_RESULT_ACCEPTED:
-                self._set_phase("configuring", "arming refused")
-                return False
+                return self._refused("arming refused")
         if not airborne:
             self._set_phase("takeoff")
             if f.takeoff_by_command and self.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0,
                                                      self.height_m) != mav.MAV_RESULT_ACCEPTED:
-                self._set_phase("configuring", "takeoff refused")
-                return False
+                return self._refused("takeoff refused")
             while -self.ned[2] < 0.95 * self.height_m and not stop.is_set():
                 if not self._alive():
                     return False
                 time.sleep(0.05)
         return True
+
+    def _refused(self, reason: str) -> bool:
+        """The vehicle is not ready: say why (with what it last said), once per change."""
+        short = reason
+        if self.vehicle_says and time.monotonic() - self._says_at < 10.0:
+            reason = f"{reason}; vehicle says: {self.vehicle_says}"
+        self._why = reason
+        waited = time.monotonic() - self._configuring_since
+        if self.phase == "failed" or waited > self.ready_timeout_s:
+            if self.phase != "failed":
+                log.error("drone: the vehicle is not ready after %.0f s (%s); still trying", waited, reason)
+            self._set_phase("failed", f"not ready after {self.ready_timeout_s:.0f} s: {reason}", why=short)
+        else:
+            self._set_phase("configuring", reason, why=short)
+        return False
+
+    def _transit(self, stop: threading.Event) -> None:
+        """From where the vehicle is to the trajectory at ``mission_t``, in a straight line at
+        ``transit_speed_mps``: a phase of its own (a 7.8 m jump to the first setpoint was the
+        issue), not counted in the mission's tracking error."""
+        goal = self._trajectory_setpoint(self.mission_t)
+        n0, e0, _ = self.ned
+        dn, de = goal[0] - n0, goal[1] - e0
+        dist = math.hypot(dn, de)
+        if dist < TRANSIT_MIN_M:
+            return
+        self._set_phase("transit", f"{dist:.1f} m to the trajectory at {self.transit_speed_mps:g} m/s")
+        speed = self.transit_speed_mps
+        duration = dist / speed
+        vn, ve = dn / duration, de / duration
+        start = time.monotonic()
+        while not stop.is_set() and self._alive() and self.phase == "transit":
+            tau = time.monotonic() - start
+            k = min(tau / duration, 1.0)
+            ff = k < 1.0
+            self.setpoint = (n0 + k * dn, e0 + k * de, goal[2], vn if ff else 0.0, ve if ff else 0.0, 0.0, goal[6])
+            near = math.hypot(self.ned[0] - goal[0], self.ned[1] - goal[1]) < TRANSIT_MIN_M and \
+                self.speed < 0.3  # arrived and slowed down: the mission starts from rest
+            if (k >= 1.0 and near) or tau > duration + 30.0:
+                break
+            if self.last_heartbeat > start + 0.1 and self._taken_over():
+                break
+            stop.wait(1.0 / SETPOINT_HZ)
+        self.transit_s += time.monotonic() - start
 
     def run(self, stop: threading.Event) -> None:
         link = threading.Thread(target=self._link, name="drone-link", daemon=True)
@@ -300,14 +487,24 @@ class DroneAdapter:
                         self._set_phase("lost", f"no heartbeat for {self.lost_after_s:.0f} s")
                         self._estop(True, "vehicle lost")
                         held = True
+                    if self.rt is not None:
+                        waiting = "no heartbeat yet" if self.phase == "connecting" else \
+                            f"no heartbeat for {time.monotonic() - self.last_heartbeat:.0f} s"
+                        self.rt.detail = f"{self.phase}: {waiting}; link {self.link_state}"
                     stop.wait(0.1)
                     continue
-                if self.phase in ("connecting", "lost", "configuring"):
-                    self._set_phase("configuring", f"{self.flavour.name} vehicle {self.target_system}")
+                if self.phase in ("connecting", "lost", "configuring", "failed"):
+                    if self.phase in ("connecting", "lost"):
+                        self._configuring_since = time.monotonic()
+                        self._set_phase("configuring", f"{self.flavour.name} vehicle {self.target_system}")
                     if not self._get_on_station(stop):
                         stop.wait(0.5)
                         continue
+                    self._transit(stop)
+                    if self.phase == "paused":
+                        continue
                     self._set_phase("mission")
+                    self._said.clear()
                     if held:
                         self._estop(False, "vehicle back, flight resumed")
                         held = False
@@ -332,7 +529,8 @@ class DroneAdapter:
             self._finish()
             self._link_stop.set()
             link.join(2.0)
-            self.conn.close()
+            if self.conn is not None:
+                self.conn.close()
 
     def _taken_over(self) -> bool:
         """On mission, a heartbeat shows the vehicle disarmed or in another mode: a pilot or the
@@ -359,7 +557,7 @@ class DroneAdapter:
         if self.phase == "paused":
             return  # somebody else flies it now
         self.setpoint = None
-        mode = self.flavour.land if self.on_exit == "land" else self.flavour.hold
+        mode = {"land": self.flavour.land, "loiter": "LOITER"}.get(self.on_exit, self.flavour.hold)
         ok = self.set_mode(mode)
         log.info("drone: leaving, vehicle to %s (%s)", mode, "accepted" if ok else "no answer")
 
@@ -378,7 +576,10 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     parser.add_argument("--source-system", type=int, default=None,
                         help="our MAVLink system id (default: the vehicle's, as a companion computer)")
     parser.add_argument("--signing-key", metavar="FILE", help="sign with this 32-byte key (64 hex digits)")
-    parser.add_argument("--on-exit", choices=["hold", "land"], default="hold", help="what the vehicle does when we stop")
+    parser.add_argument("--on-exit", choices=["hold", "loiter", "land"], default="hold",
+                        help="what the vehicle does when the adapter stops: hold where it is with no pilot (ArduPilot "
+                             "BRAKE, PX4 Hold; the default), loiter (ArduPilot LOITER: needs a pilot on the throttle, "
+                             "without one it sinks and lands) or land")
     return parser
 
 

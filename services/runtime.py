@@ -366,9 +366,49 @@ class Runtime:
         self.telemetry.close()  # after the last health report: it is in the recording too
 
 
+class RepeatFilter(logging.Filter):
+    """No log line more than once per ``every_s``: a repeat inside that time is dropped and
+    counted, and the next one let through says how many were dropped since. A service whose
+    link is down must not write 400 MB of the same line (issue 13: a lost TCP autopilot did).
+
+    Lines are the same when their logger, level and text with its arguments filled in are;
+    distinct lines are remembered up to ``keep`` (the oldest forgotten first)."""
+
+    def __init__(self, every_s: float = 1.0, keep: int = 1024, clock: Callable[[], float] = time.monotonic):
+        super().__init__()
+        self.every_s, self.keep, self.clock = every_s, keep, clock
+        self._seen: dict[tuple, list] = {}  # line -> [last let through, dropped since]
+        self._lock = threading.Lock()
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        try:
+            text = record.getMessage()
+        except Exception:  # a malformed call: let logging report it as it does
+            return True
+        key = (record.name, record.levelno, text)
+        now = self.clock()
+        with self._lock:
+            seen = self._seen.get(key)
+            if seen is not None and now - seen[0] < self.every_s:
+                seen[1] += 1
+                return False
+            dropped = seen[1] if seen is not None else 0
+            self._seen.pop(key, None)
+            self._seen[key] = [now, 0]  # re-inserted: the dict keeps the most recent last
+            while len(self._seen) > self.keep:
+                self._seen.pop(next(iter(self._seen)))
+        if dropped:
+            record.msg, record.args = f"{text} (repeated {dropped} more times)", None
+        return True
+
+
 def setup_logging(level: str) -> None:
+    """Every service's logging: one line per record, repeats limited by :class:`RepeatFilter`."""
     logging.basicConfig(level=getattr(logging, str(level).upper(), logging.INFO),
                         format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    for handler in logging.getLogger().handlers:
+        if not any(isinstance(f, RepeatFilter) for f in handler.filters):
+            handler.addFilter(RepeatFilter())
 
 
 def serve(run: Callable[[threading.Event], None]) -> int:

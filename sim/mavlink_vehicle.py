@@ -13,7 +13,13 @@ pymavlink connection string (default ``udpout:127.0.0.1:14550``, where a compani
 * setpoint timeout -> hold; companion heartbeat lost -> failsafe hold; PX4 refuses OFFBOARD
   unless setpoints already stream;
 * messages from system ids other than its own and the GCS's (255) are ignored;
-* optional MAVLink 2 signing with a key file: unsigned messages are then refused.
+* optional MAVLink 2 signing with a key file: unsigned messages are then refused;
+* a TCP server (``tcpin:127.0.0.1:5760``, as SITL) that takes the next client when one leaves;
+  a vehicle started again on the same port is an autopilot restart (on the ground, disarmed);
+* ``ready_after_s``: like ArduCopter before its EKF uses GPS, GUIDED and arming are refused and
+  "PreArm: EKF3 waiting for GPS" repeats every second until then;
+* ArduPilot's LOITER as it flies with nobody on the sticks (``rc=False``, the default): the
+  throttle sits at minimum, so it sinks at 2.5 m/s and lands. BRAKE holds position.
 """
 
 from __future__ import annotations
@@ -52,6 +58,22 @@ def load_signing_key(path: str) -> bytes:
     return key
 
 
+def _serve_one_client_after_another(conn) -> None:
+    """pymavlink's TCP server keeps a client that closed (reads return nothing, forever): a
+    companion that reconnects would never be heard. Like SITL, take the next one."""
+    read = conn.recv
+
+    def recv(n=None):
+        data = read(n)
+        if conn.port is not None and data == b"":
+            conn.port.close()
+            conn.port = None
+            conn.fd = conn.listen.fileno()
+        return data
+
+    conn.recv = recv
+
+
 @dataclass
 class Limits:
     v_xy: float = 5.0  # m/s
@@ -66,14 +88,19 @@ class SimulatedVehicle:
 
     def __init__(self, connection: str, flavour: Flavour, sysid: int = 1, setpoint_timeout_s: float | None = None,
                  companion_timeout_s: float = 3.0, signing_key: bytes | None = None, limits: Limits | None = None,
-                 home_ned: tuple[float, float] = (0.0, 0.0)):
+                 home_ned: tuple[float, float] = (0.0, 0.0), ready_after_s: float = 0.0, rc: bool = False):
         self.flavour = flavour
+        self.ready_after_s = ready_after_s
+        self.rc = rc  # a pilot holds the throttle centred (LOITER then holds height)
+        self._next_prearm = 0.0
         self.sysid = sysid
         self.limits = limits or Limits()
         self.setpoint_timeout_s = setpoint_timeout_s or (0.5 if flavour.name == "px4" else 1.0)
         self.companion_timeout_s = companion_timeout_s
         self.conn = mavutil.mavlink_connection(connection, source_system=sysid, source_component=1,
                                                dialect="ardupilotmega")
+        if isinstance(self.conn, mavutil.mavtcpin):
+            _serve_one_client_after_another(self.conn)
         if signing_key is not None:
             self.conn.setup_signing(signing_key, sign_outgoing=True)  # unsigned input is refused
         self.pos = [home_ned[0], home_ned[1], 0.0]  # NED, on the ground
@@ -129,7 +156,14 @@ class SimulatedVehicle:
                 self._send(self.conn.mav.attitude_send, boot_ms, 0.0, 0.0, self.yaw, 0.0, 0.0, 0.0)
 
     # ---------------------------------------------------------------- incoming
+    def ready(self, now: float | None = None) -> bool:
+        """Past the EKF-not-ready period (``ready_after_s`` since start)."""
+        return (time.monotonic() if now is None else now) - self._boot >= self.ready_after_s
+
     def _set_mode(self, mode: str) -> int:
+        if mode == self.flavour.offboard and not self.ready():
+            self._text(f"Mode change to {mode} failed: requires position")
+            return mav.MAV_RESULT_FAILED
         if mode == self.flavour.offboard and self.flavour.needs_stream_before_offboard and \
                 time.monotonic() - self.last_setpoint > self.setpoint_timeout_s:
             return mav.MAV_RESULT_DENIED  # PX4: no setpoint stream, no offboard
@@ -137,7 +171,7 @@ class SimulatedVehicle:
             self._text(f"mode {self.mode} -> {mode}")
         self.mode = mode
         self.stream_started = mode == self.flavour.offboard and self.flavour.needs_stream_before_offboard
-        if mode == self.flavour.hold:
+        if mode in (self.flavour.hold, "LOITER", "BRAKE"):
             self._hold_here()
         return mav.MAV_RESULT_ACCEPTED
 
@@ -159,6 +193,9 @@ class SimulatedVehicle:
             return self._ack(c, mav.MAV_RESULT_ACCEPTED)
         if c == mav.MAV_CMD_COMPONENT_ARM_DISARM:
             arm = m.param1 > 0.5
+            if arm and not self.ready():
+                self._text("PreArm: EKF3 waiting for GPS")
+                return self._ack(c, mav.MAV_RESULT_FAILED)
             if arm and self.mode not in (self.flavour.offboard, self.flavour.hold, "POSCTL"):
                 return self._ack(c, mav.MAV_RESULT_DENIED)
             if arm != self.armed:
@@ -211,6 +248,18 @@ class SimulatedVehicle:
             self._setpoint(m)
 
     # ---------------------------------------------------------------- dynamics
+    def _prearm(self, now: float) -> None:
+        """Before the EKF is ready, say so every second, as ArduCopter does; once, when it is."""
+        if self._next_prearm < 0:
+            return
+        if self.ready(now):
+            if self.ready_after_s > 0:
+                self._text("EKF3 IMU0 is using GPS")
+            self._next_prearm = -1.0
+        elif now >= self._next_prearm:
+            self._text("PreArm: EKF3 waiting for GPS")
+            self._next_prearm = now + 1.0
+
     def _failsafes(self, now: float) -> None:
         if not self.armed:
             return
@@ -227,8 +276,12 @@ class SimulatedVehicle:
         if not self.armed:
             self.vel = [0.0, 0.0, 0.0]
             return
+        sinking = self.mode == "LOITER" and self.flavour.name == "ardupilot" and not self.rc
         if self.mode == self.flavour.land:
             want = [0.0, 0.0, min(1.0, lim.v_z)]
+        elif sinking:  # ArduCopter's LOITER with the throttle stick at minimum: down at 2.5 m/s
+            want = [lim.kp * (self.target_pos[k] - self.pos[k]) for k in range(2)] + [2.5] \
+                if self.target_pos is not None else [0.0, 0.0, 2.5]
         elif self.target_pos is None:
             want = list(self.target_vel)  # velocity control (zero when nothing was asked)
         else:
@@ -247,7 +300,7 @@ class SimulatedVehicle:
         if self.pos[2] >= 0.0:  # the ground
             self.pos[2] = 0.0
             self.vel[2] = min(self.vel[2], 0.0)
-            if self.mode == self.flavour.land:
+            if self.mode == self.flavour.land or sinking:
                 self.armed = False
                 self._text("landed, disarmed")
         if self.target_yaw is not None:
@@ -274,6 +327,7 @@ class SimulatedVehicle:
                 self._heartbeat()
                 next_hb = now + 1.0
             if now >= next_step:
+                self._prearm(now)
                 self._failsafes(now)
                 self.step(period)
                 next_step += period

@@ -52,6 +52,12 @@ class TrajectorySpec(_Spec):
     yaw_deg: float = 0.0
     yaw_rate_dps: float = 0.0
     yaw_follows_path: bool = False
+    # Where a real vehicle flies it (the MAVLink adapter; see the README's "Flying a real
+    # autopilot"): "takeoff" puts the trajectory's start where the drone took off, "home" uses
+    # the autopilot's local frame (EKF origin) as the world, [x, y] puts the world's origin at
+    # those local metres (x east, y north). The simulated stack always flies "home".
+    origin: Literal["takeoff", "home"] | XY = "takeoff"
+    transit_speed_mps: Pos = 2.0  # from wherever the drone is to the trajectory's start
 
 
 class RandomPlacement(_Spec):

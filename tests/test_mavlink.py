@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import threading
 import time
@@ -83,6 +84,27 @@ def test_shutdown_holds_the_vehicle(flight):
     flight._threads[1].join(5)
     assert flight.wait(lambda: v.mode == v.flavour.hold, 2)
     assert v.armed  # holding in the air, not falling
+    # Issue 13: ArduCopter's LOITER with nobody on the sticks sinks at 2.5 m/s and lands; the
+    # hold (BRAKE; PX4 Hold) keeps the height by itself.
+    time.sleep(1.5)
+    assert abs(-v.pos[2] - HEIGHT) < 0.3 and v.armed
+
+
+def test_on_exit_loiter_without_a_pilot_sinks_as_arducopter_does():
+    """What the old hold did (the simulated vehicle now flies LOITER as ArduCopter does with
+    the throttle at minimum): why ``--on-exit loiter`` is only for a pilot on the sticks."""
+    f = Flight()
+    try:
+        f.adapter.on_exit = "loiter"
+        assert f.wait(lambda: f.adapter.phase == "mission", 25)
+        f._stops[1].set()
+        f._threads[1].join(5)
+        assert f.wait(lambda: f.vehicle.mode == "LOITER", 2)
+        top = -f.vehicle.pos[2]
+        time.sleep(1.5)
+        assert top - (-f.vehicle.pos[2]) > 1.5  # sinking at 2.5 m/s (after the acceleration limit)
+    finally:
+        f.close()
 
 
 def test_heartbeat_loss_detected_within_3_s_and_flight_resumes(flight):
@@ -261,7 +283,7 @@ def test_velocity_targets_respect_the_speed_and_acceleration_limits():
         assert max(early) <= v.limits.accel * 0.6  # ramps at the acceleration limit
         assert speeds[-1][1] == pytest.approx(v.limits.v_xy, rel=0.05)
         time.sleep(v.setpoint_timeout_s + 0.3)  # stream stops: the vehicle holds
-        assert v.mode == "LOITER"
+        assert v.mode == v.flavour.hold == "BRAKE"  # holds with nobody on the sticks
     finally:
         link.close()
 
@@ -330,3 +352,139 @@ def test_a_paused_adapter_says_so_in_its_health():
         assert rt.degraded and rt.detail.startswith("paused: vehicle switched to LOITER")
     finally:
         adapter.conn.close()
+
+
+class TcpFlight(Flight):
+    """The vehicle as a TCP server (as SITL on 5760), the adapter its client."""
+
+    def __init__(self, home_ned=None, origin="takeoff", ready_after_s=0.0, **adapter_kw):
+        world = World.from_scenario(load("fig5"))
+        x, y, _ = world.trajectory.pose(0.0)
+        self.port = free_port()
+        self.home = home_ned or (y, x)
+        self.ready_after_s = ready_after_s
+        self._stops, self._threads = [], []
+        self._start_vehicle()
+        self.adapter = DroneAdapter(None, f"tcp:127.0.0.1:{self.port}", world.trajectory, HEIGHT, origin=origin,
+                                    **adapter_kw)
+        self._stops.append(threading.Event())
+        self._threads.append(threading.Thread(target=self.adapter.run, args=(self._stops[1],), daemon=True))
+        self._threads[1].start()
+
+    def _start_vehicle(self) -> None:
+        self.vehicle = SimulatedVehicle(f"tcpin:127.0.0.1:{self.port}", ARDUPILOT_FLAVOUR, home_ned=self.home,
+                                        ready_after_s=self.ready_after_s)
+        stop = threading.Event()
+        thread = threading.Thread(target=self.vehicle.run, args=(stop,), daemon=True)
+        if self._stops:
+            self._stops[0], self._threads[0] = stop, thread
+        else:
+            self._stops.append(stop)
+            self._threads.append(thread)
+        thread.start()
+
+    def restart_vehicle(self, down_s: float) -> None:
+        """The autopilot goes away (its TCP server with it) and boots again, on the ground."""
+        self._stops[0].set()
+        self._threads[0].join(5)
+        time.sleep(down_s)
+        self._start_vehicle()
+
+
+def free_port() -> int:
+    from skyherd.services.launcher import free_port as tcp_port
+
+    return tcp_port()
+
+
+def test_tcp_link_comes_back_after_the_autopilot_restarts_and_the_log_stays_small(capfd, caplog):
+    """Issue 13: after the autopilot restarted, pymavlink's TCP link never came back and
+    printed "EOF on TCP socket" in a tight loop (404 MB of log in 90 s). The adapter now
+    reopens the link with backoff, flies again from the ground and resumes the mission."""
+    import logging
+
+    f = TcpFlight()
+    try:
+        a = f.adapter
+        assert f.wait(lambda: a.phase == "mission", 25), a.phase
+        capfd.readouterr()
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="skyherd"):
+            f.restart_vehicle(down_s=5.0)  # lost after 3 s, and 2 s more of a dead link
+            assert a.lost_count == 1 and a.link_drops >= 1
+            assert f.wait(lambda: a.phase == "mission", 30), a.phase
+            out = capfd.readouterr()
+        assert len(out.out) + len(out.err) < 2000, out.out[:500]  # no print flood from pymavlink
+        lines = [r.getMessage() for r in caplog.records if r.name == "skyherd"]  # the adapter's
+        assert len(lines) < 20, lines
+        assert f.vehicle.armed and abs(-f.vehicle.pos[2] - HEIGHT) < 1.0  # took off again
+        a.tracking_errors.clear()
+        time.sleep(2.0)
+        assert a.tracking_rms() < 0.3
+    finally:
+        f.close()
+
+
+def test_an_unready_vehicle_says_why_once_and_a_never_ready_one_is_an_error(caplog):
+    """Issue 13: ~40 s of "configuring" with no line saying why (GUIDED refused until the EKF
+    uses GPS), then the vehicle's STATUSTEXTs repeated in the log."""
+    import logging
+
+    with caplog.at_level(logging.INFO, logger="skyherd"):
+        f = TcpFlight(ready_after_s=3.0)
+        try:
+            assert f.wait(lambda: "GUIDED refused" in f.adapter._why, 5)
+            assert "PreArm: EKF3 waiting for GPS" in f.adapter._why or "requires position" in f.adapter._why
+            assert f.wait(lambda: f.adapter.phase == "mission", 25)
+        finally:
+            f.close()
+    lines = [r.getMessage() for r in caplog.records if r.name == "skyherd"]  # the adapter's, not the vehicle's
+    assert sum("waiting for GPS" in x for x in lines) == 1, lines  # the vehicle said it 3+ times
+    assert sum("configuring: GUIDED refused" in x for x in lines) == 1, lines
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="skyherd"):
+        f = TcpFlight(ready_after_s=60.0, ready_timeout_s=1.5)
+        try:
+            assert f.wait(lambda: f.adapter.phase == "failed", 6), f.adapter.phase
+            assert "not ready after 2 s: GUIDED refused" in f.adapter._why_logged or "GUIDED refused" in f.adapter._why
+        finally:
+            f.close()
+    errors = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR and r.name == "skyherd"]
+    assert len(errors) == 1 and "not ready after" in errors[0]
+
+
+def test_origin_home_flies_a_transit_of_its_own_and_takeoff_needs_none():
+    """Issue 13: the world frame was the EKF origin, so a circle starting 7.8 m from home began
+    with a 7.8 m jump and the tracking figure was the transit's. ``origin = "home"`` now flies
+    the transit as its own phase at the transit speed; ``"takeoff"`` anchors the trajectory at
+    the take-off point (no transit at all)."""
+    world = World.from_scenario(load("fig5"))
+    x, y, _ = world.trajectory.pose(0.0)
+    away = (y + 6.0, x - 5.0)  # NED: 7.8 m from the trajectory's start
+    f = TcpFlight(home_ned=away, origin="home", transit_speed_mps=3.0)
+    try:
+        a = f.adapter
+        assert f.wait(lambda: a.phase == "transit", 25), a.phase
+        speeds, last = [], None
+        while a.phase == "transit":
+            sp, now = a.setpoint, time.monotonic()
+            if sp is not None and last is not None and now > last[1]:
+                speeds.append(math.hypot(sp[0] - last[0][0], sp[1] - last[0][1]) / (now - last[1]))
+            last = (sp, now) if sp is not None else last
+            time.sleep(0.4)  # long beside the 20 Hz setpoint steps: the speed is not their jitter
+        assert a.phase == "mission" and 2.0 < a.transit_s < 8.0  # 7.8 m at 3 m/s, then slowing to rest
+        assert len(speeds) >= 3 and max(speeds) < 3.0 * 1.3  # no jump: the setpoint moves at the transit speed
+        a.tracking_errors.clear()
+        time.sleep(3.0)
+        assert a.tracking_rms() < 0.1  # the mission's, the transit not in it
+    finally:
+        f.close()
+    f = TcpFlight(home_ned=away, origin="takeoff")
+    try:
+        a = f.adapter
+        assert f.wait(lambda: a.phase == "mission", 25), a.phase
+        assert a.transit_s == 0.0
+        wx, wy, _ = a._to_world(*a.ned)  # published in the scenario's world: at the trajectory's start
+        assert math.hypot(wx - x, wy - y) < 1.0
+    finally:
+        f.close()

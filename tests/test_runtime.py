@@ -122,3 +122,34 @@ def test_handler_errors_make_health_degraded_with_the_reason():
         h = rt.health()
         assert rt.counters["errors"] == 1 and h.state == "degraded" and "handler errors (1 so far" in h.detail
         assert msgspec.msgpack.decode(Codec(type(h)).encode(h))["state"] == "degraded"
+
+
+def test_a_line_repeated_in_a_tight_loop_is_logged_once_a_second_with_a_count():
+    import logging
+
+    from skyherd.services.runtime import RepeatFilter
+
+    now = [0.0]
+    lines: list[str] = []
+
+    class Keep(logging.Handler):
+        def emit(self, record):
+            lines.append(record.getMessage())
+
+    logger = logging.getLogger("skyherd.test.repeats")
+    logger.propagate = False
+    handler = Keep()
+    handler.addFilter(RepeatFilter(clock=lambda: now[0]))
+    logger.addHandler(handler)
+    try:
+        for _ in range(3):  # 3 s of a flood: 1000 lines a second, then another line
+            for _ in range(1000):
+                logger.warning("link down: %s", "EOF")
+                now[0] += 0.001
+            now[0] += 0.05
+            logger.warning("something else")
+        assert lines == ["link down: EOF", "something else",
+                         "link down: EOF (repeated 999 more times)", "something else",
+                         "link down: EOF (repeated 999 more times)", "something else"]
+    finally:
+        logger.removeHandler(handler)
