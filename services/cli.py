@@ -303,8 +303,10 @@ def _cmd_up(args: argparse.Namespace) -> int:
         raise SystemExit(f"skyherd: tcp port {args.rerun_port} is in use (a Rerun viewer already running?): pass "
                          f"--rerun-connect {plan.connect} instead of --viewer/--web, or another --rerun-port")
     supervisor.up(args.scenario, args.run_dir, args.port, args.fleet, args.speed, args.foreground,
-                  drone=not args.no_drone, autopilot=args.autopilot, extra=_stack_extra(args), telemetry=plan,
-                  viewer=viewer, viewer_url=url, say=lambda line: print(f"skyherd: {line}", file=sys.stderr, flush=True))
+                  drone=not args.no_drone, autopilot=args.autopilot or ("auto" if args.mavlink else "ardupilot"),
+                  extra=_stack_extra(args),
+                  telemetry=plan, viewer=viewer, viewer_url=url, mavlink_url=args.mavlink,
+                  say=lambda line: print(f"skyherd: {line}", file=sys.stderr, flush=True))
     print(f"skyherd: {args.scenario} is up (run dir {args.run_dir}); `skyherd status` watches it, "
           "`skyherd down` stops it", file=sys.stderr)
     from .bridge import read_latch
@@ -399,12 +401,70 @@ def _cmd_run(args: argparse.Namespace) -> int:
         plan = TelemetryPlan(connect=args.rerun_connect, save_to=str(Path(args.save).resolve()) if args.save else None)
     report = run_stack(args.scenario, args.duration, speed=args.speed, fleet=args.fleet,
                        tty=sys.stderr.isatty(), drone=not args.no_drone,
-                       autopilot=args.autopilot, extra=_stack_extra(args), telemetry=plan)
+                       autopilot=args.autopilot or ("auto" if args.mavlink else "ardupilot"), extra=_stack_extra(args),
+                       telemetry=plan, mavlink_url=args.mavlink)
     if args.json:
         print(json.dumps(report))
     else:
         print(_format_run(report))
     return 0
+
+
+def _cmd_watch(args: argparse.Namespace) -> int:
+    """Observe any running stack through its router for a while and report like ``run``."""
+    import time
+    from pathlib import Path
+
+    from .monitor import observe
+    from .runtime import DEFAULT_ROUTER
+    from .stack_run import Progress
+    from .supervisor import RunDir
+    from skyherd.sim.scenario import World, load
+
+    run = RunDir(Path(args.run_dir).resolve())
+    info = json.loads(run.stack.read_text()) if run.stack.is_file() and run.supervisord_pid() else {}
+    endpoint = (args.connect or [info.get("endpoint") or DEFAULT_ROUTER])[0]
+    fleet = args.fleet or info.get("fleet") or "default"
+    scenario = args.scenario or info.get("scenario") or "fig5"
+    sc = load(scenario)
+    shape = World.from_scenario(sc).target_shape_m
+    target = args.target or next((x[i + 1] for x in [info.get("extra", {}).get("controller", [])]
+                                  for i, v in enumerate(x) if v == "--target"), None)
+    if target:
+        from .target import load_target, target_shape_m
+
+        shape = target_shape_m(load_target(target), len(shape))
+    rt, mon = observe(endpoint, fleet, shape)
+    try:
+        if not mon.wait_for(lambda o: o.health, min(5.0, args.duration)):
+            print(f"skyherd: no service of fleet {fleet!r} reports through {endpoint} (is a stack up there? "
+                  "--connect ENDPOINT, --fleet F)", file=sys.stderr)
+            return 1
+        progress = Progress(f"watch {sc.name}", args.duration, sc.metrics.tolerance_m, mon,
+                            tty=sys.stderr.isatty() and not args.json)
+        end = time.monotonic() + args.duration
+        while (left := end - time.monotonic()) > 0:
+            time.sleep(min(1.0, left))
+            progress.update(args.duration - max(left - 1.0, 0.0))
+        progress.close()
+        report = mon.report(sc.metrics.tolerance_m)
+        with mon._lock:
+            services = {name: {"state": h.state, "detail": h.detail, "uptime_s": round(h.uptime_s, 1),
+                               "age_s": round(time.time() - h.stamp_ns * 1e-9, 1)}
+                        for name, h in sorted(mon.obs.health.items()) if name != "monitor"}
+    finally:
+        rt.close()
+    report.update({"scenario": sc.name, "duration_s": args.duration, "speed": info.get("speed"),
+                   "endpoint": endpoint, "fleet": fleet, "services": services,
+                   "drone": info.get("mavlink") or ("mavlink" if "drone" in services else "trajectory"),
+                   "camera": "-"})
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(_format_run(report))
+        for name, h in services.items():
+            print(f"  {name:<11} {h['state']:<9} {h['detail']}")
+    return 0 if all(h["state"] == "ok" for h in services.values()) else 1
 
 
 def _format_run(r: dict) -> str:
@@ -414,13 +474,16 @@ def _format_run(r: dict) -> str:
     conv = "never" if r["converged_s"] is None else f"{r['converged_s']:.2f} s (simulated)"
     return "\n".join([
         f"scenario          {r['scenario']} for {r['duration_s']:.0f} s wall, {r['sim_s']:.1f} s simulated",
+        *([f"drone phase       {r['drone_phase']}: {r.get('drone_detail') or ''}"]
+          if r.get("drone_phase") not in (None, "mission") else []),
         f"formation error   {f(r['formation_error_m'], '.4f')} m",
         f"converged         {conv}",
         f"min distance      {f(r['min_distance_m'], '.3f')} m",
         f"latency           p50 {f(r['latency_p50_ms'], '.2f')} ms, p99 {f(r['latency_p99_ms'], '.2f')} ms "
         f"(frame capture -> accepted by the bridge; compute p50 {f(r['compute_p50_ms'], '.2f')} ms)",
         f"frames            {r['frames_commanded']} commanded, {r['frames_missing']} missing",
-        f"drone             {r['drone']}, tracking error {f(r['drone_tracking_error_m'], '.3f')} m RMS",
+        f"drone             {r['drone']}, tracking error {f(r['drone_tracking_error_m'], '.3f')} m RMS on mission"
+        + (f" (transit {r['drone_transit_s']:.1f} s apart)" if r.get("drone_transit_s") else ""),
         f"camera            {r.get('camera', '-')}",
         *([f"recording         {r['recording']} (`rerun {r['recording']}` replays it)"] if r.get("recording") else []),
         f"rejected          {', '.join(f'{k}={v}' for k, v in r['rejected'].items())}",
@@ -603,10 +666,16 @@ def build_parser() -> argparse.ArgumentParser:
         g.add_argument("--save", default=None, metavar="RUN.rrd", help="record every service into this one file")
 
     def drone_args(p) -> None:
-        p.add_argument("--no-drone", action="store_true",
+        g = p.add_mutually_exclusive_group()
+        g.add_argument("--no-drone", action="store_true",
                        help="no MAVLink vehicle and adapter: the simulated camera flies the trajectory itself")
-        p.add_argument("--autopilot", choices=["ardupilot", "px4"], default="ardupilot",
-                       help="which autopilot the simulated vehicle imitates (default ardupilot)")
+        g.add_argument("--mavlink", default=None, metavar="URL",
+                       help="fly the real vehicle (or SITL) at this pymavlink URL instead of the simulated one: "
+                            "tcp:HOST:PORT, udpin:0.0.0.0:14550, /dev/ttyACM0,921600 (see the README's "
+                            "\"Flying a real autopilot\")")
+        p.add_argument("--autopilot", choices=["ardupilot", "px4"], default=None,
+                       help="the simulated vehicle imitates this autopilot (default ardupilot); with --mavlink, "
+                            "the adapter assumes it instead of reading it from the heartbeat")
 
     p = sub.add_parser("up", help="start the whole stack under supervisord")
     stack_args(p)
@@ -636,6 +705,19 @@ def build_parser() -> argparse.ArgumentParser:
     vision_args(p)
     viewer_args(p, live=False)
     p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser("watch", help="report on any running stack (supervised, hand-started, several hosts) "
+                                     "with the figures of `run`")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="the stack's router (default: the run dir's stack, else tcp/127.0.0.1:7447)")
+    p.add_argument("--fleet", default=None, help="fleet name (default: the run dir's, else default)")
+    p.add_argument("--scenario", default=None, help="what the formation error is measured against "
+                   "(default: the run dir's scenario, else fig5)")
+    p.add_argument("--target", default=None, metavar="FILE.json", help="...or this target file")
+    p.add_argument("--duration", type=float, default=10.0, metavar="S", help="seconds to watch (default 10)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    stack_args(p, scenario=False)
+    p.set_defaults(func=_cmd_watch)
 
     p = sub.add_parser("estop", help="engage (or --release) the emergency stop of a fleet")
     from .runtime import add_common_args

@@ -566,6 +566,19 @@ class DroneAdapter:
         return math.sqrt(sum(x * x for x in e) / len(e)) if e else None
 
 
+def parse_origin(text: str):
+    """``takeoff``, ``home`` or ``X,Y`` (local metres, x east, y north)."""
+    if text in ("takeoff", "home"):
+        return text
+    try:
+        x, y = (float(v) for v in text.split(","))
+    except ValueError:
+        raise SystemExit(f"skyherd drone: --origin must be takeoff, home or X,Y in metres, got {text!r}") from None
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise SystemExit(f"skyherd drone: --origin X,Y must be finite, got {text!r}")
+    return (x, y)
+
+
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
     parser = parser or argparse.ArgumentParser(prog="skyherd drone", description=__doc__.splitlines()[0])
     add_common_args(parser)
@@ -576,6 +589,12 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     parser.add_argument("--source-system", type=int, default=None,
                         help="our MAVLink system id (default: the vehicle's, as a companion computer)")
     parser.add_argument("--signing-key", metavar="FILE", help="sign with this 32-byte key (64 hex digits)")
+    parser.add_argument("--origin", default=None, metavar="takeoff|home|X,Y",
+                        help="where the trajectory is flown (default: the scenario's trajectory.origin, takeoff): "
+                             "starting at the take-off point, in the autopilot's local frame (home = EKF origin), or "
+                             "with the world's origin at local X east, Y north (metres)")
+    parser.add_argument("--ready-timeout", type=float, default=READY_TIMEOUT_S, metavar="S",
+                        help=f"a vehicle not ready to fly after this long is an error (default {READY_TIMEOUT_S:.0f} s)")
     parser.add_argument("--on-exit", choices=["hold", "loiter", "land"], default="hold",
                         help="what the vehicle does when the adapter stops: hold where it is with no pilot (ArduPilot "
                              "BRAKE, PX4 Hold; the default), loiter (ArduPilot LOITER: needs a pilot on the throttle, "
@@ -589,13 +608,15 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
     sc = load(args.scenario)
     world = World.from_scenario(sc)
     key = load_signing_key(args.signing_key) if args.signing_key else None
+    origin = parse_origin(args.origin) if args.origin else sc.trajectory.origin
 
     def run(stop: threading.Event) -> None:
         telemetry = Telemetry.from_args("drone", args)
         with Runtime("drone", Keys(args.fleet), zenoh_config(args), telemetry=telemetry) as rt:
             DroneAdapter(rt, args.mavlink, world.trajectory, sc.camera.height_m, args.autopilot,
                          args.target_system, key, args.on_exit, source_system=args.source_system,
-                         intrinsics=world.intrinsics).run(stop)
+                         intrinsics=world.intrinsics, origin=origin,
+                         transit_speed_mps=sc.trajectory.transit_speed_mps, ready_timeout_s=args.ready_timeout).run(stop)
 
     return serve(run)
 

@@ -26,9 +26,11 @@ DRONE_SERVICES: tuple[str, ...] = ("vehicle", "drone")  # the simulated autopilo
 ZENOH_LESS: frozenset[str] = frozenset({"vehicle", "viewer"})  # MAVLink only, like a real autopilot; Rerun
 
 
-def stack_services(drone: bool, recorder: bool = False) -> tuple[str, ...]:
-    """The processes of a stack, in start order (the recorder before anything it records)."""
-    return SERVICES[:1] + (("recorder",) if recorder else ()) + (DRONE_SERVICES if drone else ()) + SERVICES[1:]
+def stack_services(drone: bool, recorder: bool = False, real_vehicle: bool = False) -> tuple[str, ...]:
+    """The processes of a stack, in start order (the recorder before anything it records);
+    ``real_vehicle``: the adapter flies a vehicle at a MAVLink URL, no simulated one."""
+    flying = (("drone",) if real_vehicle else DRONE_SERVICES) if drone else ()
+    return SERVICES[:1] + (("recorder",) if recorder else ()) + flying + SERVICES[1:]
 
 
 def free_port() -> int:
@@ -144,7 +146,7 @@ class ThreadStack:
             self._spawn_vehicle()
             self._spawn("drone", lambda rt: DroneAdapter(rt, f"udpin:127.0.0.1:{self.mavlink_port}", w.trajectory,
                                                          sc.camera.height_m, self.autopilot,
-                                                         intrinsics=w.intrinsics))
+                                                         intrinsics=w.intrinsics, origin="home"))
         source = make_source(self.source, sc, w, pose_from_drone=self.drone)
         self._spawn("camera", lambda rt: CameraService(rt, source, sc.controller.rate_hz, self.jpeg_rate_hz))
         return self
@@ -169,12 +171,13 @@ class ThreadStack:
 def service_command(service: str, scenario: str, endpoint: str, fleet: str, speed: float = 1.0,
                     mavlink_port: int | None = None, autopilot: str = "ardupilot",
                     extra: dict[str, list[str]] | None = None, telemetry=None, estop_latch: str = "none",
-                    keep_target: str | None = None) -> list[str]:
+                    keep_target: str | None = None, mavlink_url: str | None = None) -> list[str]:
     """The command line of one service process (also what the supervisor config runs).
     ``mavlink_port`` set: the drone is flown over MAVLink on that UDP port of the loopback;
     ``telemetry`` a TelemetryPlan: the service's Rerun flags; ``estop_latch``: the bridge's latch
     file (``none`` for a stack that lives as long as its command, like ``skyherd run``);
-    ``keep_target``: where the controller keeps a target set at run time across restarts."""
+    ``keep_target``: where the controller keeps a target set at run time across restarts;
+    ``mavlink_url``: the drone adapter flies the real vehicle there instead (no ``vehicle``)."""
     if service == "vehicle":
         cmd = [sys.executable, "-m", "skyherd.sim.mavlink_vehicle", "--mavlink", f"udpout:127.0.0.1:{mavlink_port}",
                "--scenario", scenario, "--autopilot", autopilot]
@@ -190,9 +193,13 @@ def service_command(service: str, scenario: str, endpoint: str, fleet: str, spee
         cmd += ["--estop-latch", estop_latch]
     if service == "controller" and keep_target is not None:
         cmd += ["--keep-target", keep_target]
-    if service == "drone":
-        cmd += ["--mavlink", f"udpin:127.0.0.1:{mavlink_port}"]
-    if service == "camera" and mavlink_port is not None:
+    if service == "drone" and mavlink_url is not None:
+        # a real vehicle: the scenario's trajectory.origin places the flight (default: at take-off)
+        cmd += ["--mavlink", mavlink_url] + (["--autopilot", autopilot] if autopilot in ("ardupilot", "px4") else [])
+    elif service == "drone":
+        # the simulated vehicle's local frame is the scenario's world by construction
+        cmd += ["--mavlink", f"udpin:127.0.0.1:{mavlink_port}", "--origin", "home"]
+    if service == "camera" and (mavlink_port is not None or mavlink_url is not None):
         cmd += ["--pose-from-drone"]
     if telemetry is not None:
         cmd += telemetry.service_flags(service)
@@ -204,15 +211,16 @@ class ProcessStack:
 
     def __init__(self, scenario: str, fleet: str = "run", speed: float = 1.0, endpoint: str | None = None,
                  extra: dict[str, list[str]] | None = None, log_dir=None, drone: bool = False,
-                 autopilot: str = "ardupilot", telemetry=None):
+                 autopilot: str = "ardupilot", telemetry=None, mavlink_url: str | None = None):
         self.scenario = scenario
+        self.mavlink_url = mavlink_url
         self.fleet = fleet
         self.speed = speed
         self.endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
         self.extra = extra or {}
         self.log_dir = log_dir
-        self.services = stack_services(drone, telemetry is not None and telemetry.recorder)
-        self.mavlink_port = free_udp_port() if drone else None
+        self.services = stack_services(drone, telemetry is not None and telemetry.recorder, mavlink_url is not None)
+        self.mavlink_port = free_udp_port() if drone and mavlink_url is None else None
         self.autopilot = autopilot
         self.telemetry = telemetry
         self.procs: dict[str, subprocess.Popen] = {}
@@ -232,7 +240,7 @@ class ProcessStack:
                 out = open(f"{self.log_dir}/{name}.log", "wb")  # noqa: SIM115 (closed with the process)
             self.procs[name] = subprocess.Popen(
                 service_command(name, self.scenario, self.endpoint, self.fleet, self.speed, self.mavlink_port,
-                                self.autopilot, self.extra, self.telemetry),
+                                self.autopilot, self.extra, self.telemetry, mavlink_url=self.mavlink_url),
                 stdout=out, stderr=subprocess.STDOUT)
             if name == "router":
                 self._wait_listening(10.0)  # clients dial once, at start

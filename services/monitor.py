@@ -31,6 +31,7 @@ class Observations:
     ack_seqs: list[int] = field(default_factory=list)
     drone_errors: list[float] = field(default_factory=list)  # |reported - setpoint| while on mission
     last_drone: DronePose | None = None
+    drone_transit_s: float = 0.0  # time the drone reported flying to its trajectory
     health: dict[str, ServiceHealth] = field(default_factory=dict)
     last_truth: RobotStates | None = None
 
@@ -53,6 +54,9 @@ class Monitor:
 
     def _on_drone(self, msg: DronePose, _key: str) -> None:
         with self._lock:
+            last = self.obs.last_drone
+            if last is not None and last.phase == "transit" and msg.phase == "transit":
+                self.obs.drone_transit_s += max(0.0, min((msg.stamp_ns - last.stamp_ns) * 1e-9, 1.0))
             self.obs.last_drone = msg
             if msg.setpoint is not None:
                 self.obs.drone_errors.append(float(np.hypot(msg.x - msg.setpoint[0], msg.y - msg.setpoint[1])))
@@ -112,7 +116,10 @@ class Monitor:
                 "latency_p99_ms": float(np.percentile(lat, 99)) if len(lat) else None,
                 "compute_p50_ms": float(np.percentile(o.compute_ms, 50)) if o.compute_ms else None,
                 "drone_tracking_error_m": (float(np.sqrt(np.mean(np.square(o.drone_errors))))
-                                           if o.drone_errors else None),
+                                           if o.drone_errors else None),  # on mission: the transit apart
+                "drone_transit_s": round(o.drone_transit_s, 2),
+                "drone_phase": o.last_drone.phase if o.last_drone is not None else None,
+                "drone_detail": o.health["drone"].detail if "drone" in o.health else None,
                 "frames_commanded": len(seqs),
                 "frames_missing": frames_missing,
                 "rejected": rejected,

@@ -63,7 +63,7 @@ class Progress:
 
 def run_stack(scenario: str, duration_s: float, speed: float = 1.0, fleet: str = "run", tty: bool = False,
               extra: dict[str, list[str]] | None = None, drone: bool = True, autopilot: str = "ardupilot",
-              telemetry=None) -> dict:
+              telemetry=None, mavlink_url: str | None = None) -> dict:
     """Start every service as a process on a private port, observe for ``duration_s`` wall
     seconds, stop them, and report (see :meth:`Monitor.report`); progress on stderr meanwhile
     (an updating line when ``tty``, else a line every 5 s). ``telemetry``: a
@@ -83,7 +83,7 @@ def run_stack(scenario: str, duration_s: float, speed: float = 1.0, fleet: str =
 
         shape = target_shape_m(load_target(ctl_flags[ctl_flags.index("--target") + 1]), world.n)
     stack = ProcessStack(scenario, fleet=fleet, speed=speed, extra=extra, drone=drone, autopilot=autopilot,
-                         telemetry=telemetry).start()
+                         telemetry=telemetry, mavlink_url=mavlink_url).start()
     try:
         rt, mon = observe(stack.endpoint, fleet, shape)
     except BaseException:
@@ -109,6 +109,7 @@ def run_stack(scenario: str, duration_s: float, speed: float = 1.0, fleet: str =
                 tmp.cleanup()
     camera_flags = (extra or {}).get("camera", [])
     report.update({"scenario": sc.name, "duration_s": duration_s, "speed": speed,
-                   "drone": f"mavlink ({autopilot})" if drone else "trajectory",
+                   "drone": (f"mavlink {mavlink_url}" if mavlink_url else f"mavlink ({autopilot}, simulated)" if drone
+                             else "trajectory"),
                    "camera": "pixels (rendered, ArUco)" if "render" in camera_flags else "projection (no pixels)"})
     return report
