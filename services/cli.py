@@ -434,7 +434,13 @@ def _cmd_watch(args: argparse.Namespace) -> int:
         from .target import load_target, target_shape_m
 
         shape = target_shape_m(load_target(target), len(shape))
-    rt, mon = observe(endpoint, fleet, shape)
+    import zenoh
+
+    try:
+        rt, mon = observe(endpoint, fleet, shape, connect_wait_s=3.0)
+    except zenoh.ZError as exc:
+        print(f"skyherd: no router answers at {endpoint} ({exc}); is a stack up? (--connect ENDPOINT)", file=sys.stderr)
+        return 1
     try:
         if not mon.wait_for(lambda o: o.health, min(5.0, args.duration)):
             print(f"skyherd: no service of fleet {fleet!r} reports through {endpoint} (is a stack up there? "

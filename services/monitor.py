@@ -127,9 +127,12 @@ class Monitor:
             }
 
 
-def observe(endpoint: str, fleet: str, target_shape_m: np.ndarray) -> tuple[Runtime, Monitor]:
-    """A monitor on a fresh client session to ``endpoint``."""
+def observe(endpoint: str, fleet: str, target_shape_m: np.ndarray,
+            connect_wait_s: float | None = None) -> tuple[Runtime, Monitor]:
+    """A monitor on a fresh client session to ``endpoint`` (waiting for its router as a
+    service does, or ``connect_wait_s``: 0 fails at once)."""
     from .runtime import client_config
 
-    rt = Runtime("monitor", Keys(fleet), client_config(endpoint))
+    kw = {} if connect_wait_s is None else {"connect_wait_s": connect_wait_s}
+    rt = Runtime("monitor", Keys(fleet), client_config(endpoint), **kw)
     return rt, Monitor(rt, target_shape_m)

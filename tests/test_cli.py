@@ -77,14 +77,31 @@ def test_status_and_down_without_a_stack(tmp_path):
     assert proc.returncode == 2 and "no stack is up" in proc.stderr
     proc = run("down", "--run-dir", str(tmp_path))
     assert "nothing was running" in proc.stderr
+    from skyherd.services.launcher import free_port
+
+    proc = run("watch", "--run-dir", str(tmp_path), "--connect", f"tcp/127.0.0.1:{free_port()}", "--duration", "1",
+               check=False)
+    assert proc.returncode == 1 and "no router answers" in proc.stderr
 
 
 def test_up_status_down_through_the_cli(tmp_path):
     from skyherd.services.launcher import free_port
 
+    import threading
+
+    from skyherd.protocol.mavlink_modes import ARDUPILOT_FLAVOUR
+    from skyherd.sim.mavlink_vehicle import SimulatedVehicle
+
     rd = str(tmp_path / "rd")
     port = str(free_port())
-    up = run("up", "fig5", "--run-dir", rd, "--port", port, "--fleet", "cli", check=False)
+    # A vehicle of its own, as SITL would be (a TCP server, away from the scenario's origin):
+    # `up --mavlink` flies it in place of the simulated one (issue 13).
+    mav_port = free_port()
+    vehicle = SimulatedVehicle(f"tcpin:127.0.0.1:{mav_port}", ARDUPILOT_FLAVOUR, home_ned=(4.0, -3.0))
+    flying = threading.Event()
+    threading.Thread(target=vehicle.run, args=(flying,), daemon=True).start()
+    up = run("up", "fig5", "--run-dir", rd, "--port", port, "--fleet", "cli", "--mavlink", f"tcp:127.0.0.1:{mav_port}",
+             check=False)
     try:
         assert up.returncode == 0, up.stderr
         assert "controller" in up.stdout and "RUNNING" in up.stdout
@@ -96,7 +113,19 @@ def test_up_status_down_through_the_cli(tmp_path):
         busy = run("up", "fig5", "--run-dir", str(tmp_path / "other"), "--port", port, check=False)
         assert busy.returncode == 2 and f"port {port}" in busy.stderr and "in use" in busy.stderr
         status = json.loads(run("status", "--run-dir", rd, "--json").stdout)
-        assert status["ok"] and {s["service"] for s in status["services"]} >= {"controller", "bridge"}
+        names = {s["service"] for s in status["services"]}
+        assert status["ok"] and names >= {"controller", "bridge", "drone"} and "vehicle" not in names
+        # `watch` reports on the running stack through its router, with run's figures.
+        watched = run("watch", "--run-dir", rd, "--duration", "3", "--json", check=False)
+        report = json.loads(watched.stdout)
+        for key in ("formation_error_m", "converged_s", "min_distance_m", "latency_p50_ms", "frames_commanded",
+                    "drone_tracking_error_m", "drone_phase", "rejected", "services"):
+            assert key in report, key
+        assert report["drone"] == f"tcp:127.0.0.1:{mav_port}" and report["fleet"] == "cli"
+        assert report["drone_phase"] in ("takeoff", "mission", "configuring") and report["frames_commanded"] > 0 \
+            or report["drone_phase"] in ("takeoff", "configuring")
+        assert vehicle.armed  # the vehicle at the URL is the one flying
+        assert {"camera", "controller", "bridge", "drone", "fleet"} <= set(report["services"])
         engaged = run("estop", "--fleet", "cli", "--connect", f"tcp/127.0.0.1:{port}")
         assert "confirmed by the bridge" in engaged.stderr  # the bridge's own report, not hope
         import time
@@ -117,6 +146,7 @@ def test_up_status_down_through_the_cli(tmp_path):
         assert nobody.returncode == 1 and "no bridge is listening" in nobody.stderr
     finally:
         run("down", "--run-dir", rd)
+        flying.set()
 
 
 def test_jpeg_rate_reaches_the_camera_and_is_checked():
