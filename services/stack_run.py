@@ -34,6 +34,9 @@ class Progress:
         o = self.mon.obs
         err = o.error[-1] if o.error else None
         drone = o.last_drone
+        said = o.health["drone"].detail if "drone" in o.health else ""
+        if said and not said.startswith("mission"):  # why a real vehicle is not flying yet, in its words
+            return f"drone {said[:100]}", err
         if drone is not None and drone.phase != "mission":
             return f"drone {drone.phase}", err
         if not o.sim_t and not o.ack_seqs:
