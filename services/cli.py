@@ -275,6 +275,17 @@ def _stack_extra(args: argparse.Namespace) -> dict[str, list[str]]:
     return extra
 
 
+def _ros2_plan(args: argparse.Namespace):
+    if args.robots != "ros2":
+        return None
+    from .launcher import Ros2Plan
+
+    try:
+        return Ros2Plan.make()
+    except RuntimeError as exc:
+        raise SystemExit(f"skyherd: {exc}") from None
+
+
 def _telemetry_plan(args: argparse.Namespace, save_dir: str | None):
     """``--viewer/--web/--save/--rerun-connect`` -> (TelemetryPlan or None, viewer command, viewer URL)."""
     from pathlib import Path
@@ -305,7 +316,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
     supervisor.up(args.scenario, args.run_dir, args.port, args.fleet, args.speed, args.foreground,
                   drone=not args.no_drone, autopilot=args.autopilot or ("auto" if args.mavlink else "ardupilot"),
                   extra=_stack_extra(args),
-                  telemetry=plan, viewer=viewer, viewer_url=url, mavlink_url=args.mavlink,
+                  telemetry=plan, viewer=viewer, viewer_url=url, mavlink_url=args.mavlink, ros2=_ros2_plan(args),
                   say=lambda line: print(f"skyherd: {line}", file=sys.stderr, flush=True))
     print(f"skyherd: {args.scenario} is up (run dir {args.run_dir}); `skyherd status` watches it, "
           "`skyherd down` stops it", file=sys.stderr)
@@ -402,7 +413,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     report = run_stack(args.scenario, args.duration, speed=args.speed, fleet=args.fleet,
                        tty=sys.stderr.isatty(), drone=not args.no_drone,
                        autopilot=args.autopilot or ("auto" if args.mavlink else "ardupilot"), extra=_stack_extra(args),
-                       telemetry=plan, mavlink_url=args.mavlink)
+                       telemetry=plan, mavlink_url=args.mavlink, ros2=_ros2_plan(args))
     if args.json:
         print(json.dumps(report))
     else:
@@ -679,6 +690,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help="fly the real vehicle (or SITL) at this pymavlink URL instead of the simulated one: "
                             "tcp:HOST:PORT, udpin:0.0.0.0:14550, /dev/ttyACM0,921600 (see the README's "
                             "\"Flying a real autopilot\")")
+        p.add_argument("--robots", choices=["sim", "ros2"], default="sim",
+                       help="sim: the simulated fleet on Zenoh; ros2: the simulated robots as ROS 2 nodes on their "
+                            "cmd_vel topics, driven by the ros2 adapter (`make ros2` first; discovery on localhost, "
+                            "ROS_DOMAIN_ID from the environment or a private one)")
         p.add_argument("--autopilot", choices=["ardupilot", "px4"], default=None,
                        help="the simulated vehicle imitates this autopilot (default ardupilot); with --mavlink, "
                             "the adapter assumes it instead of reading it from the heartbeat")
@@ -712,6 +727,19 @@ def build_parser() -> argparse.ArgumentParser:
     viewer_args(p, live=False)
     p.set_defaults(func=_cmd_run)
 
+    from . import ros2_fleet, ros2_robots
+
+    ros = sub.add_parser("ros2", help="real ROS 2 robots (see the README's \"Real robots over ROS 2\")")
+    ros_sub = ros.add_subparsers(dest="ros2_command", required=True)
+    p = ros_sub.add_parser("robots", help="drive ROS 2 robots: the bridge's commands as Twist on each cmd_vel",
+                           description=ros2_robots.__doc__.splitlines()[0])
+    ros2_robots.build_parser(p)
+    p.set_defaults(func=lambda a: ros2_robots.main(argv=a.raw_argv[2:], args=a))
+    p = ros_sub.add_parser("fleet", help="the simulated fleet as ROS 2 nodes, one per robot, on their cmd_vel topics",
+                           description=ros2_fleet.__doc__.splitlines()[0])
+    ros2_fleet.build_parser(p)
+    p.set_defaults(func=lambda a: ros2_fleet.main(argv=a.raw_argv[2:], args=a))
+
     p = sub.add_parser("watch", help="report on any running stack (supervised, hand-started, several hosts) "
                                      "with the figures of `run`")
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
@@ -741,7 +769,9 @@ def main(argv: list[str] | None = None) -> int:
 
     from .supervisor import StackError
 
-    args = build_parser().parse_args(argv)
+    raw = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(raw)
+    args.raw_argv = raw  # what a service re-executed under another interpreter is given again
     try:
         return args.func(args)
     except (ScenarioError, StackError) as exc:

@@ -38,7 +38,7 @@ class FleetService:
     name = "fleet"
 
     def __init__(self, rt: Runtime, world: World, speed: float = 1.0, firmware_timeout_s: float = FIRMWARE_TIMEOUT_S,
-                 step_hz: float = STEP_HZ, truth_hz: float = TRUTH_HZ):
+                 step_hz: float = STEP_HZ, truth_hz: float = TRUTH_HZ, zenoh_commands: bool = True):
         self.rt = rt
         self.world = world
         self.speed = speed
@@ -61,7 +61,8 @@ class FleetService:
         self._lock = threading.Lock()
         self.sim_time = 0.0
         self._truth = rt.publisher(rt.keys.truth, RobotStates)
-        rt.subscribe(rt.keys.robot_cmd_all, VelocityCommand, self._on_command)
+        if zenoh_commands:  # else the commands come another way (ROS 2 topics: services/ros2_fleet.py)
+            rt.subscribe(rt.keys.robot_cmd_all, VelocityCommand, self._on_command)
 
     def _on_command(self, cmd: VelocityCommand, key: str) -> None:
         rid = robot_id_of(key)
@@ -71,11 +72,15 @@ class FleetService:
         if not 0 <= rid < len(self.ids):
             self.rt.reject(key, f"unknown robot id {rid} (fleet has 0..{len(self.ids) - 1})", "unknown_robot")
             return
-        if not (np.isfinite(cmd.v) and np.isfinite(cmd.omega)):
+        self.accept(rid, cmd.v, cmd.omega, key)
+
+    def accept(self, rid: int, v_cmd: float, w_cmd: float, key: str) -> None:
+        """One robot's velocity, as its firmware takes it: finite, within the limits."""
+        if not (np.isfinite(v_cmd) and np.isfinite(w_cmd)):
             self.rt.reject(key, f"non-finite velocity for robot {rid}")
             return
-        v, w = scale_into_limits(cmd.v, cmd.omega, *self.limits)
-        if (v, w) != (cmd.v, cmd.omega):
+        v, w = scale_into_limits(v_cmd, w_cmd, *self.limits)
+        if (v, w) != (v_cmd, w_cmd):
             self.rt.counters["clamped"] += 1  # the bridge limits too: this counts what got past it
             self._clamped_at = time.monotonic()
         with self._lock:

@@ -26,11 +26,40 @@ DRONE_SERVICES: tuple[str, ...] = ("vehicle", "drone")  # the simulated autopilo
 ZENOH_LESS: frozenset[str] = frozenset({"vehicle", "viewer"})  # MAVLink only, like a real autopilot; Rerun
 
 
-def stack_services(drone: bool, recorder: bool = False, real_vehicle: bool = False) -> tuple[str, ...]:
+def stack_services(drone: bool, recorder: bool = False, real_vehicle: bool = False,
+                   ros2: bool = False) -> tuple[str, ...]:
     """The processes of a stack, in start order (the recorder before anything it records);
-    ``real_vehicle``: the adapter flies a vehicle at a MAVLink URL, no simulated one."""
+    ``real_vehicle``: the adapter flies a vehicle at a MAVLink URL, no simulated one; ``ros2``:
+    the robots listen on ROS 2 topics, driven by the ``ros2`` adapter after the bridge."""
     flying = (("drone",) if real_vehicle else DRONE_SERVICES) if drone else ()
-    return SERVICES[:1] + (("recorder",) if recorder else ()) + flying + SERVICES[1:]
+    return SERVICES[:1] + (("recorder",) if recorder else ()) + flying + SERVICES[1:] + (("ros2",) if ros2 else ())
+
+
+@dataclass(frozen=True)
+class Ros2Plan:
+    """How a stack's ROS 2 processes run: the interpreter with rclpy, the DDS domain and
+    discovery range (localhost for a simulated ROS fleet: nothing leaves the machine)."""
+
+    python: str
+    domain_id: int
+    discovery: str = "localhost"
+
+    @classmethod
+    def make(cls, domain_id: int | None = None, discovery: str = "localhost") -> "Ros2Plan":
+        import os
+
+        from .ros2_env import INSTALL_HINT, private_domain_id, ros2_python
+
+        python = ros2_python()
+        if python is None:
+            raise RuntimeError(f"--robots ros2: {INSTALL_HINT}")
+        if domain_id is None:
+            env = os.environ.get("ROS_DOMAIN_ID")
+            domain_id = int(env) if env and env.isdigit() else private_domain_id()
+        return cls(python, domain_id, discovery)
+
+    def flags(self) -> list[str]:
+        return ["--domain-id", str(self.domain_id), "--discovery", self.discovery]
 
 
 def free_port() -> int:
@@ -171,7 +200,8 @@ class ThreadStack:
 def service_command(service: str, scenario: str, endpoint: str, fleet: str, speed: float = 1.0,
                     mavlink_port: int | None = None, autopilot: str = "ardupilot",
                     extra: dict[str, list[str]] | None = None, telemetry=None, estop_latch: str = "none",
-                    keep_target: str | None = None, mavlink_url: str | None = None) -> list[str]:
+                    keep_target: str | None = None, mavlink_url: str | None = None,
+                    ros2: "Ros2Plan | None" = None) -> list[str]:
     """The command line of one service process (also what the supervisor config runs).
     ``mavlink_port`` set: the drone is flown over MAVLink on that UDP port of the loopback;
     ``telemetry`` a TelemetryPlan: the service's Rerun flags; ``estop_latch``: the bridge's latch
@@ -182,6 +212,15 @@ def service_command(service: str, scenario: str, endpoint: str, fleet: str, spee
         cmd = [sys.executable, "-m", "skyherd.sim.mavlink_vehicle", "--mavlink", f"udpout:127.0.0.1:{mavlink_port}",
                "--scenario", scenario, "--autopilot", autopilot]
         return cmd + list((extra or {}).get(service, []))
+    if ros2 is not None and service in ("fleet", "ros2"):
+        # the robots on ROS 2: the fleet is ROS 2 nodes, the adapter drives them; both under rclpy's interpreter
+        module = {"fleet": "ros2_fleet", "ros2": "ros2_robots"}[service]
+        cmd = [ros2.python, "-m", f"skyherd.services.{module}", "--fleet", fleet, "--connect", endpoint,
+               "--scenario", scenario] + ros2.flags()
+        if service == "fleet":
+            cmd += ["--speed", repr(speed)]
+        return cmd + (telemetry.service_flags(service) if telemetry is not None and service == "fleet" else []) \
+            + list((extra or {}).get(service, []))
     cmd = [sys.executable, "-m", f"skyherd.services.{service}", "--fleet", fleet]
     if service == "router":
         cmd += ["--listen", endpoint]
@@ -211,15 +250,18 @@ class ProcessStack:
 
     def __init__(self, scenario: str, fleet: str = "run", speed: float = 1.0, endpoint: str | None = None,
                  extra: dict[str, list[str]] | None = None, log_dir=None, drone: bool = False,
-                 autopilot: str = "ardupilot", telemetry=None, mavlink_url: str | None = None):
+                 autopilot: str = "ardupilot", telemetry=None, mavlink_url: str | None = None,
+                 ros2: Ros2Plan | None = None):
         self.scenario = scenario
         self.mavlink_url = mavlink_url
+        self.ros2 = ros2
         self.fleet = fleet
         self.speed = speed
         self.endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
         self.extra = extra or {}
         self.log_dir = log_dir
-        self.services = stack_services(drone, telemetry is not None and telemetry.recorder, mavlink_url is not None)
+        self.services = stack_services(drone, telemetry is not None and telemetry.recorder, mavlink_url is not None,
+                                       ros2 is not None)
         self.mavlink_port = free_udp_port() if drone and mavlink_url is None else None
         self.autopilot = autopilot
         self.telemetry = telemetry
@@ -240,7 +282,8 @@ class ProcessStack:
                 out = open(f"{self.log_dir}/{name}.log", "wb")  # noqa: SIM115 (closed with the process)
             self.procs[name] = subprocess.Popen(
                 service_command(name, self.scenario, self.endpoint, self.fleet, self.speed, self.mavlink_port,
-                                self.autopilot, self.extra, self.telemetry, mavlink_url=self.mavlink_url),
+                                self.autopilot, self.extra, self.telemetry, mavlink_url=self.mavlink_url,
+                                ros2=self.ros2),
                 stdout=out, stderr=subprocess.STDOUT)
             if name == "router":
                 self._wait_listening(10.0)  # clients dial once, at start

@@ -66,7 +66,7 @@ class Progress:
 
 def run_stack(scenario: str, duration_s: float, speed: float = 1.0, fleet: str = "run", tty: bool = False,
               extra: dict[str, list[str]] | None = None, drone: bool = True, autopilot: str = "ardupilot",
-              telemetry=None, mavlink_url: str | None = None) -> dict:
+              telemetry=None, mavlink_url: str | None = None, ros2=None) -> dict:
     """Start every service as a process on a private port, observe for ``duration_s`` wall
     seconds, stop them, and report (see :meth:`Monitor.report`); progress on stderr meanwhile
     (an updating line when ``tty``, else a line every 5 s). ``telemetry``: a
@@ -86,7 +86,7 @@ def run_stack(scenario: str, duration_s: float, speed: float = 1.0, fleet: str =
 
         shape = target_shape_m(load_target(ctl_flags[ctl_flags.index("--target") + 1]), world.n)
     stack = ProcessStack(scenario, fleet=fleet, speed=speed, extra=extra, drone=drone, autopilot=autopilot,
-                         telemetry=telemetry, mavlink_url=mavlink_url).start()
+                         telemetry=telemetry, mavlink_url=mavlink_url, ros2=ros2).start()
     try:
         rt, mon = observe(stack.endpoint, fleet, shape)
     except BaseException:
@@ -114,5 +114,6 @@ def run_stack(scenario: str, duration_s: float, speed: float = 1.0, fleet: str =
     report.update({"scenario": sc.name, "duration_s": duration_s, "speed": speed,
                    "drone": (f"mavlink {mavlink_url}" if mavlink_url else f"mavlink ({autopilot}, simulated)" if drone
                              else "trajectory"),
-                   "camera": "pixels (rendered, ArUco)" if "render" in camera_flags else "projection (no pixels)"})
+                   "camera": "pixels (rendered, ArUco)" if "render" in camera_flags else "projection (no pixels)",
+                   "robots": "simulated" if ros2 is None else f"ROS 2 (domain {ros2.domain_id}, {ros2.discovery})"})
     return report

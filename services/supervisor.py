@@ -84,12 +84,14 @@ def rpc(run: RunDir):
 def write_config(run: RunDir, scenario: str, port: int, fleet: str, speed: float, drone: bool = True,
                  autopilot: str = "ardupilot", mavlink_port: int | None = None,
                  extra: dict[str, list[str]] | None = None, telemetry=None,
-                 viewer: list[str] | None = None, viewer_url: str | None = None, mavlink_url: str | None = None) -> dict:
+                 viewer: list[str] | None = None, viewer_url: str | None = None, mavlink_url: str | None = None,
+                 ros2=None) -> dict:
     """Fill deploy/supervisord.conf.in for this run; returns what was started (stack.json).
     ``telemetry``: a TelemetryPlan; ``viewer``: the Rerun viewer's command, started first."""
     endpoint = f"tcp/127.0.0.1:{port}"
     services = ((("viewer",) if viewer else ())
-                + stack_services(drone, telemetry is not None and telemetry.recorder, mavlink_url is not None)
+                + stack_services(drone, telemetry is not None and telemetry.recorder, mavlink_url is not None,
+                                 ros2 is not None)
                 + ("health-watch",))  # last: restarts a service that runs but no longer reports
     mavlink_port = (mavlink_port or free_udp_port()) if drone and mavlink_url is None else None
     deploy = resources.files("skyherd.deploy")
@@ -106,13 +108,14 @@ def write_config(run: RunDir, scenario: str, port: int, fleet: str, speed: float
         else:
             cmd = service_command(name, scenario, endpoint, fleet, speed, mavlink_port, autopilot, extra, telemetry,
                                   estop_latch=str(run.path / "estop.json"), keep_target=str(run.path / "target.json"),
-                                  mavlink_url=mavlink_url)
+                                  mavlink_url=mavlink_url, ros2=ros2)
         programs.append(prog_tpl.format(name=name, command=shlex.join(cmd).replace("%", "%%"),
                                         priority=priority * 10, run_dir=run.path))
     run.conf.write_text(main_tpl.format(run_dir=run.path, cwd=Path.cwd(), fleet=fleet, programs="\n".join(programs)))
     info = {"scenario": scenario, "endpoint": endpoint, "fleet": fleet, "speed": speed, "services": list(services),
             "extra": extra or {}, "telemetry": telemetry.to_dict() if telemetry is not None else None,
             "viewer": viewer_url,
+            "ros2": None if ros2 is None else {"domain_id": ros2.domain_id, "discovery": ros2.discovery},
             "mavlink": (mavlink_url if mavlink_url is not None
                         else None if mavlink_port is None else f"udp 127.0.0.1:{mavlink_port} ({autopilot}, simulated)")}
     run.stack.write_text(json.dumps(info, indent=2))
@@ -122,7 +125,8 @@ def write_config(run: RunDir, scenario: str, port: int, fleet: str, speed: float
 def up(scenario: str, run_dir: str = DEFAULT_RUN_DIR, port: int = DEFAULT_PORT, fleet: str = "default",
        speed: float = 1.0, foreground: bool = False, wait_s: float = 20.0, drone: bool = True,
        autopilot: str = "ardupilot", extra: dict[str, list[str]] | None = None, telemetry=None,
-       viewer: list[str] | None = None, viewer_url: str | None = None, say=None, mavlink_url: str | None = None) -> dict:
+       viewer: list[str] | None = None, viewer_url: str | None = None, say=None, mavlink_url: str | None = None,
+       ros2=None) -> dict:
     """Start the stack under supervisord; returns the process table once all are RUNNING and
     the router listens. ``say(line)``, if given, hears how the start-up goes meanwhile."""
     from skyherd.sim.scenario import load
@@ -137,7 +141,7 @@ def up(scenario: str, run_dir: str = DEFAULT_RUN_DIR, port: int = DEFAULT_PORT, 
     run.path.mkdir(parents=True, exist_ok=True)
     (run.path / "target.json").unlink(missing_ok=True)  # kept across controller restarts, not across stacks
     write_config(run, scenario, port, fleet, speed, drone, autopilot, extra=extra, telemetry=telemetry, viewer=viewer,
-                 viewer_url=viewer_url, mavlink_url=mavlink_url)
+                 viewer_url=viewer_url, mavlink_url=mavlink_url, ros2=ros2)
     cmd = [sys.executable, "-m", "supervisor.supervisord", "-c", str(run.conf)]
     if foreground:
         os.execv(sys.executable, cmd + ["-n"])  # Ctrl-C stops supervisord and, with it, every service

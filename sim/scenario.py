@@ -177,6 +177,9 @@ class Scenario(_Spec, kw_only=True):
     noise: NoiseSpec = msgspec.field(default_factory=NoiseSpec)
     vision: VisionSpec = msgspec.field(default_factory=VisionSpec)
     metrics: MetricsSpec = msgspec.field(default_factory=MetricsSpec)
+    # Real robots over ROS 2: the topic map of ``skyherd ros2 robots`` (checked there, see
+    # services/ros2_robots.py): topic template, type, frame_id, [ros2.robots.<id>] entries.
+    ros2: dict | None = None
 
 
 class ScenarioError(ValueError):

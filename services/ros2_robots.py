@@ -1,0 +1,304 @@
+"""``skyherd ros2 robots``: drive real ROS 2 robots. The bridge's per-robot commands in (Zenoh),
+``geometry_msgs/Twist`` or ``TwistStamped`` on each robot's ``cmd_vel`` out (DDS).
+
+It listens *after* the bridge (``robot/<id>/cmd``): the bridge's limits, watchdog and e-stop
+have already acted, so every safety property of the stack holds unchanged, and this process
+adds its own last line: a robot whose commands stop for ``--timeout`` (0.3 s; the bridge sends
+at least every 0.1 s while it lives) gets a zero Twist, and every robot gets zeros when the
+adapter stops. v goes to ``linear.x``, omega to ``angular.z``, everything else is 0.
+
+Topics: ``--topic /robot{id}/cmd_vel`` (the template; ``{id}`` is the skyherd robot id), or a
+map (``--map robots.toml`` or the scenario's ``[ros2]`` table)::
+
+    topic = "/robot{id}/cmd_vel"     # the template for robots not listed
+    type = "twist"                   # or "twist_stamped" (newer drivers' default)
+    frame_id = "base_link"           # TwistStamped header.frame_id
+    [robots.0]
+    topic = "/tb3_0/cmd_vel"
+    type = "twist_stamped"
+
+QoS: reliable, volatile, keep-last 1. Reliable because a reliable writer matches both
+reliable and best-effort readers (TurtleBot, Nav2 and ros2_control subscribe reliable with the
+default profile; a best-effort writer would match none of them); depth 1 because only the newest
+command means anything -- a queue of stale ones replayed after a hiccup is what a robot must
+never get.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import msgspec
+
+from skyherd.protocol.keys import Keys, robot_id_of
+from skyherd.protocol.messages import VelocityCommand
+
+from .ros2_env import add_ros_args, apply_discovery, require_ros2
+from .runtime import Runtime, add_common_args, log, serve, setup_logging, zenoh_config
+
+TIMEOUT_S: float = 0.3
+DEFAULT_TOPIC = "/robot{id}/cmd_vel"
+KINDS = ("twist", "twist_stamped")
+# ROS 2 topic names: tokens of letters, digits and underscores, not starting with a digit, joined by "/"
+_TOPIC = re.compile(r"^~?/?[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*$")
+
+
+class TopicMapError(ValueError):
+    """A topic map that cannot be used, with where and why."""
+
+
+class _RobotEntry(msgspec.Struct, forbid_unknown_fields=True):
+    topic: str
+    type: str = ""  # default: the map's
+
+
+class _MapFile(msgspec.Struct, forbid_unknown_fields=True):
+    topic: str = DEFAULT_TOPIC
+    type: str = "twist"
+    frame_id: str = "base_link"
+    robots: dict[str, _RobotEntry] = {}
+
+
+@dataclass(frozen=True)
+class TopicMap:
+    """Robot id -> (topic, message kind)."""
+
+    template: str = DEFAULT_TOPIC
+    kind: str = "twist"
+    frame_id: str = "base_link"
+    explicit: dict[int, tuple[str, str]] = field(default_factory=dict)
+
+    def topic(self, robot: int) -> tuple[str, str]:
+        return self.explicit.get(robot) or (self.template.format(id=robot), self.kind)
+
+    def check(self, ids, where: str = "topic map") -> "TopicMap":
+        """Every robot gets a valid, distinct topic; raises TopicMapError."""
+        if self.kind not in KINDS:
+            raise TopicMapError(f"{where}: type must be one of {', '.join(KINDS)}, got {self.kind!r}")
+        ids = list(ids)
+        unknown = sorted(set(self.explicit) - set(ids))
+        if unknown:
+            raise TopicMapError(f"{where}: robots {unknown} are not in the fleet (ids {ids[0]}..{ids[-1]})")
+        seen: dict[str, int] = {}
+        for rid in ids:
+            try:
+                name, kind = self.topic(rid)
+            except (KeyError, IndexError, ValueError) as exc:
+                raise TopicMapError(f"{where}: topic template {self.template!r} cannot be filled ({exc}); "
+                                    "use {id} for the robot id") from None
+            if not _TOPIC.match(name):
+                raise TopicMapError(f"{where}: robot {rid}: {name!r} is not a valid ROS 2 topic name")
+            if kind not in KINDS:
+                raise TopicMapError(f"{where}: robot {rid}: type must be one of {', '.join(KINDS)}, got {kind!r}")
+            if name in seen:
+                raise TopicMapError(f"{where}: robots {seen[name]} and {rid} would share the topic {name}")
+            seen[name] = rid
+        return self
+
+
+def topic_map_from(data: dict | None, where: str) -> TopicMap:
+    """A TopicMap from a parsed TOML table (the map file, or a scenario's ``[ros2]``)."""
+    try:
+        spec = msgspec.convert(data or {}, _MapFile)
+    except msgspec.ValidationError as exc:
+        raise TopicMapError(f"{where}: {exc}") from None
+    explicit = {}
+    for key, entry in spec.robots.items():
+        if not key.isdigit():
+            raise TopicMapError(f"{where}: robots.{key}: robot ids are non-negative integers")
+        explicit[int(key)] = (entry.topic, entry.type or spec.type)
+    if not spec.frame_id or len(spec.frame_id) > 256:
+        raise TopicMapError(f"{where}: frame_id must be 1 to 256 characters")
+    return TopicMap(spec.topic, spec.type, spec.frame_id, explicit)
+
+
+def load_topic_map(path: str) -> TopicMap:
+    import tomllib
+
+    p = Path(path)
+    if not p.is_file():
+        raise TopicMapError(f"{path}: no such topic map file")
+    try:
+        data = tomllib.loads(p.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise TopicMapError(f"{path}: not TOML ({exc})") from None
+    return topic_map_from(data, path)
+
+
+def command_qos():
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+def twist_message(kind: str, v: float, omega: float, stamp_ns: int, frame_id: str):
+    """Twist (or TwistStamped, its header stamped ``stamp_ns``) with v on linear.x, omega on angular.z."""
+    from geometry_msgs.msg import Twist, TwistStamped
+
+    t = Twist()
+    t.linear.x = float(v)
+    t.angular.z = float(omega)
+    if kind == "twist":
+        return t
+    msg = TwistStamped()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    msg.header.frame_id = frame_id
+    msg.twist = t
+    return msg
+
+
+def message_type(kind: str):
+    from geometry_msgs.msg import Twist, TwistStamped
+
+    return Twist if kind == "twist" else TwistStamped
+
+
+class Ros2RobotsService:
+    """Zenoh ``robot/<id>/cmd`` -> one rclpy publisher per robot."""
+
+    name = "ros2"
+
+    def __init__(self, rt: Runtime, ids: list[int], topics: TopicMap, timeout_s: float = TIMEOUT_S):
+        import rclpy
+
+        self.rt = rt
+        self.ids = ids
+        self.topics = topics
+        self.timeout_s = timeout_s
+        self._rclpy = rclpy
+        self._context = rclpy.context.Context()
+        rclpy.init(context=self._context)
+        self.node = rclpy.create_node("skyherd_robots", context=self._context)
+        qos = command_qos()
+        self._pubs = {}
+        for rid in ids:
+            topic, kind = topics.topic(rid)
+            self._pubs[rid] = (self.node.create_publisher(message_type(kind), topic, qos), kind)
+        self._lock = threading.Lock()
+        self._last_at = {rid: -float("inf") for rid in ids}  # monotonic time of the last command
+        self._zeroed = {rid: True for rid in ids}  # the last thing sent was a zero
+        self.zeros_sent = 0
+        rt.subscribe(rt.keys.robot_cmd_all, VelocityCommand, self._on_command)
+        log.info("ros2: %d robots, %s", len(ids),
+                 ", ".join(f"{rid}->{self.topics.topic(rid)[0]}" for rid in ids[:4]) + (" ..." if len(ids) > 4 else ""))
+
+    def _publish(self, rid: int, v: float, omega: float, stamp_ns: int) -> None:
+        pub, kind = self._pubs[rid]
+        pub.publish(twist_message(kind, v, omega, stamp_ns, self.topics.frame_id))
+        self.rt.counters["published"] += 1
+
+    def _on_command(self, cmd: VelocityCommand, key: str) -> None:
+        rid = robot_id_of(key)
+        if rid != cmd.robot or rid not in self._pubs:
+            self.rt.reject(key, f"command for robot {cmd.robot} on the key of robot {rid}, or a robot with no topic",
+                           "unknown_robot")
+            return
+        stamp = cmd.header.stamp_ns if cmd.header is not None else cmd.issued_ns
+        with self._lock:
+            self._last_at[rid] = time.monotonic()
+            self._zeroed[rid] = cmd.v == 0.0 and cmd.omega == 0.0
+            self._publish(rid, cmd.v, cmd.omega, stamp)
+
+    def zero_all(self, why: str) -> None:
+        with self._lock:
+            for rid in self.ids:
+                self._publish(rid, 0.0, 0.0, time.time_ns())
+                self._zeroed[rid] = True
+            self.zeros_sent += len(self.ids)
+        log.info("ros2: zero Twist to every robot (%s)", why)
+
+    def watchdog(self) -> int:
+        """Zero every robot whose commands stopped; how many there are now."""
+        now = time.monotonic()
+        stale = 0
+        with self._lock:
+            for rid in self.ids:
+                if now - self._last_at[rid] > self.timeout_s:
+                    stale += 1
+                    if not self._zeroed[rid]:
+                        self._publish(rid, 0.0, 0.0, time.time_ns())
+                        self._zeroed[rid] = True
+                        self.zeros_sent += 1
+                        self.rt.counters["watchdog_zeros"] += 1
+        return stale
+
+    def run(self, stop: threading.Event) -> None:
+        try:
+            while not stop.is_set():
+                stale = self.watchdog()
+                self.rt.degraded = stale > 0 and self.rt.counters["published"] > 0
+                self.rt.detail = (f"no commands from the bridge for {stale} of {len(self.ids)} robots: held at zero"
+                                  if stale else f"{len(self.ids)} robots on ROS 2")
+                stop.wait(0.05)
+        finally:
+            for _ in range(3):  # reliable, but a driver that just joined may miss the first
+                self.zero_all("adapter stopping")
+                time.sleep(0.05)
+            self.node.destroy_node()
+            self._rclpy.shutdown(context=self._context)
+
+
+def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    parser = parser or argparse.ArgumentParser(prog="skyherd ros2 robots", description=__doc__.splitlines()[0])
+    add_common_args(parser)
+    parser.add_argument("--topic", default=None, help=f"topic template, {{id}} = robot id (default {DEFAULT_TOPIC})")
+    parser.add_argument("--type", choices=KINDS, default=None, help="message type (default twist)")
+    parser.add_argument("--frame-id", default=None, help="TwistStamped header.frame_id (default base_link)")
+    parser.add_argument("--map", default=None, metavar="FILE.toml",
+                        help="robot id -> topic/type map (default: the scenario's [ros2] table, else the template)")
+    parser.add_argument("--timeout", type=float, default=TIMEOUT_S, metavar="S",
+                        help=f"zero a robot whose commands stop for this long (default {TIMEOUT_S} s)")
+    add_ros_args(parser)
+    return parser
+
+
+def resolve_topics(args, sc) -> TopicMap:
+    """--map, else the scenario's [ros2], then --topic/--type/--frame-id on top; checked."""
+    if args.map:
+        topics = load_topic_map(args.map)
+        where = args.map
+    else:
+        topics = topic_map_from(sc.ros2, f"scenario {sc.name} [ros2]") if getattr(sc, "ros2", None) else TopicMap()
+        where = f"scenario {sc.name} [ros2]"
+    overrides = {k: v for k, v in (("template", args.topic), ("kind", args.type), ("frame_id", args.frame_id)) if v}
+    if overrides:
+        topics = TopicMap(**{**topics.__dict__, **overrides})
+    return topics.check(range(_fleet_size(sc)), where)
+
+
+def _fleet_size(sc) -> int:
+    from skyherd.sim.scenario import World
+
+    return World.from_scenario(sc).n
+
+
+def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) -> int:
+    args = args or build_parser().parse_args(argv)
+    setup_logging(args.log_level)
+    from skyherd.sim.scenario import load
+
+    sc = load(args.scenario)
+    try:
+        topics = resolve_topics(args, sc)  # a bad map fails here, before anything starts
+    except TopicMapError as exc:
+        raise SystemExit(f"skyherd ros2 robots: {exc}") from None
+    require_ros2("skyherd.services.ros2_robots", argv)
+    apply_discovery(args.domain_id, args.discovery)
+    n = _fleet_size(sc)
+
+    def run(stop: threading.Event) -> None:
+        with Runtime("ros2", Keys(args.fleet), zenoh_config(args)) as rt:
+            Ros2RobotsService(rt, list(range(n)), topics, args.timeout).run(stop)
+
+    return serve(run)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
