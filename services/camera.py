@@ -445,6 +445,9 @@ class CameraService:
         finally:
             if self._jpeg is not None:
                 self._jpeg.close()
+            close = getattr(self.source, "close", None)  # a source with a session of its own (ROS 2)
+            if close is not None:
+                close()
 
 
 def make_source(kind: str, sc, world: World, pose_from_drone: bool = False, camera_file: str | None = None,
@@ -455,12 +458,27 @@ def make_source(kind: str, sc, world: World, pose_from_drone: bool = False, came
     from .vision import CameraFileError, CameraModel, MarkerDetector
 
     name = kind.partition(":")[0]
-    if name not in ("projection", "render", "video", "device", "zenoh"):
-        raise SourceError(f"--source {kind}: expected projection, render, video:PATH_OR_URL, device:N or zenoh:KEY")
+    if name not in ("projection", "render", "video", "device", "zenoh", "ros2"):
+        raise SourceError(f"--source {kind}: expected projection, render, video:PATH_OR_URL, device:N, zenoh:KEY "
+                          "or ros2:/IMAGE_TOPIC")
     motion = sc.controller.camera_motion == "known"
     if name == "projection":
         return ProjectionSource(world, report_motion=motion, pose_from_drone=pose_from_drone)
     v = sc.vision
+    if name == "ros2":  # intrinsics from the topic's CameraInfo unless a camera file is given
+        from .ros2_camera import Ros2ImageSource
+
+        topic = kind.partition(":")[2]
+        if not topic.startswith("/"):
+            raise SourceError(f"--source {kind}: needs the absolute image topic, e.g. ros2:/drone/camera/image_raw")
+        try:
+            camera = CameraModel.load(camera_file) if camera_file else None
+        except CameraFileError as exc:
+            raise SourceError(str(exc)) from None
+        def make_detector(cam):
+            return MarkerDetector(cam, range(world.n), v.dictionary, roi=v.roi if roi is None else roi)
+
+        return Ros2ImageSource(topic, make_detector, HeightFromDrone(height_m), camera)
     try:
         camera = CameraModel.load(camera_file) if camera_file else CameraModel.from_intrinsics(world.intrinsics)
     except CameraFileError as exc:
@@ -485,7 +503,8 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     add_common_args(parser)
     parser.add_argument("--source", default="projection", metavar="SOURCE",
                         help="projection (default: no pixels), render (simulated frames + marker detection), "
-                             "video:PATH_OR_URL, device:N, zenoh:KEY")
+                             "video:PATH_OR_URL, device:N, zenoh:KEY, ros2:/IMAGE_TOPIC (Image, or CompressedImage "
+                             "for .../compressed; intrinsics from its camera_info)")
     parser.add_argument("--camera-file", default=None, metavar="CAMERA.yaml",
                         help="intrinsics and distortion, OpenCV YAML (default: the scenario's ideal camera)")
     parser.add_argument("--height-m", type=float, default=None,
@@ -502,6 +521,9 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     parser.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
     parser.add_argument("--pose-from-drone", action="store_true",
                         help="take the camera pose from the drone adapter (MAVLink) instead of flying the trajectory")
+    from .ros2_env import add_ros_args
+
+    add_ros_args(parser)
     return parser
 
 
@@ -510,6 +532,12 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
     setup_logging(args.log_level)
     sc = load(args.scenario)
     world = World.from_scenario(sc, args.seed)
+    if args.source.startswith("ros2:"):
+        from .ros2_env import apply_discovery, require_ros2
+
+        raw = getattr(args, "raw_argv", None)  # from `skyherd camera ...`: the flags after "camera"
+        require_ros2("skyherd.services.camera", argv if argv is not None else raw[1:] if raw else None)
+        apply_discovery(args.domain_id, args.discovery)
     try:
         source = make_source(args.source, sc, world, args.pose_from_drone, args.camera_file, args.roi, args.height_m,
                              args.loop)

@@ -73,12 +73,14 @@ class TopicMap:
     kind: str = "twist"
     frame_id: str = "base_link"
     explicit: dict[int, tuple[str, str]] = field(default_factory=dict)
+    source: str = "topic map"  # where it came from, for its errors
 
     def topic(self, robot: int) -> tuple[str, str]:
         return self.explicit.get(robot) or (self.template.format(id=robot), self.kind)
 
-    def check(self, ids, where: str = "topic map") -> "TopicMap":
+    def check(self, ids, where: str | None = None) -> "TopicMap":
         """Every robot gets a valid, distinct topic; raises TopicMapError."""
+        where = where or self.source
         if self.kind not in KINDS:
             raise TopicMapError(f"{where}: type must be one of {', '.join(KINDS)}, got {self.kind!r}")
         ids = list(ids)
@@ -115,7 +117,7 @@ def topic_map_from(data: dict | None, where: str) -> TopicMap:
         explicit[int(key)] = (entry.topic, entry.type or spec.type)
     if not spec.frame_id or len(spec.frame_id) > 256:
         raise TopicMapError(f"{where}: frame_id must be 1 to 256 characters")
-    return TopicMap(spec.topic, spec.type, spec.frame_id, explicit)
+    return TopicMap(spec.topic, spec.type, spec.frame_id, explicit, where)
 
 
 def load_topic_map(path: str) -> TopicMap:
@@ -263,14 +265,12 @@ def resolve_topics(args, sc) -> TopicMap:
     """--map, else the scenario's [ros2], then --topic/--type/--frame-id on top; checked."""
     if args.map:
         topics = load_topic_map(args.map)
-        where = args.map
     else:
         topics = topic_map_from(sc.ros2, f"scenario {sc.name} [ros2]") if getattr(sc, "ros2", None) else TopicMap()
-        where = f"scenario {sc.name} [ros2]"
     overrides = {k: v for k, v in (("template", args.topic), ("kind", args.type), ("frame_id", args.frame_id)) if v}
     if overrides:
         topics = TopicMap(**{**topics.__dict__, **overrides})
-    return topics.check(range(_fleet_size(sc)), where)
+    return topics.check(range(_fleet_size(sc)))
 
 
 def _fleet_size(sc) -> int:

@@ -1,0 +1,38 @@
+"""A stand-in for robot drivers: real rclpy subscriptions on cmd_vel topics, one JSON line per
+message on stdout (run under the ROS 2 interpreter by tests/test_ros2.py).
+
+usage: listener.py TOPIC:twist|twist_stamped ...
+"""
+
+import json
+import sys
+
+import rclpy
+from geometry_msgs.msg import Twist, TwistStamped
+
+rclpy.init()
+node = rclpy.create_node("test_robot_drivers")
+
+
+def on(topic, kind):
+    def callback(msg):
+        t = msg if kind == "twist" else msg.twist
+        out = {"topic": topic, "kind": kind, "lx": t.linear.x, "ly": t.linear.y, "lz": t.linear.z,
+               "ax": t.angular.x, "ay": t.angular.y, "az": t.angular.z}
+        if kind == "twist_stamped":
+            out["stamp_ns"] = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            out["frame_id"] = msg.header.frame_id
+        print(json.dumps(out), flush=True)
+
+    return callback
+
+
+for spec in sys.argv[1:]:
+    topic, kind = spec.rsplit(":", 1)
+    # the default profile a driver uses: reliable, volatile, depth 10
+    node.create_subscription(Twist if kind == "twist" else TwistStamped, topic, on(topic, kind), 10)
+print(json.dumps({"ready": True}), flush=True)
+try:
+    rclpy.spin(node)
+except KeyboardInterrupt:
+    pass
