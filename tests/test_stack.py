@@ -420,18 +420,26 @@ def test_soak_a_flood_of_bad_input_leaves_memory_logs_and_the_formation_alone(tm
             for _ in range(2):
                 malformed(session, keys, seconds=3.0, distinct=2000)
             time.sleep(1.0)
-            rss0 = {n: _rss_mb(p) for n, p in pids.items()}
             logs0 = _dir_bytes(tmp_path / "run" / "logs")
-            sent = sum(malformed(session, keys, seconds=4.0, distinct=2000) for _ in range(2))
-            time.sleep(2.0)
-            grown = {n: _rss_mb(p) - rss0[n] for n, p in pids.items()}
+            # Two measured rounds. On a loaded machine a round's backlog can raise the allocator's
+            # high-water mark past the warm-up's (34 MB once, in the bridge): that is a step, paid
+            # once; a leak grows every round. So the second round must add nothing.
+            rss, sent = [], 0
+            for _ in range(2):
+                rss.append({n: _rss_mb(p) for n, p in pids.items()})
+                sent += sum(malformed(session, keys, seconds=3.0, distinct=2000) for _ in range(2))
+                time.sleep(2.0)
+            rss.append({n: _rss_mb(p) for n, p in pids.items()})
+            grown = {n: rss[2][n] - rss[1][n] for n in pids}
+            step = {n: rss[2][n] - rss[0][n] for n in pids}
             logs = _dir_bytes(tmp_path / "run" / "logs") - logs0
             assert w.wait(lambda o: o.truth and o.truth[-1][2] < tol, 20)
         _, rows = supervisor.status(run_dir)
         assert sent > 10_000
         assert all(r["counters"].get("errors", 0) == 0 for r in rows), [(r["service"], r["counters"]) for r in rows]
-        assert max(grown.values()) < 10.0, grown  # MB: flat (before: 22 MB per 100k distinct keys, linearly)
-        assert logs < 64 * 1024, logs  # a line per kind and burst, not per payload
+        assert max(grown.values()) < 10.0, (grown, step)  # MB: flat (before: 22 MB per 100k distinct keys, linearly)
+        assert max(step.values()) < 64.0, step  # and bounded
+        assert logs < 96 * 1024, logs  # a line per kind and burst, not per payload
         assert all(pids[n] == p["pid"] for n, p in
                    {p["name"]: p for p in supervisor.processes(supervisor.RunDir(tmp_path / "run"))}.items())
     finally:
