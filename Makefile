@@ -64,6 +64,7 @@ bench: $(STAMP)
 	$(BIN)/skyherd bench formation --assignment
 	$(BIN)/skyherd bench robustness
 	$(BIN)/skyherd bench scale --methods cbf,gyroscopic
+	$(MAKE) --no-print-directory ros2 && $(BIN)/skyherd bench ros2
 
 clean:
 	rm -rf $(VENV) $(ROS_VENV) out .pytest_cache .skyherd

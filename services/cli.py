@@ -200,6 +200,15 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         for r in rows:
             for c, _ in cols:
                 r.setdefault(c, None)
+    elif args.what == "ros2":
+        from .bench_ros2 import bench_ros2
+
+        rows = bench_ros2(progress=not args.json and sys.stderr.isatty())
+        title = ("the ROS 2 hop: bridge -> Zenoh -> ros2 adapter -> DDS -> rclpy callback, against the same commands "
+                 "heard on Zenoh by the same process; added = ROS arrival - Zenoh arrival; floor = bare rclpy -> rclpy, same "
+                 "topics and rate (30 Hz, localhost DDS)")
+        cols = [("robots", "d"), ("commands", "d"), ("lost", "d"), ("zenoh_p50_ms", ".3f"), ("ros_p50_ms", ".3f"),
+                ("added_p50_ms", ".3f"), ("added_p99_ms", ".3f"), ("floor_p50_ms", ".3f"), ("over_floor_p50_ms", ".3f")]
     elif args.what == "controller":
         from .bench import bench_controller
 
@@ -595,7 +604,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_simulate)
 
     p = sub.add_parser("bench", help="benchmarks")
-    p.add_argument("what", choices=["controller", "latency", "codec", "vision", "telemetry", "formation", "scale",
+    p.add_argument("what", choices=["controller", "latency", "codec", "vision", "telemetry", "formation", "scale", "ros2",
                                     "robustness"],
                    help="controller: one tick vs OpenCV's estimator; latency: end to end through the processes vs "
                         "raw Zenoh; codec: the wire encoding; vision: marker detection vs the bare ArUco detector; "

@@ -180,9 +180,11 @@ class Ros2RobotsService:
         self.node = rclpy.create_node("skyherd_robots", context=self._context)
         qos = command_qos()
         self._pubs = {}
+        self._msgs = {}  # one message per robot, refilled for each command (building one costs 20 us)
         for rid in ids:
             topic, kind = topics.topic(rid)
             self._pubs[rid] = (self.node.create_publisher(message_type(kind), topic, qos), kind)
+            self._msgs[rid] = twist_message(kind, 0.0, 0.0, 0, topics.frame_id)
         self._lock = threading.Lock()
         self._last_at = {rid: -float("inf") for rid in ids}  # monotonic time of the last command
         self._zeroed = {rid: True for rid in ids}  # the last thing sent was a zero
@@ -193,7 +195,12 @@ class Ros2RobotsService:
 
     def _publish(self, rid: int, v: float, omega: float, stamp_ns: int) -> None:
         pub, kind = self._pubs[rid]
-        pub.publish(twist_message(kind, v, omega, stamp_ns, self.topics.frame_id))
+        msg = self._msgs[rid]  # publish serialises at once: the next command may refill it
+        t = msg if kind == "twist" else msg.twist
+        t.linear.x, t.angular.z = float(v), float(omega)
+        if kind != "twist":
+            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
+        pub.publish(msg)
         self.rt.counters["published"] += 1
 
     def _on_command(self, cmd: VelocityCommand, key: str) -> None:

@@ -1,0 +1,265 @@
+"""``skyherd bench ros2``: what the ROS 2 hop adds to a command, at 4, 20 and 100 robots, 30 Hz.
+
+A real bridge (in this process) takes a CommandBatch per frame and fans it out on Zenoh; the
+``ros2`` adapter (a process under the ROS 2 interpreter) turns each command into a TwistStamped
+on the robot's topic. One probe process hears both: each robot's command on Zenoh (what the
+simulated fleet would hear) and the same command as an rclpy callback on its topic (what a
+robot's driver would hear), both on the probe's clock. ``added`` = ROS arrival - Zenoh arrival
+of the same command (robot, frame stamp): exactly the ROS hop, the rest of the path in common.
+``lost`` = commands heard on Zenoh that never came out of ROS. The floor, in the same run: bare
+rclpy, one process publishing TwistStamped on N topics at the same rate to another (no skyherd
+at all) -- what any ROS 2 node in Python pays for one DDS hop on this machine. DDS discovery on
+localhost, a domain of the benchmark's own.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+
+from skyherd.protocol.keys import Keys
+from skyherd.protocol.messages import CommandBatch, FrameHeader
+
+from .ros2_env import INSTALL_HINT, private_domain_id, ros2_python
+from .runtime import Runtime, client_config
+
+SIZES: tuple[int, ...] = (4, 20, 100)
+RATE_HZ: float = 30.0
+SECONDS: float = 6.0
+
+
+def _scenario(n: int, folder: str) -> str:
+    from .bench_latency import _scenario_file
+    from pathlib import Path
+
+    return str(_scenario_file(n, Path(folder)))
+
+
+def bench_ros2(sizes=SIZES, seconds: float = SECONDS, progress: bool = False) -> list[dict]:
+    import tempfile
+
+    from .bridge import BridgeService
+    from .launcher import free_port, router_config
+
+    python = ros2_python()
+    if python is None:
+        raise SystemExit(f"skyherd bench ros2: {INSTALL_HINT}")
+    rows = []
+    for n in sizes:
+        with tempfile.TemporaryDirectory(prefix="skyherd-bench-ros2-") as tmp:
+            scenario = _scenario(n, tmp)
+            env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=str(private_domain_id()))
+            endpoint = f"tcp/127.0.0.1:{free_port()}"
+            fleet = f"benchros{n}"
+            keys = Keys(fleet)
+            router = Runtime("router", keys, router_config(endpoint), connect_wait_s=0.0)
+            bridge_rt = Runtime("bridge", keys, client_config(endpoint))
+            bridge = BridgeService(bridge_rt, list(range(n)), 1.0, 3.0, timeout_s=1.0)
+            stop = threading.Event()
+            threading.Thread(target=bridge.run, args=(stop,), daemon=True).start()
+            out = os.path.join(tmp, "probe.json")
+            common = ["--connect", endpoint, "--fleet", fleet, "--scenario", scenario, "--discovery", "localhost",
+                      "--domain-id", env["ROS_DOMAIN_ID"]]
+            adapter = subprocess.Popen([python, "-m", "skyherd.services.ros2_robots", *common, "--type", "twist_stamped",
+                                        "--timeout", "5"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            probe = subprocess.Popen([python, "-m", "skyherd.services.bench_ros2", "--probe", out, "--robots", str(n),
+                                      *common], env=env, stdout=subprocess.PIPE, text=True)
+            try:
+                probe.stdout.readline()  # "ready": subscribed on both sides
+                time.sleep(2.0)  # DDS discovery between the adapter's writers and the probe's readers
+                ctl = Runtime("controller", keys, client_config(endpoint))
+                pub = ctl.publisher(keys.commands, CommandBatch)
+                ids = list(range(n))
+                frames = int(seconds * RATE_HZ)
+                next_t = time.monotonic()
+                for seq in range(1, frames + 1):
+                    pub.put(CommandBatch(header=FrameHeader(seq=seq, stamp_ns=time.time_ns()), ids=ids, v=[0.1] * n,
+                                         omega=[0.0] * n, status=[0] * n))
+                    next_t += 1.0 / RATE_HZ
+                    time.sleep(max(0.0, next_t - time.monotonic()))
+                time.sleep(1.0)
+                ctl.close()
+                probe.terminate()
+                probe.wait(20)
+                with open(out) as f:
+                    r = json.load(f)
+            finally:
+                for p in (adapter, probe):
+                    if p.poll() is None:
+                        p.kill()
+                    p.wait(5)
+                stop.set()
+                bridge_rt.close()
+                router.close()
+        floor = np.asarray(_floor(python, n, seconds, env))
+        zen, ros, added = (np.asarray(r[k]) for k in ("zenoh_ms", "ros_ms", "added_ms"))
+        rows.append({"robots": n, "commands": int(r["zenoh_heard"]), "ros_heard": int(r["ros_heard"]),
+                     "lost": int(r["lost"]),
+                     "zenoh_p50_ms": float(np.percentile(zen, 50)), "ros_p50_ms": float(np.percentile(ros, 50)),
+                     "added_p50_ms": float(np.percentile(added, 50)), "added_p99_ms": float(np.percentile(added, 99)),
+                     "floor_p50_ms": float(np.percentile(floor, 50)) if floor.size else None,
+                     "over_floor_p50_ms": float(np.percentile(added, 50) - np.percentile(floor, 50)) if floor.size
+                     else None})
+        if progress:
+            print(f"bench ros2: {n} robots done", file=sys.stderr)
+    return rows
+
+
+def _floor(python: str, n: int, seconds: float, env: dict) -> list[float]:
+    """Bare rclpy -> rclpy latencies (ms) for n topics at RATE_HZ: the DDS hop's floor."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="skyherd-bench-ros2-floor-") as tmp:
+        out = os.path.join(tmp, "floor.json")
+        sub = subprocess.Popen([python, "-m", "skyherd.services.bench_ros2", "--floor-sub", out, "--robots", str(n)],
+                               env=env, stdout=subprocess.PIPE, text=True)
+        try:
+            sub.stdout.readline()
+            pub = subprocess.run([python, "-m", "skyherd.services.bench_ros2", "--floor-pub", str(seconds),
+                                  "--robots", str(n)], env=env, timeout=seconds + 60)
+            time.sleep(0.5)
+            sub.terminate()
+            sub.wait(20)
+            if pub.returncode != 0:
+                return []
+            with open(out) as f:
+                return json.load(f)
+        finally:
+            if sub.poll() is None:
+                sub.kill()
+                sub.wait(5)
+
+
+def _floor_process(argv: list[str]) -> int:
+    """``--floor-pub SECONDS`` / ``--floor-sub OUT``, ``--robots N``: the bare rclpy hop."""
+    import argparse
+    import signal
+
+    import rclpy
+    from geometry_msgs.msg import TwistStamped
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    p = argparse.ArgumentParser(prog="bench_ros2 floor")
+    p.add_argument("--floor-pub", type=float)
+    p.add_argument("--floor-sub")
+    p.add_argument("--robots", type=int, required=True)
+    args = p.parse_args(argv)
+    rclpy.init()
+    node = rclpy.create_node("bench_floor")
+    topics = [f"/skyherd_floor{i}" for i in range(args.robots)]
+    if args.floor_pub is not None:
+        qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)  # as the adapter's
+        pubs = [node.create_publisher(TwistStamped, t, qos) for t in topics]
+        time.sleep(2.0)  # discovery, as the adapter's round waits
+        msg = TwistStamped()
+        next_t = time.monotonic()
+        for _ in range(int(args.floor_pub * RATE_HZ)):
+            for pub in pubs:
+                msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(time.time_ns(), 1_000_000_000)
+                pub.publish(msg)
+            next_t += 1.0 / RATE_HZ
+            time.sleep(max(0.0, next_t - time.monotonic()))
+        return 0
+    lat: list[float] = []
+    qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)  # as the probe's
+    for t in topics:
+        node.create_subscription(TwistStamped, t, lambda m: lat.append(
+            (time.time_ns() - (m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec)) * 1e-6), qos)
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    done = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    print("ready", flush=True)
+    while not done.is_set():
+        executor.spin_once(timeout_sec=0.05)
+    with open(args.floor_sub, "w") as f:
+        json.dump(lat, f)
+    return 0
+
+
+def _probe(argv: list[str]) -> int:
+    """The probe process (under the ROS 2 interpreter): hears every command on Zenoh and on ROS 2."""
+    import argparse
+
+    from .ros2_env import add_ros_args, apply_discovery, require_ros2
+    from .runtime import add_common_args, zenoh_config
+
+    p = argparse.ArgumentParser(prog="bench_ros2 probe")
+    p.add_argument("--probe", required=True)
+    p.add_argument("--robots", type=int, required=True)
+    add_common_args(p)
+    add_ros_args(p)
+    args = p.parse_args(argv)
+    require_ros2("skyherd.services.bench_ros2", argv)
+    apply_discovery(args.domain_id, args.discovery)
+    import signal
+
+    import rclpy
+    from geometry_msgs.msg import TwistStamped
+
+    from skyherd.protocol.keys import robot_id_of
+    from skyherd.protocol.messages import VelocityCommand
+
+    zen_at: dict[tuple[int, int], int] = {}
+    ros_at: dict[tuple[int, int], int] = {}
+    lock = threading.Lock()
+    rt = Runtime("probe", Keys(args.fleet), zenoh_config(args))
+
+    def on_zenoh(cmd: VelocityCommand, key: str) -> None:
+        now = time.time_ns()
+        if cmd.header is not None:
+            with lock:
+                zen_at[(robot_id_of(key), cmd.header.stamp_ns)] = now
+
+    rt.subscribe(rt.keys.robot_cmd_all, VelocityCommand, on_zenoh)
+    rclpy.init()
+    node = rclpy.create_node("bench_probe")
+
+    def on_ros(rid: int):
+        def cb(msg) -> None:
+            now = time.time_ns()
+            stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            with lock:
+                ros_at[(rid, stamp)] = now
+        return cb
+
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    # Reliable like a driver, and deep enough that the probe's own pace loses nothing: what is
+    # lost is lost between the bridge and DDS, not in the measuring.
+    qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    for rid in range(args.robots):
+        node.create_subscription(TwistStamped, f"/robot{rid}/cmd_vel", on_ros(rid), qos)
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    done = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    print("ready", flush=True)
+    while not done.is_set():
+        executor.spin_once(timeout_sec=0.05)
+    with lock:
+        both = [k for k in zen_at if k in ros_at]
+        lost = [k for k in zen_at if k not in ros_at and k[1] > 0]
+        result = {"zenoh_heard": len(zen_at), "ros_heard": len(ros_at), "lost": len(lost),
+                  "zenoh_ms": [(zen_at[k] - k[1]) * 1e-6 for k in both],
+                  "ros_ms": [(ros_at[k] - k[1]) * 1e-6 for k in both],
+                  "added_ms": [(ros_at[k] - zen_at[k]) * 1e-6 for k in both]}
+    with open(args.probe, "w") as f:
+        json.dump(result, f)
+    rt.close()
+    node.destroy_node()
+    rclpy.shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_floor_process(sys.argv[1:]) if any(a.startswith("--floor") for a in sys.argv[1:])
+             else _probe(sys.argv[1:]))
