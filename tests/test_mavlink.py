@@ -410,7 +410,7 @@ def test_tcp_link_comes_back_after_the_autopilot_restarts_and_the_log_stays_smal
         capfd.readouterr()
         caplog.clear()
         with caplog.at_level(logging.INFO, logger="skyherd"):
-            f.restart_vehicle(down_s=5.0)  # lost after 3 s, and 2 s more of a dead link
+            f.restart_vehicle(down_s=4.0)  # lost within 3 s, then a dead link until it is back
             assert a.lost_count == 1 and a.link_drops >= 1
             assert f.wait(lambda: a.phase == "mission", 30), a.phase
             out = capfd.readouterr()
@@ -431,7 +431,7 @@ def test_an_unready_vehicle_says_why_once_and_a_never_ready_one_is_an_error(capl
     import logging
 
     with caplog.at_level(logging.INFO, logger="skyherd"):
-        f = TcpFlight(ready_after_s=3.0)
+        f = TcpFlight(ready_after_s=2.5)
         try:
             assert f.wait(lambda: "GUIDED refused" in f.adapter._why, 5)
             assert "PreArm: EKF3 waiting for GPS" in f.adapter._why or "requires position" in f.adapter._why
