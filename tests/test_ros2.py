@@ -112,6 +112,14 @@ def test_topic_map_template_explicit_entries_and_clear_errors(tmp_path):
     assert proc.returncode != 0 and "robots [9] are not in the fleet" in proc.stderr
 
 
+def test_without_ros2_nothing_imports_rclpy():
+    """The main environment never loads ROS 2 unless asked: the CLI, every parser, the launcher."""
+    code = ("import sys; from skyherd.services import cli, launcher, ros2_robots, ros2_fleet; cli.build_parser(); "
+            "assert 'rclpy' not in sys.modules, 'rclpy imported'")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+
+
 # ------------------------------------------------------------------ the adapter
 @needs_ros
 def test_adapter_drives_ros2_robots_after_the_bridge(tmp_path):
