@@ -136,14 +136,27 @@ def _floor(python: str, n: int, seconds: float, env: dict) -> list[float]:
                 sub.wait(5)
 
 
+def _spin_until_sigterm(node) -> None:
+    """Say "ready" (subscribed) on stdout, then take callbacks until SIGTERM."""
+    import signal
+
+    from rclpy.executors import SingleThreadedExecutor
+
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    done = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    print("ready", flush=True)
+    while not done.is_set():
+        executor.spin_once(timeout_sec=0.05)
+
+
 def _floor_process(argv: list[str]) -> int:
     """``--floor-pub SECONDS`` / ``--floor-sub OUT``, ``--robots N``: the bare rclpy hop."""
     import argparse
-    import signal
 
     import rclpy
     from geometry_msgs.msg import TwistStamped
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
     p = argparse.ArgumentParser(prog="bench_ros2 floor")
@@ -172,13 +185,7 @@ def _floor_process(argv: list[str]) -> int:
     for t in topics:
         node.create_subscription(TwistStamped, t, lambda m: lat.append(
             (time.time_ns() - (m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec)) * 1e-6), qos)
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    done = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: done.set())
-    print("ready", flush=True)
-    while not done.is_set():
-        executor.spin_once(timeout_sec=0.05)
+    _spin_until_sigterm(node)
     with open(args.floor_sub, "w") as f:
         json.dump(lat, f)
     return 0
@@ -199,7 +206,6 @@ def _probe(argv: list[str]) -> int:
     args = p.parse_args(argv)
     require_ros2("skyherd.services.bench_ros2", argv)
     apply_discovery(args.domain_id, args.discovery)
-    import signal
 
     import rclpy
     from geometry_msgs.msg import TwistStamped
@@ -230,7 +236,6 @@ def _probe(argv: list[str]) -> int:
                 ros_at[(rid, stamp)] = now
         return cb
 
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
     # Reliable like a driver, and deep enough that the probe's own pace loses nothing: what is
@@ -238,13 +243,7 @@ def _probe(argv: list[str]) -> int:
     qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
     for rid in range(args.robots):
         node.create_subscription(TwistStamped, f"/robot{rid}/cmd_vel", on_ros(rid), qos)
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    done = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: done.set())
-    print("ready", flush=True)
-    while not done.is_set():
-        executor.spin_once(timeout_sec=0.05)
+    _spin_until_sigterm(node)
     with lock:
         both = [k for k in zen_at if k in ros_at]
         lost = [k for k in zen_at if k not in ros_at and k[1] > 0]

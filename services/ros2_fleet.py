@@ -18,8 +18,8 @@ from skyherd.protocol.keys import Keys
 
 from .fleet import FIRMWARE_TIMEOUT_S, FleetService
 from .ros2_env import add_ros_args, apply_discovery, require_ros2
-from .ros2_robots import TopicMap, TopicMapError, command_qos, message_type, resolve_topics
-from .runtime import Runtime, add_common_args, log, serve, setup_logging, zenoh_config
+from .ros2_robots import TopicMap, TopicMapError, add_topic_args, command_qos, message_type, resolve_topics
+from .runtime import Runtime, log, serve, setup_logging, zenoh_config
 from .telemetry import Telemetry
 
 
@@ -73,16 +73,12 @@ class Ros2FleetService(FleetService):
 
 
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
-    parser = parser or argparse.ArgumentParser(prog="skyherd ros2 fleet", description=__doc__.splitlines()[0])
-    add_common_args(parser)
-    parser.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second (default 1)")
-    parser.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
-    parser.add_argument("--firmware-timeout", type=float, default=FIRMWARE_TIMEOUT_S, metavar="S",
-                        help=f"a robot stops by itself when its last command is older (default {FIRMWARE_TIMEOUT_S} s)")
-    parser.add_argument("--topic", default=None, help="topic template, {id} = robot id (default /robot{id}/cmd_vel)")
-    parser.add_argument("--type", choices=("twist", "twist_stamped"), default=None, help="message type (default twist)")
-    parser.add_argument("--frame-id", default=None, help=argparse.SUPPRESS)
-    parser.add_argument("--map", default=None, metavar="FILE.toml", help="robot id -> topic/type map")
+    """``skyherd fleet``'s flags, the topic map's and ROS 2's."""
+    from . import fleet
+
+    parser = fleet.build_parser(parser or argparse.ArgumentParser(prog="skyherd ros2 fleet",
+                                                                  description=__doc__.splitlines()[0]))
+    add_topic_args(parser)
     add_ros_args(parser)
     return parser
 

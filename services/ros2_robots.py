@@ -257,15 +257,21 @@ class Ros2RobotsService:
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
     parser = parser or argparse.ArgumentParser(prog="skyherd ros2 robots", description=__doc__.splitlines()[0])
     add_common_args(parser)
-    parser.add_argument("--topic", default=None, help=f"topic template, {{id}} = robot id (default {DEFAULT_TOPIC})")
-    parser.add_argument("--type", choices=KINDS, default=None, help="message type (default twist)")
-    parser.add_argument("--frame-id", default=None, help="TwistStamped header.frame_id (default base_link)")
-    parser.add_argument("--map", default=None, metavar="FILE.toml",
-                        help="robot id -> topic/type map (default: the scenario's [ros2] table, else the template)")
+    add_topic_args(parser)
     parser.add_argument("--timeout", type=float, default=TIMEOUT_S, metavar="S",
                         help=f"zero a robot whose commands stop for this long (default {TIMEOUT_S} s)")
     add_ros_args(parser)
     return parser
+
+
+def add_topic_args(parser: argparse.ArgumentParser) -> None:
+    """The topic map's flags, shared by the adapter and the ROS 2 simulated fleet."""
+    g = parser.add_argument_group("topics")
+    g.add_argument("--topic", default=None, help=f"topic template, {{id}} = robot id (default {DEFAULT_TOPIC})")
+    g.add_argument("--type", choices=KINDS, default=None, help="message type (default twist)")
+    g.add_argument("--frame-id", default=None, help="TwistStamped header.frame_id (default base_link)")
+    g.add_argument("--map", default=None, metavar="FILE.toml",
+                   help="robot id -> topic/type map (default: the scenario's [ros2] table, else the template)")
 
 
 def resolve_topics(args, sc) -> TopicMap:
