@@ -71,7 +71,10 @@ def test_target_from_image_round_trip(tmp_path):
     rt, mon = observe(stack.endpoint, stack.fleet, shape)
     try:
         tol = sc.metrics.tolerance_m
-        assert mon.wait_for(lambda o: o.error and o.error[-1] < tol and o.sim_t[-1] > 10, timeout_s=45)
+        # Settled, not just inside the tolerance: the error is measured against the shape as
+        # detected in the photo, the check below against the true diamond, and a fleet still
+        # closing in (0.0999 m) failed it on a loaded machine (0.10003 m).
+        assert mon.wait_for(lambda o: o.error and o.error[-1] < 0.5 * tol and o.sim_t[-1] > 10, timeout_s=60)
         # The fleet's own geometry matches the diamond (up to a rigid motion).
         from skyherd.services.core.homography import rigid_alignment_rms
 
