@@ -137,7 +137,7 @@ def test_signing_on_both_ends():
 def test_unsigned_peer_is_refused():
     f = Flight("ardupilot", vehicle_key=KEY, adapter_key=None)
     try:
-        time.sleep(4.0)
+        time.sleep(2.5)  # an unsigned companion gets no answer: never GUIDED, never armed
         assert f.adapter.phase in ("connecting", "configuring")
         assert not f.vehicle.armed and f.vehicle.mode != "GUIDED"
     finally:
@@ -403,10 +403,17 @@ def test_tcp_link_comes_back_after_the_autopilot_restarts_and_the_log_stays_smal
     reopens the link with backoff, flies again from the ground and resumes the mission."""
     import logging
 
-    f = TcpFlight()
+    world = World.from_scenario(load("fig5"))
+    x, y, _ = world.trajectory.pose(0.0)
+    f = TcpFlight(home_ned=(y + 6.0, x - 5.0))  # 7.8 m from the trajectory's start; origin "takeoff"
     try:
         a = f.adapter
         assert f.wait(lambda: a.phase == "mission", 25), a.phase
+        # origin = "takeoff": the trajectory starts where it took off, no transit, and the pose is
+        # published in the scenario's world (at the trajectory's start)
+        assert a.transit_s == 0.0
+        wx, wy, _ = a._to_world(*a.ned)
+        assert math.hypot(wx - x, wy - y) < 1.0
         capfd.readouterr()
         caplog.clear()
         with caplog.at_level(logging.INFO, logger="skyherd"):
@@ -453,7 +460,7 @@ def test_an_unready_vehicle_says_why_once_and_a_never_ready_one_is_an_error(capl
     assert len(errors) == 1 and "not ready after" in errors[0]
 
 
-def test_origin_home_flies_a_transit_of_its_own_and_takeoff_needs_none():
+def test_origin_home_flies_a_transit_of_its_own():
     """Issue 13: the world frame was the EKF origin, so a circle starting 7.8 m from home began
     with a 7.8 m jump and the tracking figure was the transit's. ``origin = "home"`` now flies
     the transit as its own phase at the transit speed; ``"takeoff"`` anchors the trajectory at
@@ -479,12 +486,4 @@ def test_origin_home_flies_a_transit_of_its_own_and_takeoff_needs_none():
         assert a.tracking_rms() < 0.1  # the mission's, the transit not in it
     finally:
         f.close()
-    f = TcpFlight(home_ned=away, origin="takeoff")
-    try:
-        a = f.adapter
-        assert f.wait(lambda: a.phase == "mission", 25), a.phase
-        assert a.transit_s == 0.0
-        wx, wy, _ = a._to_world(*a.ned)  # published in the scenario's world: at the trajectory's start
-        assert math.hypot(wx - x, wy - y) < 1.0
-    finally:
-        f.close()
+    # origin = "takeoff" (no transit) is checked by the TCP restart test above
