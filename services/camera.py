@@ -468,9 +468,12 @@ def make_source(kind: str, sc, world: World, pose_from_drone: bool = False, came
     if name == "ros2":  # intrinsics from the topic's CameraInfo unless a camera file is given
         from .ros2_camera import Ros2ImageSource
 
+        from .ros2_robots import _TOPIC
+
         topic = kind.partition(":")[2]
-        if not topic.startswith("/"):
-            raise SourceError(f"--source {kind}: needs the absolute image topic, e.g. ros2:/drone/camera/image_raw")
+        if not topic.startswith("/") or not _TOPIC.match(topic):
+            raise SourceError(f"--source {kind}: needs an absolute, valid ROS 2 image topic, e.g. "
+                              "ros2:/drone/camera/image_raw")
         try:
             camera = CameraModel.load(camera_file) if camera_file else None
         except CameraFileError as exc:

@@ -435,14 +435,22 @@ def _cmd_watch(args: argparse.Namespace) -> int:
     import time
     from pathlib import Path
 
+    import numpy as np
+
     from .monitor import observe
     from .runtime import DEFAULT_ROUTER
     from .stack_run import Progress
     from .supervisor import RunDir
     from skyherd.sim.scenario import World, load
 
+    from .supervisor import DEFAULT_RUN_DIR
+
     run = RunDir(Path(args.run_dir).resolve())
     info = json.loads(run.stack.read_text()) if run.stack.is_file() and run.supervisord_pid() else {}
+    if not info and args.run_dir != DEFAULT_RUN_DIR and not args.connect:
+        print(f"skyherd: no stack is up in {run.path} (--connect ENDPOINT watches one started elsewhere)",
+              file=sys.stderr)
+        return 1
     endpoint = (args.connect or [info.get("endpoint") or DEFAULT_ROUTER])[0]
     fleet = args.fleet or info.get("fleet") or "default"
     scenario = args.scenario or info.get("scenario") or "fig5"
@@ -459,7 +467,8 @@ def _cmd_watch(args: argparse.Namespace) -> int:
     try:
         rt, mon = observe(endpoint, fleet, shape, connect_wait_s=3.0)
     except zenoh.ZError as exc:
-        print(f"skyherd: no router answers at {endpoint} ({exc}); is a stack up? (--connect ENDPOINT)", file=sys.stderr)
+        why = str(exc).split(" at /", 1)[0].rstrip(". ")  # zenoh appends its own source path
+        print(f"skyherd: no router answers at {endpoint} ({why}); is a stack up? (--connect ENDPOINT)", file=sys.stderr)
         return 1
     try:
         if not mon.wait_for(lambda o: o.health, min(5.0, args.duration)):
@@ -475,6 +484,14 @@ def _cmd_watch(args: argparse.Namespace) -> int:
         progress.close()
         report = mon.report(sc.metrics.tolerance_m)
         with mon._lock:
+            # From the watch's start, not the fleet's clock (a stack up for an hour is not converging
+            # for an hour); 0 when it was in formation all along.
+            t = np.asarray(mon.obs.sim_t)
+            if t.size:
+                from .simulation import converged_time
+
+                report["converged_s"] = converged_time(t - t[0], np.asarray(mon.obs.error), sc.metrics.tolerance_m)
+                report["fleet_time_s"] = float(t[-1])
             services = {name: {"state": h.state, "detail": h.detail, "uptime_s": round(h.uptime_s, 1),
                                "age_s": round(time.time() - h.stamp_ns * 1e-9, 1)}
                         for name, h in sorted(mon.obs.health.items()) if name != "monitor"}
@@ -741,7 +758,7 @@ def build_parser() -> argparse.ArgumentParser:
     ros = sub.add_parser("ros2", help="real ROS 2 robots (see the README's \"Real robots over ROS 2\")")
     ros_sub = ros.add_subparsers(dest="ros2_command", required=True)
     p = ros_sub.add_parser("robots", help="drive ROS 2 robots: the bridge's commands as Twist on each cmd_vel",
-                           description=ros2_robots.__doc__.splitlines()[0])
+                           description=ros2_robots.__doc__.split("\n\n")[0])
     ros2_robots.build_parser(p)
     p.set_defaults(func=lambda a: ros2_robots.main(argv=a.raw_argv[2:], args=a))
     p = ros_sub.add_parser("fleet", help="the simulated fleet as ROS 2 nodes, one per robot, on their cmd_vel topics",

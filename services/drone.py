@@ -21,6 +21,7 @@ import os
 import sys
 import threading
 import time
+from collections import deque
 
 os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported: MAVLink 2 (signing)
 
@@ -44,6 +45,7 @@ AUTOPILOT_COMPONENT = 1  # MAV_COMP_ID_AUTOPILOT1: the only component whose mode
 RESUME_AFTER_S = 1.0  # paused, the vehicle back in the offboard mode this long: resume
 PAUSE_AFTER_S = 0.5  # on mission, the vehicle out of it over heartbeats this far apart: pause
 LOST_AFTER_S = 3.0
+TRACKING_KEEP = 30_000
 READY_TIMEOUT_S = 180.0  # configuring this long: a clear error (SITL's EKF alone takes ~40 s)
 TRANSIT_MIN_M = 0.5  # farther than this from the trajectory once on station: fly there first
 RECONNECT_MIN_S = 0.5  # a TCP or serial link that went away is reopened after this, doubling...
@@ -146,8 +148,9 @@ class DroneAdapter:
         self.have_position = False
         self.mission_t = 0.0  # trajectory time, frozen while the vehicle is lost
         self.setpoint: tuple[float, float, float, float, float, float, float] | None = None  # n e d vn ve vd yaw
-        self.tracking_errors: list[float] = []
+        self.tracking_errors: deque[float] = deque(maxlen=TRACKING_KEEP)  # the last 10 min at 50 Hz
         self.ignored = 0
+        self.input_errors = 0
         self.lost_count = 0
         self._acks: dict[int, int] = {}
         self._ack_event = threading.Condition()
@@ -248,8 +251,9 @@ class DroneAdapter:
             except OSError as exc:  # LinkDown, a reset, a serial device gone
                 self._link_down(exc)
                 continue
-            except Exception:  # unsigned or mangled input when signing: refused by pymavlink
-                pass
+            except Exception as exc:  # unsigned or mangled input (pymavlink refuses it), or a bug: counted, said
+                self.input_errors += 1
+                log.warning("drone: dropped a message from the link (%s: %s)", type(exc).__name__, exc)
             # pymavlink's udpin replies to whoever sent the last datagram: one packet from anyone
             # would redirect our setpoints away from the vehicle (its guided timeout then put
             # it in LOITER). Only the vehicle's autopilot sets where we send.
@@ -465,7 +469,7 @@ class DroneAdapter:
             ff = k < 1.0
             self.setpoint = (n0 + k * dn, e0 + k * de, goal[2], vn if ff else 0.0, ve if ff else 0.0, 0.0, goal[6])
             near = math.hypot(self.ned[0] - goal[0], self.ned[1] - goal[1]) < TRANSIT_MIN_M and \
-                self.speed < 0.3  # arrived and slowed down: the mission starts from rest
+                abs(self.ned[2] - goal[2]) < 1.0 and self.speed < 0.3  # arrived, at height, at rest
             if (k >= 1.0 and near) or tau > duration + 30.0:
                 break
             if self.last_heartbeat > start + 0.1 and self._taken_over():
@@ -485,6 +489,9 @@ class DroneAdapter:
                         # resume from where the link was last known good, not from the detection
                         self.mission_t = max(0.0, self.mission_t - (time.monotonic() - self.last_heartbeat))
                         self._set_phase("lost", f"no heartbeat for {self.lost_after_s:.0f} s")
+                        # What we knew of it is stale: an autopilot that restarted is on the ground, and
+                        # its old position (20 m up) must not pass for "airborne" (it skipped the takeoff)
+                        self.have_position = False
                         self._estop(True, "vehicle lost")
                         held = True
                     if self.rt is not None:

@@ -49,6 +49,9 @@ def camera_model_of(info):
     """A :class:`~skyherd.services.vision.CameraModel` from ``sensor_msgs/CameraInfo``."""
     from .vision import CameraModel
 
+    if info.distortion_model not in ("", "plumb_bob", "rational_polynomial"):
+        raise ValueError(f"CameraInfo distortion model {info.distortion_model!r} (expected plumb_bob or "
+                         "rational_polynomial; give a --camera-file)")
     K = np.asarray(info.k, dtype=np.float64).reshape(3, 3)
     if not (K[0, 0] > 0 and K[1, 1] > 0 and info.width > 0 and info.height > 0):
         raise ValueError(f"CameraInfo without intrinsics (K {K.ravel().tolist()}, {info.width}x{info.height})")
@@ -80,6 +83,7 @@ class Ros2ImageSource:
         self.lost = False
         self.undecodable = 0
         self.mismatched = 0
+        self.info_problem = ""
         self._latest = None
         self._seen = 0
         self._done = 0
@@ -112,8 +116,9 @@ class Ros2ImageSource:
             return
         try:
             cam = camera_model_of(msg)
-        except ValueError:
+        except ValueError as exc:
             self.undecodable += 1
+            self.info_problem = str(exc)
             return
         current = self.detector.camera if self.detector is not None else None
         if current is None or cam.width != current.width or cam.height != current.height or \
@@ -132,8 +137,10 @@ class Ros2ImageSource:
             self.waiting_for = f"a new image on ROS 2 {self.topic}"
             return None
         self._done = count
-        if self.detector is None:
-            self.waiting_for = f"the intrinsics: CameraInfo on {self.info_topic} (or --camera-file)"
+        detector = self.detector  # once: the spin thread may replace it when the CameraInfo changes
+        if detector is None:
+            self.waiting_for = (f"the intrinsics: CameraInfo on {self.info_topic} (or --camera-file)"
+                                + (f"; the last one: {self.info_problem}" if self.info_problem else ""))
             return None
         try:
             if self.compressed:
@@ -147,7 +154,7 @@ class Ros2ImageSource:
             self.lost = True
             self.waiting_for = f"an image it can decode ({exc})"
             return None
-        cam = self.detector.camera
+        cam = detector.camera
         if frame.shape[1] != cam.width or frame.shape[0] != cam.height:
             self.mismatched += 1
             self.waiting_for = (f"frames the intrinsics describe ({cam.width}x{cam.height}); {self.topic} gives "

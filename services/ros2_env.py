@@ -24,6 +24,7 @@ ROS_VENV = ".venv-ros2"
 INSTALL_HINT = ("ROS 2 support is not installed: `make ros2` (a separate environment, .venv-ros2) or "
                 "`pip install -e '.[ros2]'`")
 DISCOVERY = ("localhost", "subnet", "off", "system_default")
+_REEXEC = "SKYHERD_ROS2_REEXEC"  # set in a process re-executed under the ROS 2 interpreter
 
 
 def _project_root() -> Path:
@@ -48,11 +49,14 @@ def require_ros2(module: str, argv: list[str] | None) -> None:
     if importlib.util.find_spec("rclpy") is not None:
         return
     python = ros2_python()
-    if python is None or os.path.realpath(python) == os.path.realpath(sys.executable):
+    # Not realpath: every venv's python links to the same interpreter; the venv is what differs.
+    # The marker stops a loop when that interpreter cannot import rclpy either.
+    if python is None or os.environ.get(_REEXEC) or os.path.abspath(python) == os.path.abspath(sys.executable):
         raise SystemExit(f"skyherd: {INSTALL_HINT}")
     args = sys.argv[1:] if argv is None else list(argv)
     sys.stdout.flush()
     sys.stderr.flush()
+    os.environ[_REEXEC] = "1"
     os.execv(python, [python, "-m", module, *args])
 
 

@@ -1,5 +1,7 @@
-"""``skyherd ros2 robots``: drive real ROS 2 robots. The bridge's per-robot commands in (Zenoh),
-``geometry_msgs/Twist`` or ``TwistStamped`` on each robot's ``cmd_vel`` out (DDS).
+"""skyherd ros2 robots: drive ROS 2 robots, the bridge's commands as Twist on each cmd_vel.
+
+The bridge's per-robot commands in (Zenoh), ``geometry_msgs/Twist`` or ``TwistStamped`` on each
+robot's ``cmd_vel`` out (DDS).
 
 It listens *after* the bridge (``robot/<id>/cmd``): the bridge's limits, watchdog and e-stop
 have already acted, so every safety property of the stack holds unchanged, and this process
@@ -84,6 +86,9 @@ class TopicMap:
         if self.kind not in KINDS:
             raise TopicMapError(f"{where}: type must be one of {', '.join(KINDS)}, got {self.kind!r}")
         ids = list(ids)
+        if "{id}" not in self.template and len(set(ids) - set(self.explicit)) > 1:
+            raise TopicMapError(f"{where}: the topic template {self.template!r} has no {{id}}: every robot not listed "
+                                "would get the same topic")
         unknown = sorted(set(self.explicit) - set(ids))
         if unknown:
             raise TopicMapError(f"{where}: robots {unknown} are not in the fleet (ids {ids[0]}..{ids[-1]})")
@@ -114,6 +119,8 @@ def topic_map_from(data: dict | None, where: str) -> TopicMap:
     for key, entry in spec.robots.items():
         if not key.isdigit():
             raise TopicMapError(f"{where}: robots.{key}: robot ids are non-negative integers")
+        if int(key) in explicit:
+            raise TopicMapError(f"{where}: robots.{key}: robot {int(key)} is listed twice")
         explicit[int(key)] = (entry.topic, entry.type or spec.type)
     if not spec.frame_id or len(spec.frame_id) > 256:
         raise TopicMapError(f"{where}: frame_id must be 1 to 256 characters")
@@ -189,6 +196,7 @@ class Ros2RobotsService:
         self._last_at = {rid: -float("inf") for rid in ids}  # monotonic time of the last command
         self._zeroed = {rid: True for rid in ids}  # the last thing sent was a zero
         self.zeros_sent = 0
+        self._stopping = False
         rt.subscribe(rt.keys.robot_cmd_all, VelocityCommand, self._on_command)
         log.info("ros2: %d robots, %s", len(ids),
                  ", ".join(f"{rid}->{self.topics.topic(rid)[0]}" for rid in ids[:4]) + (" ..." if len(ids) > 4 else ""))
@@ -211,6 +219,8 @@ class Ros2RobotsService:
             return
         stamp = cmd.header.stamp_ns if cmd.header is not None else cmd.issued_ns
         with self._lock:
+            if self._stopping:  # the zeros of the exit are the last word
+                return
             self._last_at[rid] = time.monotonic()
             self._zeroed[rid] = cmd.v == 0.0 and cmd.omega == 0.0
             self._publish(rid, cmd.v, cmd.omega, stamp)
@@ -238,15 +248,28 @@ class Ros2RobotsService:
                         self.rt.counters["watchdog_zeros"] += 1
         return stale
 
+    def unheard(self) -> list[int]:
+        """Robots whose topic has no subscriber: a driver not running, or a wrong namespace."""
+        return [rid for rid, (pub, _) in self._pubs.items() if pub.get_subscription_count() == 0]
+
     def run(self, stop: threading.Event) -> None:
+        started = time.monotonic()
         try:
             while not stop.is_set():
                 stale = self.watchdog()
-                self.rt.degraded = stale > 0 and self.rt.counters["published"] > 0
-                self.rt.detail = (f"no commands from the bridge for {stale} of {len(self.ids)} robots: held at zero"
-                                  if stale else f"{len(self.ids)} robots on ROS 2")
+                deaf = self.unheard() if time.monotonic() - started > 2.0 else []  # after DDS discovery
+                self.rt.degraded = bool(deaf) or (stale > 0 and self.rt.counters["published"] > 0)
+                parts = []
+                if deaf:
+                    parts.append(f"no subscriber on the topic of robots {deaf[:8]}{' ...' if len(deaf) > 8 else ''} "
+                                 f"(e.g. {self.topics.topic(deaf[0])[0]}): driver not running, or another name?")
+                if stale:
+                    parts.append(f"no commands from the bridge for {stale} of {len(self.ids)} robots: held at zero")
+                self.rt.detail = "; ".join(parts) or f"{len(self.ids)} robots on ROS 2"
                 stop.wait(0.05)
         finally:
+            with self._lock:
+                self._stopping = True
             for _ in range(3):  # reliable, but a driver that just joined may miss the first
                 self.zero_all("adapter stopping")
                 time.sleep(0.05)
@@ -255,7 +278,7 @@ class Ros2RobotsService:
 
 
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
-    parser = parser or argparse.ArgumentParser(prog="skyherd ros2 robots", description=__doc__.splitlines()[0])
+    parser = parser or argparse.ArgumentParser(prog="skyherd ros2 robots", description=__doc__.split("\n\n")[0])
     add_common_args(parser)
     add_topic_args(parser)
     parser.add_argument("--timeout", type=float, default=TIMEOUT_S, metavar="S",
@@ -267,8 +290,10 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
 def add_topic_args(parser: argparse.ArgumentParser) -> None:
     """The topic map's flags, shared by the adapter and the ROS 2 simulated fleet."""
     g = parser.add_argument_group("topics")
-    g.add_argument("--topic", default=None, help=f"topic template, {{id}} = robot id (default {DEFAULT_TOPIC})")
-    g.add_argument("--type", choices=KINDS, default=None, help="message type (default twist)")
+    g.add_argument("--topic", default=None, help=f"topic template, {{id}} = robot id (default {DEFAULT_TOPIC}); "
+                   "with --map it replaces the map's template, not its listed robots")
+    g.add_argument("--type", choices=KINDS, default=None, help="message type (default twist); with --map, for the "
+                   "robots the template covers")
     g.add_argument("--frame-id", default=None, help="TwistStamped header.frame_id (default base_link)")
     g.add_argument("--map", default=None, metavar="FILE.toml",
                    help="robot id -> topic/type map (default: the scenario's [ros2] table, else the template)")

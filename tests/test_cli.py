@@ -81,7 +81,10 @@ def test_status_and_down_without_a_stack(tmp_path):
 
     proc = run("watch", "--run-dir", str(tmp_path), "--connect", f"tcp/127.0.0.1:{free_port()}", "--duration", "1",
                check=False)
-    assert proc.returncode == 1 and "no router answers" in proc.stderr
+    assert proc.returncode == 1 and "no router answers" in proc.stderr and ".rs:" not in proc.stderr
+    # A run dir named but empty is said, not silently replaced by the default router.
+    proc = run("watch", "--run-dir", str(tmp_path), "--duration", "1", check=False)
+    assert proc.returncode == 1 and "no stack is up in" in proc.stderr
 
 
 def test_up_status_down_through_the_cli(tmp_path):

@@ -419,8 +419,12 @@ def test_tcp_link_comes_back_after_the_autopilot_restarts_and_the_log_stays_smal
         with caplog.at_level(logging.INFO, logger="skyherd"):
             f.restart_vehicle(down_s=4.0)  # lost within 3 s, then a dead link until it is back
             assert a.lost_count == 1 and a.link_drops >= 1
-            assert f.wait(lambda: a.phase == "mission", 30), a.phase
+            phases = []
+            assert f.wait(lambda: phases.append(a.phase) or a.phase == "mission", 30), a.phase
             out = capfd.readouterr()
+        # The restarted autopilot is on the ground: the adapter takes off again (its old
+        # position, 6 m up, once passed for "airborne" and the takeoff was skipped).
+        assert "takeoff" in phases, phases
         assert len(out.out) + len(out.err) < 2000, out.out[:500]  # no print flood from pymavlink
         lines = [r.getMessage() for r in caplog.records if r.name == "skyherd"]  # the adapter's
         assert len(lines) < 20, lines

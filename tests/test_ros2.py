@@ -88,13 +88,15 @@ def test_topic_map_template_explicit_entries_and_clear_errors(tmp_path):
     assert m.topic(0) == ("/bot_0/cmd_vel", "twist") and m.topic(2) == ("/tb3_0/cmd_vel", "twist_stamped")
     assert m.frame_id == "odom"
     bad = {
-        'topic = "/r/cmd_vel"\n': "share the topic",  # no {id}: every robot on one topic
+        'topic = "/r/cmd_vel"\n': "has no {id}",  # every robot on one topic
+        'topic = "/r{id}/cmd_vel"\n[robots.0]\ntopic = "/r1/cmd_vel"\n': "share the topic",
+        '[robots.1]\ntopic = "/a/cmd_vel"\n[robots.01]\ntopic = "/b/cmd_vel"\n': "listed twice",
         'topic = "/r{id}/cmd vel"\n': "not a valid ROS 2 topic name",
         'type = "twist_covariance"\n': "type must be one of",
         '[robots.9]\ntopic = "/x/cmd_vel"\n': "not in the fleet",
         '[robots.one]\ntopic = "/x/cmd_vel"\n': "robot ids are non-negative integers",
         'speed = 3\n': "unknown field",
-        'topic = "/r{nope}/cmd_vel"\n': "cannot be filled",
+        'topic = "/r{id}{nope}/cmd_vel"\n': "cannot be filled",
         'topic = [1, 2\n': "not TOML",
     }
     for text, why in bad.items():
@@ -118,6 +120,17 @@ def test_without_ros2_nothing_imports_rclpy():
             "assert 'rclpy' not in sys.modules, 'rclpy imported'")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
+
+
+def test_a_camera_topic_that_cannot_be_is_a_clear_error():
+    from skyherd.services.camera import SourceError, make_source
+    from skyherd.sim.scenario import World, load
+
+    sc = load("fig5")
+    world = World.from_scenario(sc)
+    for bad in ("ros2:relative/topic", "ros2:/bad topic", "ros2:/9lives/image", "ros2:"):
+        with pytest.raises(SourceError, match="valid ROS 2 image topic"):
+            make_source(bad, sc, world)
 
 
 # ------------------------------------------------------------------ the adapter
@@ -144,7 +157,9 @@ def test_adapter_drives_ros2_robots_after_the_bridge(tmp_path):
     estop = test_rt.publisher(keys.estop, EStop)
     listener = subprocess.Popen([ROS_PY, str(NODES / "listener.py"), *topics], stdout=subprocess.PIPE, text=True,
                                 env=env)
-    adapter = subprocess.Popen([ROS_PY, "-m", "skyherd.services.ros2_robots", "--connect", endpoint, "--fleet", fleet,
+    # Started from the main environment, as a user's `skyherd ros2 robots` is: it re-executes
+    # itself under the ROS 2 interpreter (both venvs share one real python binary).
+    adapter = subprocess.Popen([sys.executable, "-m", "skyherd.services.ros2_robots", "--connect", endpoint, "--fleet", fleet,
                                 "--scenario", "fig5", "--map", str(mapfile), "--discovery", "localhost",
                                 "--domain-id", env["ROS_DOMAIN_ID"]], env=env)
     heard = Lines(listener)
@@ -204,13 +219,22 @@ def test_adapter_drives_ros2_robots_after_the_bridge(tmp_path):
         t0 = time.monotonic()
         heard.until(lambda m: m.get("topic") == "/robot1/cmd_vel" and m["lx"] == 0, 3)
         assert time.monotonic() - t0 < 1.5  # its timeout is 0.3 s
-        # Commands flowing again, then the adapter stops: the last word to every robot is zero.
-        for _ in range(10):
-            direct.put(VelocityCommand(robot=1, v=0.25, omega=0.0, issued_ns=time.time_ns()))
-            time.sleep(0.03)
+        # Commands still flowing while the adapter stops: the last word to every robot is zero
+        # (a command that arrived between its exit zeros went out after them, once).
+        streaming = threading.Event()
+
+        def stream() -> None:
+            while not streaming.is_set():
+                direct.put(VelocityCommand(robot=1, v=0.25, omega=0.0, issued_ns=time.time_ns()))
+                time.sleep(0.01)
+
+        streamer = threading.Thread(target=stream, daemon=True)
+        streamer.start()
         heard.until(lambda m: m.get("topic") == "/robot1/cmd_vel" and m["lx"] > 0, 3)
         adapter.send_signal(signal.SIGTERM)
         assert adapter.wait(10) == 0
+        streaming.set()
+        streamer.join(2)
         time.sleep(0.5)
         last = {}
         for m in heard.drain():
