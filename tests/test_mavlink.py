@@ -491,3 +491,99 @@ def test_origin_home_flies_a_transit_of_its_own():
     finally:
         f.close()
     # origin = "takeoff" (no transit) is checked by the TCP restart test above
+
+
+class NullModem:
+    """Two serial devices wired to each other, as a telemetry cable is: a pty pair per end and a
+    thread copying between their masters; each end's device is a fixed path (a symlink to its
+    pty), as /dev/serial/by-id is. ``unplug`` pulls the adapter's end (its device vanishes and
+    reads fail), ``plug`` puts a new one in at the same path."""
+
+    def __init__(self, folder):
+        import pty
+
+        self.folder = folder
+        self.vehicle_path = str(folder / "ttyVEHICLE")
+        self.adapter_path = str(folder / "ttyADAPTER")
+        self._pty = pty
+        self.v_master = self._end(self.vehicle_path)
+        self.a_master = self._end(self.adapter_path)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._copy, daemon=True)
+        self._thread.start()
+
+    def _end(self, link: str) -> int:
+        import tty
+
+        master, slave = self._pty.openpty()
+        tty.setraw(slave)
+        name = os.ttyname(slave)
+        os.close(slave)  # the device stays while the master is open; the user opens it by path
+        if os.path.lexists(link):
+            os.unlink(link)
+        os.symlink(name, link)
+        return master
+
+    def _copy(self) -> None:
+        import select
+
+        while not self._stop.is_set():
+            a = self.a_master
+            ends = [fd for fd in (self.v_master, a) if fd is not None]
+            try:
+                ready, _, _ = select.select(ends, [], [], 0.02)
+                for fd in ready:
+                    data = os.read(fd, 4096)
+                    other = a if fd == self.v_master else self.v_master
+                    if other is not None and data:
+                        os.write(other, data)
+            except OSError:
+                time.sleep(0.01)  # an end unplugged or not opened yet
+
+    def unplug(self) -> None:
+        a, self.a_master = self.a_master, None
+        os.close(a)
+        os.unlink(self.adapter_path)
+
+    def plug(self) -> None:
+        self.a_master = self._end(self.adapter_path)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2)
+        for fd in (self.v_master, self.a_master):
+            if fd is not None:
+                os.close(fd)
+
+
+def test_a_serial_link_is_reopened_when_its_device_comes_back(tmp_path):
+    """Issue 13: a serial device that vanishes (a USB radio pulled out) takes the link down; the
+    adapter reopens the same path with backoff and the flight resumes. (pyserial was not even a
+    dependency: `--mavlink /dev/ttyUSB0,57600` failed with "No module named 'serial'".)"""
+    world = World.from_scenario(load("fig5"))
+    x, y, _ = world.trajectory.pose(0.0)
+    cable = NullModem(tmp_path)
+    vehicle = SimulatedVehicle(f"{cable.vehicle_path},115200", ARDUPILOT_FLAVOUR, home_ned=(y, x))
+    adapter = DroneAdapter(None, f"{cable.adapter_path},115200", world.trajectory, HEIGHT)
+    stops = [threading.Event(), threading.Event()]
+    threads = [threading.Thread(target=vehicle.run, args=(stops[0],), daemon=True),
+               threading.Thread(target=adapter.run, args=(stops[1],), daemon=True)]
+    for t in threads:
+        t.start()
+    f = Flight.__new__(Flight)  # for its wait()
+    try:
+        assert f.wait(lambda: adapter.phase == "mission", 25), adapter.phase
+        cable.unplug()
+        assert f.wait(lambda: adapter.link_drops == 1 and adapter.conn is None, 5), adapter.link_state
+        assert f.wait(lambda: adapter.phase == "lost", 5)
+        assert "down" in adapter.link_state
+        time.sleep(1.0)  # reopening fails meanwhile: no such device
+        cable.plug()
+        assert f.wait(lambda: adapter.phase == "mission", 20), (adapter.phase, adapter.link_state)
+        assert adapter.conn is not None and vehicle.mode == "GUIDED" and vehicle.armed
+    finally:
+        stops[1].set()
+        threads[1].join(5)
+        stops[0].set()
+        threads[0].join(5)
+        cable.close()
