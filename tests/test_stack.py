@@ -437,8 +437,12 @@ def test_soak_a_flood_of_bad_input_leaves_memory_logs_and_the_formation_alone(tm
         _, rows = supervisor.status(run_dir)
         assert sent > 10_000
         assert all(r["counters"].get("errors", 0) == 0 for r in rows), [(r["service"], r["counters"]) for r in rows]
-        assert max(grown.values()) < 10.0, (grown, step)  # MB: flat (before: 22 MB per 100k distinct keys, linearly)
-        assert max(step.values()) < 64.0, step  # and bounded
+        # MB: skyherd's services flat (before: 22 MB per 100k distinct keys, linearly). The router's
+        # RSS is whatever payload zenoh still holds in flight when it is sampled (12 MB once, on a
+        # loaded machine, with 20 MB payloads in the flood): bounded, not flat.
+        ours = {n: g for n, g in grown.items() if n != "router"}
+        assert max(ours.values()) < 10.0, (grown, step)
+        assert max(step.values()) < 64.0, step  # and everything bounded
         assert logs < 96 * 1024, logs  # a line per kind and burst, not per payload
         assert all(pids[n] == p["pid"] for n, p in
                    {p["name"]: p for p in supervisor.processes(supervisor.RunDir(tmp_path / "run"))}.items())
