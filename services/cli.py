@@ -435,15 +435,12 @@ def _cmd_watch(args: argparse.Namespace) -> int:
     import time
     from pathlib import Path
 
-    import numpy as np
+    from skyherd.sim.scenario import World, load
 
     from .monitor import observe
     from .runtime import DEFAULT_ROUTER
     from .stack_run import Progress
-    from .supervisor import RunDir
-    from skyherd.sim.scenario import World, load
-
-    from .supervisor import DEFAULT_RUN_DIR
+    from .supervisor import DEFAULT_RUN_DIR, RunDir
 
     run = RunDir(Path(args.run_dir).resolve())
     info = json.loads(run.stack.read_text()) if run.stack.is_file() and run.supervisord_pid() else {}
@@ -482,19 +479,9 @@ def _cmd_watch(args: argparse.Namespace) -> int:
             time.sleep(min(1.0, left))
             progress.update(args.duration - max(left - 1.0, 0.0))
         progress.close()
-        report = mon.report(sc.metrics.tolerance_m)
-        with mon._lock:
-            # From the watch's start, not the fleet's clock (a stack up for an hour is not converging
-            # for an hour); 0 when it was in formation all along.
-            t = np.asarray(mon.obs.sim_t)
-            if t.size:
-                from .simulation import converged_time
-
-                report["converged_s"] = converged_time(t - t[0], np.asarray(mon.obs.error), sc.metrics.tolerance_m)
-                report["fleet_time_s"] = float(t[-1])
-            services = {name: {"state": h.state, "detail": h.detail, "uptime_s": round(h.uptime_s, 1),
-                               "age_s": round(time.time() - h.stamp_ns * 1e-9, 1)}
-                        for name, h in sorted(mon.obs.health.items()) if name != "monitor"}
+        # from the watch's start, not the fleet's clock: a stack up for an hour is not converging for an hour
+        report = mon.report(sc.metrics.tolerance_m, from_first_seen=True)
+        services = mon.services()
     finally:
         rt.close()
     report.update({"scenario": sc.name, "duration_s": args.duration, "speed": info.get("speed"),

@@ -45,7 +45,7 @@ AUTOPILOT_COMPONENT = 1  # MAV_COMP_ID_AUTOPILOT1: the only component whose mode
 RESUME_AFTER_S = 1.0  # paused, the vehicle back in the offboard mode this long: resume
 PAUSE_AFTER_S = 0.5  # on mission, the vehicle out of it over heartbeats this far apart: pause
 LOST_AFTER_S = 3.0
-TRACKING_KEEP = 30_000
+TRACKING_KEEP = 30_000  # tracking errors kept: the last 10 min at 50 Hz
 READY_TIMEOUT_S = 180.0  # configuring this long: a clear error (SITL's EKF alone takes ~40 s)
 TRANSIT_MIN_M = 0.5  # farther than this from the trajectory once on station: fly there first
 RECONNECT_MIN_S = 0.5  # a TCP or serial link that went away is reopened after this, doubling...
@@ -113,7 +113,6 @@ class DroneAdapter:
             self.offset = None  # fixed when the vehicle's position is first known
         else:
             self.offset = (float(origin[0]), float(origin[1]))
-        self.origin = origin
         self.transit_s = 0.0  # time spent flying to the trajectory (not the mission's tracking)
         self.vehicle_says = ""  # the vehicle's last STATUSTEXT
         self._says_at = -math.inf
@@ -148,7 +147,7 @@ class DroneAdapter:
         self.have_position = False
         self.mission_t = 0.0  # trajectory time, frozen while the vehicle is lost
         self.setpoint: tuple[float, float, float, float, float, float, float] | None = None  # n e d vn ve vd yaw
-        self.tracking_errors: deque[float] = deque(maxlen=TRACKING_KEEP)  # the last 10 min at 50 Hz
+        self.tracking_errors: deque[float] = deque(maxlen=TRACKING_KEEP)
         self.ignored = 0
         self.input_errors = 0
         self.lost_count = 0
@@ -159,7 +158,6 @@ class DroneAdapter:
         self._pose_pub = rt.publisher(rt.keys.drone_pose, DronePose) if rt else None
         self._estop_pub = rt.publisher(rt.keys.estop, EStop) if rt else None
 
-    # ------------------------------------------------------------------ link thread
     def _open(self):
         return open_link(self.connection, self.source_system, self._signing_key)
 

@@ -212,16 +212,11 @@ def service_command(service: str, scenario: str, endpoint: str, fleet: str, spee
         cmd = [sys.executable, "-m", "skyherd.sim.mavlink_vehicle", "--mavlink", f"udpout:127.0.0.1:{mavlink_port}",
                "--scenario", scenario, "--autopilot", autopilot]
         return cmd + list((extra or {}).get(service, []))
-    if ros2 is not None and service in ("fleet", "ros2"):
-        # the robots on ROS 2: the fleet is ROS 2 nodes, the adapter drives them; both under rclpy's interpreter
-        module = {"fleet": "ros2_fleet", "ros2": "ros2_robots"}[service]
-        cmd = [ros2.python, "-m", f"skyherd.services.{module}", "--fleet", fleet, "--connect", endpoint,
-               "--scenario", scenario] + ros2.flags()
-        if service == "fleet":
-            cmd += ["--speed", repr(speed)]
-        return cmd + (telemetry.service_flags(service) if telemetry is not None and service == "fleet" else []) \
-            + list((extra or {}).get(service, []))
-    cmd = [sys.executable, "-m", f"skyherd.services.{service}", "--fleet", fleet]
+    python, module = sys.executable, service
+    on_ros = ros2 is not None and service in ("fleet", "ros2")
+    if on_ros:  # the robots on ROS 2: the fleet is ROS 2 nodes, the adapter drives them, under rclpy's interpreter
+        python, module = ros2.python, {"fleet": "ros2_fleet", "ros2": "ros2_robots"}[service]
+    cmd = [python, "-m", f"skyherd.services.{module}", "--fleet", fleet]
     if service == "router":
         cmd += ["--listen", endpoint]
     else:
@@ -240,6 +235,8 @@ def service_command(service: str, scenario: str, endpoint: str, fleet: str, spee
         cmd += ["--mavlink", f"udpin:127.0.0.1:{mavlink_port}", "--origin", "home"]
     if service == "camera" and (mavlink_port is not None or mavlink_url is not None):
         cmd += ["--pose-from-drone"]
+    if on_ros:
+        cmd += ros2.flags()
     if telemetry is not None:
         cmd += telemetry.service_flags(service)
     return cmd + list((extra or {}).get(service, []))

@@ -83,6 +83,14 @@ class Monitor:
         with self._lock:
             self.obs.health[msg.service] = msg
 
+    def services(self) -> dict[str, dict]:
+        """Each service's latest health, as ``skyherd watch`` shows it."""
+        now = time.time()
+        with self._lock:
+            return {name: {"state": h.state, "detail": h.detail, "uptime_s": round(h.uptime_s, 1),
+                           "age_s": round(now - h.stamp_ns * 1e-9, 1)}
+                    for name, h in sorted(self.obs.health.items()) if name != "monitor"}
+
     def wait_for(self, predicate, timeout_s: float, poll_s: float = 0.05) -> bool:
         """Poll ``predicate(observations)`` until true or ``timeout_s`` passes."""
         end = time.monotonic() + timeout_s
@@ -94,11 +102,16 @@ class Monitor:
         with self._lock:
             return bool(predicate(self.obs))
 
-    def report(self, tolerance_m: float) -> dict:
-        """The ``skyherd run`` figures from everything observed so far."""
+    def report(self, tolerance_m: float, from_first_seen: bool = False) -> dict:
+        """The ``skyherd run`` figures from everything observed so far. ``converged_s`` is on the
+        fleet's clock, or, ``from_first_seen`` (``skyherd watch`` joining a running stack), from
+        the first state this monitor saw: 0 when in formation all along."""
         with self._lock:
             o = self.obs
             err = np.asarray(o.error)
+            t = np.asarray(o.sim_t)
+            if from_first_seen and t.size:
+                t = t - t[0]
             lat = np.asarray(o.latency_ms)
             seqs = np.asarray(sorted(set(o.ack_seqs)))
             rejected = {name: int(h.counters.get("rejected", 0) + h.counters.get("stale", 0)
@@ -108,7 +121,8 @@ class Monitor:
             frames_missing = int(seqs[-1] - seqs[0] + 1 - len(seqs)) if len(seqs) else 0
             return {
                 "formation_error_m": float(err[-1]) if len(err) else None,
-                "converged_s": converged_time(np.asarray(o.sim_t), err, tolerance_m) if len(err) else None,
+                "converged_s": converged_time(t, err, tolerance_m) if len(err) else None,
+                "fleet_time_s": float(o.sim_t[-1]) if o.sim_t else None,
                 "tolerance_m": tolerance_m,
                 "min_distance_m": float(np.min(o.min_distance)) if o.min_distance else None,
                 "sim_s": float(o.sim_t[-1] - o.sim_t[0]) if o.sim_t else 0.0,

@@ -40,7 +40,7 @@ def image_to_bgr(msg) -> np.ndarray:
     row = msg.width * channels
     if msg.step < row or len(msg.data) < msg.step * msg.height:
         raise ValueError(f"image data of {len(msg.data)} bytes does not hold {msg.height} rows of step {msg.step}")
-    buf = np.frombuffer(bytes(msg.data), np.uint8).reshape(msg.height, msg.step)[:, :row]
+    buf = np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.step)[:, :row]  # a view, not a copy
     img = buf.reshape(msg.height, msg.width, channels) if channels > 1 else buf.reshape(msg.height, msg.width)
     return np.ascontiguousarray(img) if conversion is None else cv2.cvtColor(img, getattr(cv2, f"COLOR_{conversion}"))
 
@@ -144,7 +144,7 @@ class Ros2ImageSource:
             return None
         try:
             if self.compressed:
-                frame = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR)
+                frame = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_COLOR)
                 if frame is None:
                     raise ValueError(f"{msg.format!r} data that OpenCV cannot decode")
             else:

@@ -225,13 +225,12 @@ class Ros2RobotsService:
             self._zeroed[rid] = cmd.v == 0.0 and cmd.omega == 0.0
             self._publish(rid, cmd.v, cmd.omega, stamp)
 
-    def zero_all(self, why: str) -> None:
+    def zero_all(self) -> None:
         with self._lock:
             for rid in self.ids:
                 self._publish(rid, 0.0, 0.0, time.time_ns())
                 self._zeroed[rid] = True
             self.zeros_sent += len(self.ids)
-        log.info("ros2: zero Twist to every robot (%s)", why)
 
     def watchdog(self) -> int:
         """Zero every robot whose commands stopped; how many there are now."""
@@ -254,10 +253,14 @@ class Ros2RobotsService:
 
     def run(self, stop: threading.Event) -> None:
         started = time.monotonic()
+        deaf: list[int] = []
+        checked = started
         try:
             while not stop.is_set():
                 stale = self.watchdog()
-                deaf = self.unheard() if time.monotonic() - started > 2.0 else []  # after DDS discovery
+                now = time.monotonic()
+                if now - started > 2.0 and now - checked >= 1.0:  # after DDS discovery; once a second
+                    deaf, checked = self.unheard(), now
                 self.rt.degraded = bool(deaf) or (stale > 0 and self.rt.counters["published"] > 0)
                 parts = []
                 if deaf:
@@ -270,8 +273,9 @@ class Ros2RobotsService:
         finally:
             with self._lock:
                 self._stopping = True
+            log.info("ros2: stopping: zero Twist to every robot")
             for _ in range(3):  # reliable, but a driver that just joined may miss the first
-                self.zero_all("adapter stopping")
+                self.zero_all()
                 time.sleep(0.05)
             self.node.destroy_node()
             self._rclpy.shutdown(context=self._context)
