@@ -74,9 +74,14 @@ class Detections(_Msg, tag=_tag("Detections")):
     y: Floats
     heading: Floats  # image angle atan2(dy, dx) of the robot's forward axis; NaN: unknown
     frame_motion: tuple[float, float, float, float] | None = None  # (Re A, Im A, Re t, Im t) prev->this
+    view: tuple[float, float, float, float] | None = None  # the image's calibrated extent (x0, x1, y0, y1)
 
     def __post_init__(self) -> None:
         _same_length(self, "ids", "x", "y", "heading")
+        if self.view is not None:
+            x0, x1, y0, y1 = self.view
+            if not (all(math.isfinite(v) and abs(v) <= MAX_CALIBRATED for v in self.view) and x0 < x1 and y0 < y1):
+                raise ValueError(f"`view` must be a calibrated box x0 < x1, y0 < y1 within +-{MAX_CALIBRATED:g}")
 
 
 class CommandBatch(_Msg, tag=_tag("CommandBatch")):

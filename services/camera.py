@@ -120,7 +120,8 @@ class ProjectionSource:
         ids = np.asarray(truth.ids)[seen]
         det = Detections(header=FrameHeader(seq=seq, stamp_ns=stamp, frame_time_s=truth.sim_time_s),
                          height_m=cam.height, ids=ids.tolist(), x=points[seen, 0].tolist(),
-                         y=points[seen, 1].tolist(), heading=heading[seen].tolist(), frame_motion=self._motion(cam))
+                         y=points[seen, 1].tolist(), heading=heading[seen].tolist(), frame_motion=self._motion(cam),
+                         view=self.world.intrinsics.view_box())
         det.header.compute_ns = time.perf_counter_ns() - t0  # the simulated detector's work
         return det
 
@@ -132,9 +133,12 @@ def detect_frame(source, frame: np.ndarray, seq: int, stamp_ns: int, frame_time_
     source.frame = frame
     t0 = time.perf_counter_ns()
     m = source.markers = source.detector.detect(frame)
+    camera = source.detector.camera
+    if getattr(source, "_view_of", None) is not camera:  # the lens changes seldom (a new CameraInfo)
+        source._view_of, source._view = camera, camera.view_box()
     det = Detections(header=FrameHeader(seq=seq, stamp_ns=stamp_ns, frame_time_s=frame_time_s), height_m=height_m,
                      ids=m.ids.tolist(), x=m.points[:, 0].tolist(), y=m.points[:, 1].tolist(),
-                     heading=m.heading.tolist(), frame_motion=motion)
+                     heading=m.heading.tolist(), frame_motion=motion, view=source._view)
     det.header.compute_ns = time.perf_counter_ns() - t0
     return det
 

@@ -54,6 +54,7 @@ class ControllerService:
         self._last_seq = -1
         self._behind, self._behind_seq = 0, None  # frames in order behind _last_seq, the last of them
         self._last_time: float | None = None
+        self._fits_view = True  # last said: the placed target fits the camera's view
         self._lock = threading.Lock()
         self.latency = LatencyEstimate()  # exposure to action, for the safety filter
         self._use(target)
@@ -165,7 +166,15 @@ class ControllerService:
                 self.rt.counters["coasted"] += int(g.coasted.sum())
             hdr = det.header
             latency = self.latency.frame(hdr.stamp_ns, hdr.frame_time_s, time.time_ns())
-            res = self.ctl.tick(g.points, det.height_m, g.heading, dt, motion, g.motion, latency_s=latency)
+            res = self.ctl.tick(g.points, det.height_m, g.heading, dt, motion, g.motion, latency_s=latency,
+                                view=det.view)
+            if self.ctl.fits_view != self._fits_view:
+                self._fits_view = self.ctl.fits_view
+                if self._fits_view:
+                    log.info("the placed target fits inside the camera's view again")
+                else:
+                    log.warning("the target formation is larger than the camera's view at %.1f m: its goals "
+                                "are centred on the image and the outer ones lie outside it", det.height_m)
             header = FrameHeader(seq=hdr.seq, stamp_ns=hdr.stamp_ns, frame_time_s=hdr.frame_time_s,
                                  compute_ns=hdr.compute_ns)
             batch = CommandBatch(header=header, ids=self.ids, v=res.v.tolist(), omega=res.omega.tolist(),

@@ -53,8 +53,8 @@ def controller_params(sc: Scenario, avoidance: bool | None = None, method: str |
     safety = SafetyParams(a.safety_radius_m, a.lookahead_m, a.margin_m, a.gamma, a.neighbours, weight_m=a.lookahead_m)
     limits = Limits(c.v_max_mps, c.omega_max_rps, r.wheel_base_m, r.wheel_max_mps)
     return ControllerParams(gains=gains, avoidance=gyro, heading=c.heading, method=method or a.method, safety=safety,
-                            deadlock=DeadlockParams(enabled=a.deadlock), limits=limits, noise_band=c.noise_band,
-                            assignment=sc.target.assignment)
+                            deadlock=DeadlockParams(enabled=a.deadlock, distance_priority=a.distance_priority), limits=limits, noise_band=c.noise_band,
+                            assignment=sc.target.assignment, goals_in_view=c.goals_in_view, view_margin=c.view_margin)
 
 
 @dataclass
@@ -197,6 +197,7 @@ def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = Non
     tick_s, ticks = 0.0, 0
     shape = world.target_shape_m
     contacts = Contacts(n, sc.robots.footprint_radius_m)
+    view = world.intrinsics.view_box()
     for k in range(steps):
         t = k * dt
         cam: CameraPose = world.camera_pose(t)
@@ -212,7 +213,8 @@ def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = Non
             c0 = time.perf_counter()
             g = gate.filter(points, cam.height, since_tick, heading)
             motion = frame_motion(prev_cam, cam) if known_motion and prev_cam is not None else None
-            res = ctl.tick(g.points, cam.height, g.heading, since_tick, motion, g.motion, latency_s=latency)
+            res = ctl.tick(g.points, cam.height, g.heading, since_tick, motion, g.motion, latency_s=latency,
+                           view=view)
             tick_s += time.perf_counter() - c0
             ticks += 1
             if lag_steps:

@@ -56,6 +56,17 @@ class CameraModel:
             return np.column_stack([(pts[:, 0] - K[0, 2]) / K[0, 0], (pts[:, 1] - K[1, 2]) / K[1, 1]])
         return cv2.undistortPoints(pts.reshape(-1, 1, 2), self.K, self.dist).reshape(-1, 2)
 
+    def view_box(self) -> tuple[float, float, float, float]:
+        """The largest calibrated box ``(x0, x1, y0, y1)`` inside the image: its border sampled,
+        undistorted, and the box taken inside every sample (a lens bends the edges)."""
+        w, h = float(self.width), float(self.height)
+        k = np.linspace(0.0, 1.0, 9)
+        left = self.to_calibrated(np.column_stack([np.zeros(9), k * h]))
+        right = self.to_calibrated(np.column_stack([np.full(9, w), k * h]))
+        top = self.to_calibrated(np.column_stack([k * w, np.zeros(9)]))
+        bottom = self.to_calibrated(np.column_stack([k * w, np.full(9, h)]))
+        return (float(left[:, 0].max()), float(right[:, 0].min()), float(top[:, 1].max()), float(bottom[:, 1].min()))
+
     def to_pixels(self, calibrated: np.ndarray) -> np.ndarray:
         """Calibrated points (M, 2) -> pixels (with the lens distortion applied)."""
         pts = np.asarray(calibrated, dtype=np.float64).reshape(-1, 2)

@@ -39,6 +39,11 @@ class Intrinsics:
         """Calibrated image coordinates (N, 2) -> pixels."""
         return np.column_stack([calibrated[:, 0] * self.fx + self.cx, calibrated[:, 1] * self.fy + self.cy])
 
+    def view_box(self) -> tuple[float, float, float, float]:
+        """The image's extent in calibrated coordinates, ``(x0, x1, y0, y1)``."""
+        return (-self.cx / self.fx, (self.width - self.cx) / self.fx,
+                -self.cy / self.fy, (self.height - self.cy) / self.fy)
+
     def in_view(self, pixels: np.ndarray, margin_px: float = 0.0) -> np.ndarray:
         """Mask of pixels inside the image, at least ``margin_px`` from its border."""
         u, v = pixels[:, 0], pixels[:, 1]

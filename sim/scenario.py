@@ -113,6 +113,8 @@ class ControllerSpec(_Spec):
     reject_outliers: bool = True
     gate_margin_m: Pos | None = None  # the outlier gate's allowance on top of v_max dt
     noise_band: NonNeg = 3.0  # goal dead-band >= this many times the measured position noise
+    goals_in_view: bool = True  # translate the formation's placement so every goal is inside the image...
+    view_margin: Annotated[float, msgspec.Meta(ge=0.0, le=0.25)] = 0.03  # ...this share of its shorter side in
 
 
 class AvoidanceSpec(_Spec):
@@ -125,6 +127,7 @@ class AvoidanceSpec(_Spec):
     gamma: Pos = 3.0
     neighbours: Annotated[int, msgspec.Meta(ge=1, le=16)] = 6
     deadlock: bool = True  # detour right when the filter holds a robot
+    distance_priority: NonNeg = 2.0  # cbf: right of way grows with the way left, to this power (0: off)
     # gyroscopic: eqs. (14)-(16) with the brake
     influence_m: Pos | None = None
     eta: Pos | None = None

@@ -13,7 +13,8 @@ The cases (robots, start -> target):
 
 * ``crowd20_circle``, ``crowd30_circle``: random starts packed at 1.5 safety radii -> a ring
 * ``crowd50_grid``: 50 random starts -> a 10 x 5 grid
-* ``crowd16_line``: 16 random starts -> a line 0.24 m apart (3.6 m: the camera sees beyond the arena)
+* ``crowd16_line``: 16 random starts -> a line 0.24 m apart (3.6 m: wider than the arena; its camera
+  flies at 6 m so the line fits the view's short side, 4.8 m, however the image turns)
 * ``swap8``: two rows of four facing each other, every robot to the other side (head-on)
 * ``square20``: the paper's square of 20, its goals 1.6 safety radii apart (0.24 m in the lab)
 * ``cluster12_ring``: a tight hexagonal cluster (1.5 safety radii) spreading to a ring
@@ -35,6 +36,7 @@ SCALES: dict[str, float] = {"lab": 1.0, "paper": 5.0}
 CAMERAS: tuple[str, ...] = ("static", "circle", "spiral")
 CASES: tuple[str, ...] = ("fig5", "fig6", "crowd20_circle", "crowd30_circle", "crowd50_grid", "crowd16_line", "swap8",
                           "square20", "cluster12_ring", "away10")
+CAMERA_M: dict[str, float] = {"crowd16_line": 6.0}  # cases whose shape needs a wider view than 5 m gives
 FAULTS: dict = {"pixel_std": 1.0, "dropout": 0.1, "outlier": 0.05, "swap": 0.01, "frame_drop": 0.1}
 
 
@@ -130,8 +132,10 @@ def _geometry(name: str, rng: np.random.Generator) -> tuple[dict, np.ndarray]:
     raise KeyError(f"no suite case {name!r}: expected one of {', '.join(CASES)}")
 
 
-def build(case: Case, method: str = "cbf", assignment: str = "fixed", duration_s: float | None = None) -> Scenario:
-    """The scenario of one case, validated like a file."""
+def build(case: Case, method: str = "cbf", assignment: str = "fixed", duration_s: float | None = None,
+          camera_m: float | None = None) -> Scenario:
+    """The scenario of one case, validated like a file; ``camera_m`` overrides its camera's height
+    (lab scale)."""
     k = SCALES[case.scale]
     rng = np.random.default_rng(1000 + case.seed)
     robots, target = _geometry(case.name, rng)
@@ -142,7 +146,7 @@ def build(case: Case, method: str = "cbf", assignment: str = "fixed", duration_s
         robots["footprint_radius_m"] = 0.055 * k
         robots["wheel_base_m"] = 0.11 * k
         robots["wheel_max_mps"] = LAB["v_max"] * k
-    height = LAB["camera_m"] * k
+    height = (camera_m or CAMERA_M.get(case.name, LAB["camera_m"])) * k
     cam = {"static": {"kind": "static"},
            "circle": {"kind": "circle", "radius_m": 0.1 * k, "speed_mps": 0.05 * k, "yaw_follows_path": True},
            "spiral": {"kind": "spiral", "radius_m": 0.05 * k, "radius_end_m": 0.2 * k, "speed_mps": 0.06 * k,

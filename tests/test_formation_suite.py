@@ -172,3 +172,13 @@ def test_a_scale_label_that_is_not_a_number_is_a_clear_error():
 
     with pytest.raises(ScenarioError, match="scale:N"):
         load("scale:many")
+
+
+def test_a_line_nearly_as_wide_as_the_view_converges_with_every_robot_kept_in_sight():
+    """crowd16_line seed 1 (an unseen case), its camera at 5 m (a 4 m short side for a 3.6 m
+    line), never converged: the line was placed on the crowd's centroid, the end robot drove to
+    a goal past the image border and was held, unseen, for the rest of the run. Goals kept
+    inside the view, and the view's sides as barriers (the camera's drift included), keep
+    every robot seen."""
+    r = simulate(suite.build(suite.Case("crowd16_line", "lab", "static", False, 1), camera_m=5.0), record_pairwise=False)
+    assert r.converged_s is not None and safe(r) and not r.deadlocked and r.at_goal == 16, r.summary()

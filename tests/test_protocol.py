@@ -115,6 +115,11 @@ def test_parallel_arrays_and_ids_are_checked_on_decode():
     raw["height_m"] = -1.0
     with pytest.raises(DecodeError, match="height_m"):
         Codec(Detections).decode(msgspec.msgpack.encode(raw))
+    for bad in ([0.5, -0.5, -0.3, 0.3], [-0.5, 0.5, -0.3, math.nan], [-1e6, 0.5, -0.3, 0.3]):
+        raw = msgspec.to_builtins(SAMPLES[0])
+        raw["view"] = bad  # the image box the controller keeps the goals in: a bad one holds nothing
+        with pytest.raises(DecodeError, match="view"):
+            Codec(Detections).decode(msgspec.msgpack.encode(raw))
 
 
 def test_keys_are_rooted_at_the_fleet():

@@ -124,6 +124,13 @@ def test_camera_file_round_trip_and_distortion(tmp_path):
     calib = np.array([[0.0, 0.0], [0.3, -0.2], [-0.5, 0.3]])
     assert_allclose(back.to_calibrated(back.to_pixels(calib)), calib, atol=1e-6)
     assert np.abs(back.to_pixels(calib) - (calib * [880, 870] + [650, 350])).max() > 5  # distortion matters
+    # The box the controller keeps goals in lies inside the image, and barrel distortion widens it.
+    x0, x1, y0, y1 = back.view_box()
+    corners = back.to_pixels(np.array([[x0, y0], [x1, y0], [x0, y1], [x1, y1]]))
+    assert (corners >= -1e-6).all() and (corners[:, 0] <= 1280 + 1e-6).all() and (corners[:, 1] <= 720 + 1e-6).all()
+    pinhole = CameraModel(K, np.zeros(5), 1280, 720).view_box()
+    assert_allclose(pinhole, (-650 / 880, 630 / 880, -350 / 870, 370 / 870))
+    assert x1 - x0 > pinhole[1] - pinhole[0]
 
 
 @pytest.mark.parametrize("content, why", [

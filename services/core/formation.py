@@ -21,7 +21,8 @@ from .avoidance import AvoidanceParams, ImageAvoidance, gyroscopic_steering
 from .control import Gains, aligned_law, alignment, control_law, goal_offset, heading_from_motion
 from .safety import Limits, SafetyParams, barrier_filter, frame_gamma, saturate
 from .frames import wrap_angle
-from .homography import as_complex, as_real, desired_similarity_c, fit_similarity_c, goal_points_c, similarity_matrix
+from .homography import (as_complex, as_real, desired_similarity_c, fit_similarity_c, goal_points_c, shift_into_box,
+                         similarity_matrix)
 
 
 class Hold(IntEnum):
@@ -54,7 +55,10 @@ class DeadlockParams:
     ``max_deg``, at ``rate_dps``; the detour unwinds at the same rate once it moves again. All
     robots detouring to the same side turns a jam into a roundabout (the rule of the road).
     A held robot also gains right of way (``priority_per_s``): its neighbours take a larger
-    share of their common barrier constraints, so robots parked in its way make room. Robots
+    share of their common barrier constraints, so robots parked in its way make room. The right
+    of way also grows with the way left to go (``distance_priority``: the power of ``(0.2 s +
+    d) / s``, ``s`` the safety distance, ``d`` the ground distance to the goal): the last robot
+    to arrive decides when the formation is reached, so it is the one others give way to. Robots
     held against each other (three in a triangle lock every motion the barrier allows) break the
     tie: after ``yield_after_s`` every one of them but the one with the farthest to go (lowest
     id on a tie) backs straight off for ``yield_s``, and the one left drives through."""
@@ -65,6 +69,7 @@ class DeadlockParams:
     max_deg: float = 80.0
     rate_dps: float = 120.0
     priority_per_s: float = 2.0  # right of way gained per second held
+    distance_priority: float = 2.0  # ...times ((0.2 s + way left) / s) to this power (0: off)
     yield_after_s: float = 1.5  # held this long beside another held robot: one of them backs off...
     yield_s: float = 1.0  # ...for this long...
     yield_speed: float = 0.5  # ...at this share of v_max
@@ -98,6 +103,8 @@ class ControllerParams:
     assignment: str = "fixed"  # or "optimal": robots are interchangeable (:mod:`.assignment`)
     assign_every: int = 10  # frames between re-solving the assignment
     reverse: bool = True  # cbf: drive backwards to a goal behind (a differential drive can)
+    goals_in_view: bool = True  # translate the placement so every goal lies inside the image...
+    view_margin: float = 0.03  # ...this share of its shorter side from the border
 
 
 @dataclass(slots=True)
@@ -195,6 +202,8 @@ class FormationController:
         self._seen_at = np.full(self.n, np.nan, dtype=complex)
         self._seen_age = np.full(self.n, np.inf)
         self.filtered = 0  # robots whose command the safety filter changed last tick
+        self.fits_view = True  # the placed target fitted inside the view (goals_in_view) last tick
+        self._view: tuple[float, float, float, float] | None = None  # this frame's, when respected
         self.goal_band_m = self.params.gains.goal_deadband_m  # the dead-band in use (cbf method)
         self._dir = np.ones(self.n)  # +1 forwards, -1 backwards (cbf method)
         self._yield_s = np.zeros(self.n)  # seconds left backing off to break a lock
@@ -261,7 +270,8 @@ class FormationController:
 
     def tick(self, points: np.ndarray, height_m: float, heading_img: np.ndarray | None = None,
              dt: float = 0.0, frame_motion: tuple[complex, complex] | None = None,
-             image_motion: tuple[complex, complex] | None = None, latency_s: float = 0.0) -> TickResult:
+             image_motion: tuple[complex, complex] | None = None, latency_s: float = 0.0,
+             view: tuple[float, float, float, float] | None = None) -> TickResult:
         """One frame. ``points`` (N, 2) calibrated image points (NaN: not detected);
         ``heading_img`` (N,) image-frame headings (NaN: not measured) or None; ``height_m`` the
         camera height above the robots' plane; ``dt`` seconds since the previous tick (used to
@@ -275,7 +285,10 @@ class FormationController:
         outlier gate fits it); it carries robots not seen this frame along as obstacles.
         ``latency_s``: from this frame's exposure until its commands act on the robots (the
         service measures it): the safety filter widens each pair's radius by how far the robots
-        can move meanwhile under the commands already sent."""
+        can move meanwhile under the commands already sent. ``view`` ``(x0, x1, y0, y1)``: the
+        image's extent in calibrated coordinates; with ``goals_in_view`` the placement of eq. (7)
+        is translated (:func:`.homography.shift_into_box`) so that no goal lies outside it or
+        nearer its border than ``view_margin`` (``fits_view`` says whether the shape fits at all)."""
         n = self.n
         self._clock += max(dt, 0.0)
         if dt > 0:
@@ -320,6 +333,17 @@ class FormationController:
         A, t, _ = A
         Ad, td, s = desired_similarity_c(A, t, z_mean if idx is None else complex(z.sum()) / m)
         goals_all = goal_points_c(Ad, td, target)  # NaN for robots absent from the target
+        self._view = view if self.params.goals_in_view else None
+        self.fits_view = True
+        if self._view is not None:
+            k = self.params.view_margin * min(view[1] - view[0], view[3] - view[2])
+            box = (view[0] + k, view[1] - k, view[2] + k, view[3] - k)
+            shift = shift_into_box(goals_all, box)
+            if shift:
+                td += shift
+                goals_all = goals_all + shift
+                g = goals_all[np.isfinite(goals_all)]
+                self.fits_view = bool(np.ptp(g.real) <= box[1] - box[0] and np.ptp(g.imag) <= box[3] - box[2])
         goals = goals_all if idx is None else goals_all[idx]
 
         if heading_img is not None and np.shape(heading_img) != (n,):
@@ -490,9 +514,26 @@ class FormationController:
         prio = np.ones(q.shape[0])
         if dl.enabled:
             prio[:m] += dl.priority_per_s * self._stuck_s[sel]
+            if dl.distance_priority:
+                # The critical path first: the formation is reached when the robot with the
+                # farthest to go arrives, so a pair's budget leans towards the one with more way
+                # left (a parked robot, with none, makes room for one passing).
+                s = p.safety.safety_m
+                prio[:m] *= ((0.2 * s + rho * height_m) / s) ** dl.distance_priority
+        walls = drift = None
+        if self._view is not None:
+            if image_motion is not None and dt > 0:
+                A_m, t_m = image_motion
+                drift = ((A_m - 1.0) * q / height_m + t_m) * (height_m / dt)  # a still point's image velocity
+                if not np.isfinite(drift).all():
+                    drift = None
+            # The view's sides, half the goals' margin in: robots are never driven out of sight.
+            x0, x1, y0, y1 = self._view
+            k = 0.5 * p.view_margin * min(x1 - x0, y1 - y0)
+            walls = ((x0 + k) * height_m, (x1 - k) * height_m, (y0 + k) * height_m, (y1 - k) * height_m)
         res = barrier_filter(q, heading_all, v_nom, omega_nom, movable, p.safety, lim, priority=prio,
                              inflate_m=self._unseen_travel(sel, dt, rows),
-                             gamma=frame_gamma(p.safety, self._period_s))
+                             gamma=frame_gamma(p.safety, self._period_s), walls=walls, drift=drift)
         v_f, w_f = res.v[:m], res.omega[:m]
         v_nom = v_nom[:m]
         if unknown is not None and unknown.any():

@@ -118,6 +118,35 @@ def desired_similarity_c(A: complex, t: complex, center: complex | None = None) 
     return Ad, td, s
 
 
+def shift_into_box(points: np.ndarray, box: tuple[float, float, float, float]) -> complex:
+    """The smallest translation that brings every finite point of ``points`` (complex) inside
+    ``box = (x0, x1, y0, y1)``; along an axis where the points spread wider than the box, the
+    one that centres them on it. ``0`` when they are inside already (or none is finite).
+
+    Why: eq. (7) places the goals on the robots' centroid, which is wherever the crowd happens
+    to be in the image; a formation nearly as large as the view then has goals outside it, and
+    a robot that drives there is lost to the camera. Translating the placement changes no
+    robot's place in the shape.
+
+    >>> shift_into_box(np.array([0.5 + 0j, 1.5 + 0j]), (-1.0, 1.0, -1.0, 1.0))
+    (-0.5+0j)
+    >>> shift_into_box(np.array([-3 + 0j, 1 + 0j]), (-1.0, 1.0, -1.0, 1.0))
+    (1+0j)
+    """
+    finite = points[np.isfinite(points)]
+    if not finite.size:
+        return 0j
+
+    def axis(lo: float, hi: float, b0: float, b1: float) -> float:
+        if hi - lo > b1 - b0:
+            return 0.5 * (b0 + b1) - 0.5 * (lo + hi)
+        return b0 - lo if lo < b0 else (b1 - hi if hi > b1 else 0.0)
+
+    x, y = finite.real, finite.imag
+    return complex(axis(float(x.min()), float(x.max()), box[0], box[1]),
+                   axis(float(y.min()), float(y.max()), box[2], box[3]))
+
+
 def similarity_scale(H: np.ndarray) -> float:
     """``s`` of eqs. (6)-(7): the norm of the upper-left 2x2 block, ``sqrt(h11^2 + h12^2)``.
 

@@ -263,7 +263,9 @@ class FilterResult:
 def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_nom: np.ndarray,
                    movable: np.ndarray, params: SafetyParams, limits: Limits,
                    reach_m: float | None = None, priority: np.ndarray | None = None,
-                   inflate_m: np.ndarray | None = None, gamma: float | None = None) -> FilterResult:
+                   inflate_m: np.ndarray | None = None, gamma: float | None = None,
+                   walls: tuple[float, float, float, float] | None = None,
+                   drift: np.ndarray | None = None) -> FilterResult:
     """Filter nominal commands of N robots so that every pair keeps ``params.safety_m``.
 
     ``p`` (N,) complex positions in metres, image frame (the calibrated image point times the
@@ -277,8 +279,15 @@ def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_
     how far each robot may have moved, unseen, since its position was measured (the latency
     times the speed of its look-ahead point under the commands in force); a pair's radius grows
     to ``D + inflate_i + inflate_j``, so the measured positions stand for discs that hold the
-    true ones. ``gamma`` overrides ``params.gamma`` (:func:`frame_gamma`). Returns commands
-    inside ``limits``.
+    true ones. ``gamma`` overrides ``params.gamma`` (:func:`frame_gamma`). ``walls`` ``(x0, x1,
+    y0, y1)`` (metres, image frame): the camera's view; each robot's centre is kept inside it
+    by four more barriers of the same kind on its look-ahead point, ``h = (inward distance of
+    q) - l - inflate`` with the whole budget (a wall does not yield), so no robot is driven out
+    of sight. A wall that has moved past a robot (the camera moved) gives ``b < 0``: the
+    least-violating command then drives it back in. ``drift`` (N,) complex, m/s: how fast the
+    camera's own motion carries a still point at each robot across the image; the walls stand
+    still in the image, so a robot near one must outrun it: ``n . (q' + drift) >= -gamma h``.
+    Returns commands inside ``limits``.
 
     In the image, world-left is ``-i u`` (the mirror), so ``q' = v u - i l omega u``.
     """
@@ -298,7 +307,15 @@ def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_
         if inflate_m is not None:
             reach += 2.0 * float(inflate_m.max(initial=0.0))
         idx, valid = symmetric(*nearest_neighbours(q, params.neighbours, reach))
-        if valid.any():
+        near_wall = None
+        if walls is not None:
+            # Inward distance of each active look-ahead point to the four sides (left, right, top,
+            # bottom), less what keeps the centre inside; only sides within reach constrain.
+            qa = q[act]
+            wall_h = np.column_stack([qa.real - walls[0], walls[1] - qa.real, qa.imag - walls[2], walls[3] - qa.imag])
+            wall_h -= l if inflate_m is None else l + inflate_m[act, None]
+            near_wall = wall_h < reach
+        if valid.any() or (near_wall is not None and near_wall.any()):
             idx, valid = idx[act], valid[act]
             d = q[act, None] - q[idx]  # (A, K) from each neighbour to the robot
             if inflate_m is None:
@@ -322,6 +339,20 @@ def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_
             b = share * (params.gamma if gamma is None else gamma) * h
             A[~valid] = 0.0
             b[~valid] = 1.0
+            if near_wall is not None:
+                # n . q' >= -gamma h for the inward normal n: a = -(n.u, l n.(-i u)) in (v, lam omega).
+                normals = np.array([1.0, -1.0, 1j, -1j])
+                nu = normals.conjugate()[None, :] * u[act, None]  # Re: n.u, Im: n.(-i u)
+                Aw = np.empty(nu.shape + (2,))
+                Aw[..., 0] = -nu.real
+                Aw[..., 1] = (-l / lam) * nu.imag
+                bw = (params.gamma if gamma is None else gamma) * wall_h
+                if drift is not None:
+                    bw += (normals.conjugate()[None, :] * drift[act, None]).real
+                Aw[~near_wall] = 0.0
+                bw[~near_wall] = 1.0
+                A = np.concatenate([A, Aw], axis=1)
+                b = np.concatenate([b, bw], axis=1)
             va, wa = v[act], lam * w[act]
             # Only robots whose nominal command breaks a constraint need the programme.
             ax0 = A[..., 0] * va[:, None] + A[..., 1] * wa[:, None]

@@ -209,3 +209,24 @@ def test_assignment_with_a_target_photographed_from_another_height():
         res = ctl.tick(g.points, high.height, g.heading, 1 / 30, None, g.motion)
     assert (ctl.perm == order).all()
     assert np.nanmax(res.rho_m) < 1e-6 and (res.v == 0).all()
+
+
+def test_goals_are_placed_inside_the_view_and_a_target_too_large_for_it_is_said():
+    """Eq. (7) puts the goals on the robots' centroid; with the crowd off to one side, a target
+    nearly as wide as the view had goals outside the image, and the robot sent there was lost
+    to the camera for good (suite case crowd16_line/s1 never converged). The placement is now
+    translated into the view; the shape is untouched."""
+    target = np.column_stack([np.linspace(-0.3, 0.3, 5), np.zeros(5)])
+    view = (-0.4, 0.4, -0.25, 0.25)
+    z = target + [0.25, 0.1]  # the robots in formation, but off-centre
+    free = FormationController(target, 20.0, ControllerParams(goals_in_view=False)).tick(z, 20.0, np.zeros(5))
+    assert free.goals_c.real.max() > 0.5  # beyond the view: where the old placement sent a robot
+    ctl = FormationController(target, 20.0, ControllerParams(view_margin=0.05))
+    res = ctl.tick(z, 20.0, np.zeros(5), view=view)
+    k = 0.05 * 0.5
+    assert res.goals_c.real.max() <= 0.4 - k + 1e-12 and res.goals_c.real.min() >= -0.4 + k - 1e-12
+    assert_allclose(np.diff(res.goals_c), np.diff(free.goals_c))  # translated, not reshaped
+    assert ctl.fits_view
+    wide = FormationController(target * 3, 20.0, ControllerParams())
+    res = wide.tick(z * 3, 20.0, np.zeros(5), view=view)
+    assert not wide.fits_view and abs(res.goals_c.real.mean()) < 1e-9  # centred on the image

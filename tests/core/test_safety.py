@@ -235,3 +235,31 @@ def test_coincident_robots_get_finite_commands():
     h = np.zeros(3)
     res = barrier_filter(p, h, np.ones(3), np.zeros(3), np.ones(3, bool), params, lim)
     assert np.isfinite(res.v).all() and np.isfinite(res.omega).all()
+
+
+def test_a_robot_driving_at_the_view_border_stops_inside_it():
+    """The camera's view is a wall: a lone robot driving straight at its side is slowed so its
+    centre never leaves the view, and one driving along the side is left alone."""
+    params, lim = SafetyParams(safety_m=0.8, lookahead_m=0.1), Limits(1.0, 3.0)
+    walls = (-5.0, 5.0, -3.0, 3.0)
+    p, h = np.array([4.5 + 0j, -4.0 + 2.5j]), np.array([0.0, 0.0])  # facing +x: into the right side / along the top
+    dt = 1 / 30
+    for _ in range(90):
+        res = barrier_filter(p, h, np.ones(2), np.zeros(2), np.ones(2, bool), params, lim, walls=walls)
+        p = p + res.v * np.exp(1j * h) * dt
+    assert p[0].real <= walls[1] + 1e-6 and p[0].real > 4.5  # it came up to the side and stopped
+    assert p[1].real == pytest.approx(-4.0 + 90 * dt)  # along a side: not slowed
+
+
+def test_a_parked_robot_the_camera_drifts_past_is_driven_back_into_view():
+    """The walls stand still in the image, but the camera's motion carries a still robot across
+    it (``drift``): a robot at rest near the side the image moves it towards drives inwards."""
+    params, lim = SafetyParams(safety_m=0.8), Limits(1.0, 3.0)
+    walls = (-5.0, 5.0, -3.0, 3.0)
+    p, h = np.array([4.75 + 0j, -4.0 + 0j]), np.array([0.0, 0.0])  # 5 cm of barrier left: gamma h < drift
+    drift = np.full(2, 0.5 + 0j)  # the image slides right at 0.5 m/s
+    res = barrier_filter(p, h, np.zeros(2), np.zeros(2), np.ones(2, bool), params, lim, walls=walls, drift=drift)
+    assert res.v[0] < -0.3  # backs away from the side it is carried towards
+    assert res.v[1] == 0.0  # far from every side: still
+    still = barrier_filter(p, h, np.zeros(2), np.zeros(2), np.ones(2, bool), params, lim, walls=walls)
+    assert still.v[0] == 0.0  # without the drift, at rest inside the view is fine
