@@ -182,3 +182,11 @@ def test_a_line_nearly_as_wide_as_the_view_converges_with_every_robot_kept_in_si
     every robot seen."""
     r = simulate(suite.build(suite.Case("crowd16_line", "lab", "static", False, 1), camera_m=5.0), record_pairwise=False)
     assert r.converged_s is not None and safe(r) and not r.deadlocked and r.at_goal == 16, r.summary()
+
+
+def test_fifty_robots_to_fixed_slots_of_a_packed_grid_no_longer_wait_for_room():
+    """Fixed ids, 50 random starts to a 10 x 5 grid at 1.8 safety radii: robots bound for the
+    inside slots waited between parked ones that could not make room (74 s, 7.3x the limit).
+    Spread first, then contracted: about half that."""
+    r = run("crowd50_grid")
+    assert r.converged_s is not None and safe(r) and r.limit_ratio < 4.5, r.summary()

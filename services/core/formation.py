@@ -103,6 +103,7 @@ class ControllerParams:
     assignment: str = "fixed"  # or "optimal": robots are interchangeable (:mod:`.assignment`)
     assign_every: int = 10  # frames between re-solving the assignment
     reverse: bool = True  # cbf: drive backwards to a goal behind (a differential drive can)
+    spread: bool = True  # cbf, fixed ids: a dense target with goals inside it is approached spread out
     goals_in_view: bool = True  # translate the placement so every goal lies inside the image...
     view_margin: float = 0.03  # ...this share of its shorter side from the border
 
@@ -220,8 +221,40 @@ class FormationController:
             raise ValueError(f"assignment must be 'fixed' or 'optimal', got {self.params.assignment!r}")
         self._assign = self.params.assignment == "optimal" and self._all_in_target
         self._target_named = self._target_c  # the target in its own order
+        self._spread, self._spread_pitch_m, self._spread_rate = self._spread_plan()
         self.perm = np.arange(self.n)  # robot i takes target point perm[i]
         self._frames = 0
+
+    def _spread_plan(self) -> tuple[float, float, float]:
+        """How far a dense target is spread at first: ``(scale, pitch_m, contraction per s)``.
+
+        A goal inside the shape (not on its convex hull) can only be reached between the goals
+        around it, and once those are taken a robot fits between two parked ones only if they
+        stand at least ``2 D`` apart (``D`` the barrier radius of look-ahead points): at a grid
+        pitch of 1.8 safety radii no robot can. So a target with interior goals packed closer
+        than that is first placed scaled about its centroid until its pitch is ``2.1 D``; once
+        every robot is within one pitch of its goal it contracts to its true size at a rate that
+        moves the outermost goal at half the speed limit."""
+        p = self.params
+        if not (p.spread and p.method == "cbf" and p.avoidance.enabled and p.assignment == "fixed"
+                and self._all_in_target and self.n >= 4):
+            return 1.0, 0.0, 0.0
+        from scipy.spatial import ConvexHull, QhullError, cKDTree  # scipy is a dependency already
+
+        w = self._target_c * self.target_height_m  # metres
+        pts = np.column_stack([w.real, w.imag])
+        try:
+            hull = ConvexHull(pts)
+        except QhullError:  # collinear: a line has no inside
+            return 1.0, 0.0, 0.0
+        size = float(np.ptp(pts, axis=0).max())
+        inside = (pts @ hull.equations[:, :2].T + hull.equations[:, 2] < -1e-6 * size).all(axis=1)
+        pitch = float(np.median(cKDTree(pts).query(pts, k=2)[0][:, 1]))
+        scale = min(2.0, 2.1 * p.safety.radius_m / pitch) if pitch > 0 else 1.0
+        if not inside.any() or scale <= 1.0:
+            return 1.0, 0.0, 0.0
+        r_max = float(np.abs(w - w.mean()).max())
+        return scale, pitch, 0.5 * p.gains.v_max / r_max
 
     def target_at(self, height_m: float) -> np.ndarray:
         """The target (complex image points) as it would look from ``height_m``."""
@@ -333,6 +366,8 @@ class FormationController:
         A, t, _ = A
         Ad, td, s = desired_similarity_c(A, t, z_mean if idx is None else complex(z.sum()) / m)
         goals_all = goal_points_c(Ad, td, target)  # NaN for robots absent from the target
+        if self._spread > 1.0:  # the placement, scaled about the target's centroid (see _spread_plan)
+            goals_all = goals_all + (self._spread - 1.0) * (target - self._target_mean) * Ad.conjugate()
         self._view = view if self.params.goals_in_view else None
         self.fits_view = True
         if self._view is not None:
@@ -362,6 +397,8 @@ class FormationController:
             v, omega, code, omega_ca = self._paper_commands(z, heading, u_conj, rho, beta, idx, height_m,
                                                             all_known)
         self._turn = (omega, dt, idx)  # dead-reckoning of stored headings, applied when needed
+        if self._spread > 1.0 and dt > 0 and float(np.max(np.abs(goals - z))) * height_m < self._spread_pitch_m:
+            self._spread = max(1.0, self._spread - self._spread_rate * dt)
         if idx is None:
             return TickResult(v, omega, code, goals_all, omega_ca, rho, (A, t), (Ad, td), s, m, height_m)
         status[idx] = code

@@ -230,3 +230,42 @@ def test_goals_are_placed_inside_the_view_and_a_target_too_large_for_it_is_said(
     wide = FormationController(target * 3, 20.0, ControllerParams())
     res = wide.tick(z * 3, 20.0, np.zeros(5), view=view)
     assert not wide.fits_view and abs(res.goals_c.real.mean()) < 1e-9  # centred on the image
+
+
+def test_a_dense_target_with_goals_inside_it_is_approached_spread_then_contracted():
+    """At a grid pitch of 1.8 safety radii no robot fits between two parked ones, so a robot
+    bound for an inside goal waited for its neighbours to make room (crowd50_grid: 7.3x the
+    limit). Such a target is placed spread to a pitch a robot can pass through, and contracts
+    once every robot is near its goal; rings, lines and squares (no inside goal) are not."""
+    from skyherd.services.core.safety import SafetyParams
+
+    def plan(points, **kw):
+        safety = SafetyParams(safety_m=0.15, lookahead_m=0.015, margin_m=0.0075)
+        ctl = FormationController(np.asarray(points) / 5.0, 5.0, ControllerParams(safety=safety, **kw))
+        return ctl, ctl._spread
+
+    g = np.stack(np.meshgrid(np.arange(10), np.arange(5)), -1).reshape(-1, 2) * 0.27
+    ctl, scale = plan(g)
+    assert scale == pytest.approx(2.1 * 0.1875 / 0.27)
+    ring = np.column_stack([np.cos(np.linspace(0, 6.28, 30, endpoint=False)), np.sin(np.linspace(0, 6.28, 30, endpoint=False))])
+    assert plan(ring * 1.1)[1] == 1.0  # every goal on the hull
+    assert plan(np.column_stack([np.arange(16) * 0.24, np.zeros(16)]))[1] == 1.0  # a line: no inside
+    assert plan(g * 2)[1] == 1.0  # wide enough already
+    assert plan(g, assignment="optimal")[1] == 1.0  # interchangeable robots take the nearest goals
+    # Placed spread: goals at the scale about the target's centroid. It contracts only while
+    # every robot stands within one pitch of its goal, to the true size and no further.
+    z = (g - g.mean(axis=0)) * scale / 5.0  # the robots on their spread goals
+    res = ctl.tick(z, 5.0, np.zeros(50), dt=1 / 30)
+    assert np.abs(res.goals_c - as_c(z)).max() * 5.0 < 1e-9
+    for _ in range(300):
+        ctl.tick(z, 5.0, np.zeros(50), dt=1 / 30)  # the robots stay put: the goals move off them...
+    assert 1.0 < ctl._spread < scale  # ...and contraction waits for the robots
+    for _ in range(3000):
+        z = np.column_stack([res.goals_c.real, res.goals_c.imag])  # robots that keep up
+        res = ctl.tick(z, 5.0, np.zeros(50), dt=1 / 30)
+    assert ctl._spread == 1.0
+    assert_allclose(np.abs(res.goals_c - res.goals_c.mean()), np.abs(as_c(g / 5.0) - as_c(g / 5.0).mean()), atol=1e-9)
+
+
+def as_c(p):
+    return p[:, 0] + 1j * p[:, 1]
