@@ -774,7 +774,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--source", default="operator",
                    help="who holds the stop (default operator); a release only lifts that source's stop")
     p.set_defaults(func=_cmd_estop)
+    _plain_text(parser)
     return parser
+
+
+def _plain_text(parser: argparse.ArgumentParser) -> None:
+    """Descriptions come from the modules' docstrings: their reST literals (````skyherd x````)
+    and roles (``:func:`f```) read as noise in a terminal, so ``--help`` shows them plain."""
+    import re
+
+    def plain(text):
+        if not text:
+            return text
+        return re.sub(r":[a-z]+:`~?([^`]+)`", r"\1", re.sub(r"``([^`]+)``", r"\1", text))
+
+    parser.description = plain(parser.description)
+    for action in parser._actions:
+        action.help = plain(action.help) if isinstance(action.help, str) else action.help
+        if isinstance(action, argparse._SubParsersAction):
+            for choice in action._choices_actions:
+                choice.help = plain(choice.help)
+            for sub in set(action.choices.values()):
+                _plain_text(sub)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -792,6 +813,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except BrokenPipeError:
         return 0
+    except KeyboardInterrupt:  # Ctrl-C before a service's own handler is installed (waiting for a router)
+        print("skyherd: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

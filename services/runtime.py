@@ -190,6 +190,13 @@ ERRORS_WINDOW_S: float = 30.0  # handler errors this recent make health "degrade
 ROUTER_WAIT_S: float = 60.0  # a service started before its router waits this long for it
 
 
+_STOPPING = threading.Event()  # set by serve()'s signal handler: a service asked to stop
+
+
+class StoppedWaiting(Exception):
+    """The service was asked to stop before its router answered (serve() exits 0 on it)."""
+
+
 def open_session(conf: zenoh.Config, name: str, wait_s: float) -> zenoh.Session:
     """``zenoh.open``, waiting up to ``wait_s`` for a router that is not listening yet (services
     start together; crashing with a traceback until the router is up, to be restarted by the
@@ -205,7 +212,8 @@ def open_session(conf: zenoh.Config, name: str, wait_s: float) -> zenoh.Session:
             if not told:
                 log.info("%s: waiting for the Zenoh router (%s)", name, str(exc).split(" at ", 1)[0])
                 told = True
-            time.sleep(pause)
+            if _STOPPING.wait(pause):  # SIGINT / SIGTERM while waiting: leave, cleanly
+                raise StoppedWaiting(f"{name}: stopped while waiting for the Zenoh router")
             pause = min(2 * pause, 1.0)
             continue
         if told:
@@ -418,8 +426,12 @@ def serve(run: Callable[[threading.Event], None]) -> int:
     def on_signal(signum, _frame) -> None:
         log.info("signal %s: stopping", signal.Signals(signum).name)
         stop.set()
+        _STOPPING.set()
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    run(stop)
+    try:
+        run(stop)
+    except StoppedWaiting as exc:
+        log.info("%s", exc)
     return 0

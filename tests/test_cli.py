@@ -164,3 +164,21 @@ def test_jpeg_rate_reaches_the_camera_and_is_checked():
         assert camera.build_parser().parse_args(flags).jpeg_rate == 1.0
     proc = run("run", "fig5", "--jpeg-rate", "-1", check=False)
     assert proc.returncode != 0 and "--jpeg-rate must be >= 0" in proc.stderr
+
+
+def test_help_texts_show_no_rest_markup():
+    """Descriptions come from module docstrings: ``--help`` showed their ````literals```` raw."""
+    import argparse
+
+    from skyherd.services.cli import build_parser
+
+    def texts(parser):
+        yield parser.format_help()
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for sub in set(action.choices.values()):
+                    yield from texts(sub)
+
+    helps = list(texts(build_parser()))
+    assert len(helps) > 15
+    assert not [h.splitlines()[0] for h in helps if "``" in h or ":func:" in h or ":class:" in h]

@@ -153,3 +153,34 @@ def test_a_line_repeated_in_a_tight_loop_is_logged_once_a_second_with_a_count():
                          "link down: EOF (repeated 999 more times)", "something else"]
     finally:
         logger.removeHandler(handler)
+
+
+def test_ctrl_c_while_a_service_waits_for_its_router_is_a_clean_exit():
+    """Ctrl-C on a service still waiting for its router was not heard until the wait (60 s) was
+    over, and then it failed with a traceback: the wait now ends at once, exit status 0."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from skyherd.services.launcher import free_port
+
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, "-m", "skyherd.services.cli", "bridge", "--fleet", "ctrlc",
+                             "--connect", f"tcp/127.0.0.1:{free_port()}"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    try:
+        deadline = time.monotonic() + 60.0
+        seen = ""
+        while "waiting for the Zenoh router" not in seen and time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            if not line:
+                break
+            seen += line
+        assert "waiting for the Zenoh router" in seen, seen
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=10.0)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0 and "Traceback" not in out and "stopped while waiting" in out, out
