@@ -636,6 +636,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("scenarios", help="list the built-in scenarios")
     p.set_defaults(func=_cmd_scenarios)
 
+    from skyherd.deploy import certs
+
+    p = sub.add_parser("certs", help="a deployment's CA and one TLS certificate per service and operator: init, add",
+                       description=certs.__doc__.split("\n\n")[0])
+    certs.build_parser(p)
+    p.set_defaults(func=lambda a: certs.main(args=a))
+
     from . import bridge, camera, controller, fleet, recorder, router
 
     from skyherd.sim import mavlink_vehicle

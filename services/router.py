@@ -1,15 +1,19 @@
 """``skyherd router``: the embedded Zenoh router, a Python session in router mode.
 
 One machine then needs nothing beyond pip: every service connects to it as a client. Listens on
-``tcp/127.0.0.1:7447`` by default, multicast scouting off. On several hosts, point the services
+``tcp/127.0.0.1:7447`` unless ``--listen`` or the ``--config`` file says where, multicast scouting
+off. On several hosts, point the services
 at real routers instead (``deploy/zenoh-router.json5``).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import threading
+
+import zenoh
 
 from skyherd.protocol.keys import Keys
 
@@ -33,9 +37,13 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
     args = args or build_parser().parse_args(argv)
     setup_logging(args.log_level)
     args.mode = "router"
-    if not args.listen:
-        args.listen = [DEFAULT_ROUTER]
     conf = zenoh_config(args)
+    if not args.listen and conf.get_json("listen/endpoints") == zenoh.Config().get_json("listen/endpoints"):
+        # Only when neither flag nor file says where: the file's endpoints (TLS, say) used to be
+        # replaced by this plain-TCP default, so the documented mTLS router took anyone.
+        conf.insert_json5("listen/endpoints", json.dumps([DEFAULT_ROUTER]))
+    where = json.loads(conf.get_json("listen/endpoints"))
+    log.info("router: listening on %s", ", ".join(where.get("router", []) if isinstance(where, dict) else where))
     from .telemetry import Telemetry
 
     return serve(lambda stop: run_router(conf, Keys(args.fleet), stop, Telemetry.from_args("router", args)))

@@ -88,6 +88,18 @@ def client_config(endpoint: str) -> zenoh.Config:
     return conf
 
 
+def tls_client_config(endpoint: str, ca: str, cert: str | None = None, key: str | None = None) -> zenoh.Config:
+    """A client session to a TLS router: the CA it trusts and, for mutual TLS, this identity's
+    certificate and key (``skyherd certs``)."""
+    conf = client_config(endpoint)
+    conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(ca)))
+    if cert is not None:
+        conf.insert_json5("transport/link/tls/connect_certificate", json.dumps(str(cert)))
+        conf.insert_json5("transport/link/tls/connect_private_key", json.dumps(str(key)))
+        conf.insert_json5("transport/link/tls/enable_mtls", "true")
+    return conf
+
+
 _NUMBERED = re.compile(r"/\d+(?=/|$)")
 
 

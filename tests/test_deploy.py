@@ -34,3 +34,107 @@ def test_supervisor_templates_are_packaged():
     assert "{programs}" in (deploy / "supervisord.conf.in").read_text()
     assert "autorestart=true" in (deploy / "program.conf.in").read_text()
     assert "killasgroup=true" in (deploy / "program.conf.in").read_text()
+
+
+def _router_config_with(tmp_path, certs_dir, port):
+    """deploy/zenoh-router.json5 as shipped, its certificate paths and address pointed here."""
+    text = (resources.files("skyherd.deploy") / "zenoh-router.json5").read_text()
+    text = text.replace("/etc/skyherd/tls/", f"{certs_dir}/").replace("tls/0.0.0.0:7447", f"tls/127.0.0.1:{port}")
+    path = tmp_path / "router.json5"
+    path.write_text(text)
+    return path
+
+
+def test_the_documented_tls_router_listens_on_tls_only_and_wants_a_certificate_from_its_ca(tmp_path):
+    """Issue 12, S1: `skyherd router --config deploy/zenoh-router.json5`, as deploy/README says,
+    listened on plain tcp/127.0.0.1:7447 (the default --listen replaced the file's TLS endpoint):
+    TLS clients could not connect, and any local client without a certificate could. Real
+    certificates, minted by `skyherd certs`, and a real router process."""
+    import os
+    import subprocess
+    import sys
+
+    import pytest
+
+    from skyherd.deploy import certs
+    from skyherd.services.runtime import tls_client_config
+
+    good, other = tmp_path / "certs", tmp_path / "other"
+    certs.init(good)  # fleet "default": the common names the shipped ACL lists
+    certs.init(other)  # a CA the router does not trust
+    port = free_port()
+    cfg = _router_config_with(tmp_path, good, port)
+    proc = subprocess.Popen([sys.executable, "-m", "skyherd.services.cli", "router", "--config", str(cfg),
+                             "--fleet", "tlstest"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    try:
+        seen = ""
+        deadline = time.monotonic() + 60
+        while "router: up" not in seen and time.monotonic() < deadline:
+            seen += proc.stdout.readline()
+        assert "router: up" in seen, seen
+        # Nothing of the router's listens in the clear on the old default port.
+        sockets = subprocess.run(["ss", "-ltnpH"], capture_output=True, text=True).stdout
+        assert not [ln for ln in sockets.splitlines() if f"pid={proc.pid}," in ln and ":7447 " in ln], sockets
+        endpoint = f"tls/127.0.0.1:{port}"
+        ident = lambda d, n: tls_client_config(endpoint, d / "ca.pem", d / f"{n}.pem", d / f"{n}.key")  # noqa: E731
+        got = []
+        with zenoh.open(ident(good, "controller")) as sink, zenoh.open(ident(good, "camera")) as source:
+            sink.declare_subscriber("skyherd/default/**", lambda s: got.append(str(s.key_expr)))
+            time.sleep(0.5)
+            source.put("skyherd/default/robot/3/cmd", b"x")  # the camera is an observer: denied
+            source.put("skyherd/default/camera/detections", b"x")
+            deadline = time.monotonic() + 5
+            while not got and time.monotonic() < deadline:
+                time.sleep(0.05)
+            time.sleep(0.3)
+        # Two identities of its CA talk through it, and its ACL knows the camera's certificate.
+        assert got == ["skyherd/default/camera/detections"]
+        refused = {
+            "plain tcp": client_config(f"tcp/127.0.0.1:{port}"),
+            "no certificate": tls_client_config(endpoint, good / "ca.pem"),
+            "another CA's certificate": tls_client_config(endpoint, good / "ca.pem", other / "camera.pem",
+                                                          other / "camera.key"),
+        }
+        for why, conf in refused.items():
+            with pytest.raises(zenoh.ZError):
+                zenoh.open(conf).close()
+                raise AssertionError(f"{why}: connected")
+        assert f"listening on tls/127.0.0.1:{port}" in seen, seen  # and it says where
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)
+
+
+def test_certs_init_mints_a_ca_and_one_identity_per_service_with_private_keys_kept_private(tmp_path, capsys):
+    import stat
+
+    from cryptography import x509
+    from cryptography.x509.oid import NameOID
+
+    from skyherd.deploy import certs
+    from skyherd.services.cli import main
+
+    d = tmp_path / "tls"
+    assert main(["certs", "init", str(d), "--fleet", "lab", "--operators", "alice,bob", "--host", "10.0.0.7"]) == 0
+    assert stat.S_IMODE(d.stat().st_mode) == 0o700
+    ca = x509.load_pem_x509_certificate((d / "ca.pem").read_bytes())
+    for name in (*certs.SERVICES, "alice", "bob"):
+        assert stat.S_IMODE((d / f"{name}.key").stat().st_mode) == 0o600
+        cert = x509.load_pem_x509_certificate((d / f"{name}.pem").read_bytes())
+        assert cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == f"{name}.lab.skyherd"
+        cert.verify_directly_issued_by(ca)  # raises if not signed by this CA
+    router = x509.load_pem_x509_certificate((d / "router.pem").read_bytes())
+    alt = router.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert "localhost" in alt.get_values_for_type(x509.DNSName)
+    assert {str(a) for a in alt.get_values_for_type(x509.IPAddress)} == {"127.0.0.1", "10.0.0.7"}
+    # One more from the same CA; nothing is ever overwritten; a directory without a CA is said.
+    assert main(["certs", "add", "carol", "--dir", str(d), "--fleet", "lab"]) == 0
+    x509.load_pem_x509_certificate((d / "carol.pem").read_bytes()).verify_directly_issued_by(ca)
+    capsys.readouterr()
+    assert main(["certs", "add", "carol", "--dir", str(d)]) == 2
+    assert main(["certs", "init", str(d)]) == 2
+    assert main(["certs", "add", "dave", "--dir", str(tmp_path / "empty")]) == 2
+    assert main(["certs", "add", "../evil", "--dir", str(d)]) == 2
+    err = capsys.readouterr().err
+    assert "carol.pem exists" in err and "already holds a CA" in err and "has no CA" in err and "bad identity" in err
