@@ -19,7 +19,7 @@ from .bridge import BridgeService
 from .camera import CameraService, make_source
 from .controller import ControllerService
 from .fleet import FleetService
-from .runtime import Runtime, client_config, log
+from .runtime import ROUTER_LIMITS, Runtime, client_config, log
 
 SERVICES: tuple[str, ...] = ("router", "fleet", "camera", "controller", "bridge")
 DRONE_SERVICES: tuple[str, ...] = ("vehicle", "drone")  # the simulated autopilot and the MAVLink adapter
@@ -84,6 +84,8 @@ def router_config(endpoint: str):
     conf.insert_json5("mode", '"router"')
     conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    for key, value in ROUTER_LIMITS.items():
+        conf.insert_json5(key, json.dumps(value))
     return conf
 
 

@@ -17,7 +17,7 @@ import zenoh
 
 from skyherd.protocol.keys import Keys
 
-from .runtime import DEFAULT_ROUTER, Runtime, add_common_args, log, serve, setup_logging, zenoh_config
+from .runtime import DEFAULT_ROUTER, ROUTER_LIMITS, Runtime, add_common_args, log, serve, setup_logging, zenoh_config
 
 
 def run_router(conf, keys: Keys, stop: threading.Event, telemetry=None) -> None:
@@ -42,6 +42,10 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
         # Only when neither flag nor file says where: the file's endpoints (TLS, say) used to be
         # replaced by this plain-TCP default, so the documented mTLS router took anyone.
         conf.insert_json5("listen/endpoints", json.dumps([DEFAULT_ROUTER]))
+    default = zenoh.Config()
+    for key, value in ROUTER_LIMITS.items():  # unless the file sets its own
+        if conf.get_json(key) == default.get_json(key):
+            conf.insert_json5(key, json.dumps(value))
     where = json.loads(conf.get_json("listen/endpoints"))
     log.info("router: listening on %s", ", ".join(where.get("router", []) if isinstance(where, dict) else where))
     from .telemetry import Telemetry

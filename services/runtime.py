@@ -58,6 +58,13 @@ def add_common_args(parser: argparse.ArgumentParser, scenario: bool = True) -> N
     add_telemetry_args(parser)
 
 
+# Half-open connections (TCP accepted, no Zenoh handshake) hold one of Zenoh's 100 pending slots
+# for 10 s each by default: 100 of them locked every new session out, a restarted controller
+# failed with "Unable to connect" (issue 12, M10). A second to finish the handshake is plenty on
+# a LAN; a thousand slots outlast a burst (the process's open-file limit is the next bound).
+ROUTER_LIMITS: dict[str, int] = {"transport/unicast/accept_timeout": 1000, "transport/unicast/accept_pending": 1000}
+
+
 def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
     """``zenoh.Config`` from the common flags. Multicast scouting is off unless asked for: on one
     machine everything meets at the router, and a lab network stays quiet."""
@@ -293,6 +300,13 @@ class Runtime:
             actual_key = str(sample.key_expr)
             self.counters["received"] += 1
             rate.tick()
+            if "*" in actual_key or "$" in actual_key:
+                # A put on a wildcard (skyherd/f/**, .../command$*) reaches every subscriber whose
+                # key it intersects: a camera could command robots through the bridge's exact
+                # subscription that way (issue 12, S3). Only concrete keys address a service.
+                self.counters["rejected"] += 1
+                self._rejects(actual_key, "a wildcard key expression cannot address a service")
+                return
             try:
                 size = len(sample.payload)
                 if size > codec.max_bytes:  # refused before it is copied out of Zenoh's buffer

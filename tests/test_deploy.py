@@ -138,3 +138,30 @@ def test_certs_init_mints_a_ca_and_one_identity_per_service_with_private_keys_ke
     assert main(["certs", "add", "../evil", "--dir", str(d)]) == 2
     err = capsys.readouterr().err
     assert "carol.pem exists" in err and "already holds a CA" in err and "has no CA" in err and "bad identity" in err
+
+
+def test_half_open_connections_do_not_lock_new_sessions_out_of_the_router():
+    """Issue 12, M10: 100 TCP connections that never finish Zenoh's handshake took every pending
+    slot for 10 s each; a service starting meanwhile failed with "Unable to connect". The
+    embedded router (`skyherd up`) and the shipped router file both bound it now."""
+    import socket
+
+    from skyherd.services.launcher import router_config
+
+    shipped = zenoh.Config.from_file(str(resources.files("skyherd.deploy") / "zenoh-router.json5"))
+    for key in ("transport/unicast/accept_timeout", "transport/unicast/accept_pending"):
+        assert json.loads(shipped.get_json(key)) == json.loads(router_config("tcp/127.0.0.1:1").get_json(key))
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    router = zenoh.open(router_config(endpoint))
+    flood = [socket.create_connection(("127.0.0.1", port)) for _ in range(150)]
+    try:
+        time.sleep(0.3)
+        started = time.monotonic()
+        with zenoh.open(client_config(endpoint)) as late:  # once: no retry to hide a lock-out
+            late.put("skyherd/flood/alive", b"x")
+        assert time.monotonic() - started < 2.0
+    finally:
+        for s in flood:
+            s.close()
+        router.close()

@@ -184,3 +184,38 @@ def test_ctrl_c_while_a_service_waits_for_its_router_is_a_clean_exit():
     finally:
         proc.kill()
     assert proc.returncode == 0 and "Traceback" not in out and "stopped while waiting" in out, out
+
+
+def test_a_put_on_a_wildcard_key_reaches_no_service():
+    """Issue 12, S3: a CommandBatch put on ``skyherd/<fleet>/**`` or ``.../controller/command$*``
+    matched the bridge's exact subscription (Zenoh delivers a put to every subscriber whose key
+    it intersects) and the bridge ignored the key: robots turned at 2.9 rad/s. A service now
+    takes only concrete keys; the rest are counted and dropped. A real router between them."""
+    import time
+
+    import zenoh
+
+    from skyherd.protocol.keys import Keys
+    from skyherd.protocol.messages import Codec, EStop
+    from skyherd.services.launcher import free_port, router_config
+    from skyherd.services.runtime import Runtime, client_config
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    keys = Keys("wild")
+    router = Runtime("router", keys, router_config(endpoint), connect_wait_s=0.0)
+    got = []
+    try:
+        with Runtime("bridge", keys, client_config(endpoint)) as rt, zenoh.open(client_config(endpoint)) as rogue:
+            rt.subscribe(keys.estop, EStop, lambda msg, key: got.append(key))
+            time.sleep(0.5)
+            payload = Codec(EStop).encode(EStop(engaged=False, source="operator"))
+            for key in (f"{keys.base}/**", f"{keys.base}/bridge/est$*", f"{keys.base}/*/estop", keys.estop):
+                rogue.put(key, payload)
+            deadline = time.monotonic() + 5
+            while not got and time.monotonic() < deadline:
+                time.sleep(0.05)
+            time.sleep(0.3)
+            assert got == [keys.estop]
+            assert rt.counters["rejected"] == 3
+    finally:
+        router.close()
