@@ -28,6 +28,11 @@ class Keys:
     def __post_init__(self) -> None:
         _check(self.fleet, "fleet name")
 
+    @staticmethod
+    def valid_name(name: str) -> bool:
+        """Whether ``name`` can be a key chunk (a fleet, a service, an e-stop source)."""
+        return bool(_NAME.match(name))
+
     @property
     def base(self) -> str:
         return f"{ROOT}/{self.fleet}"
@@ -51,10 +56,16 @@ class Keys:
     def robot_cmd_all(self) -> str:
         return f"{self.base}/robot/*/cmd"
 
+    def estop(self, source: str, engage: bool = True) -> str:
+        """``source`` -> bridge: engage (or release) ``source``'s own e-stop,
+        :class:`~skyherd.protocol.messages.EStop`. Who is in the key, not only in the payload, so
+        the router's ACL can bind it to a certificate: an operator's stop is released only on
+        ``bridge/estop/operator/release``, which only operators may put."""
+        return f"{self.base}/bridge/estop/{_check(source, 'e-stop source')}/{'engage' if engage else 'release'}"
+
     @property
-    def estop(self) -> str:
-        """anyone -> bridge: :class:`~skyherd.protocol.messages.EStop`."""
-        return f"{self.base}/bridge/estop"
+    def estop_all(self) -> str:
+        return f"{self.base}/bridge/estop/*/*"
 
     @property
     def acks(self) -> str:
@@ -105,6 +116,12 @@ class Keys:
     @property
     def status_all(self) -> str:
         return f"{self.base}/status/*"
+
+
+def estop_of(key: str) -> tuple[str, bool] | None:
+    """``(source, engage)`` of a ``.../bridge/estop/<source>/<engage|release>`` key, None if not one."""
+    m = re.search(r"/bridge/estop/([A-Za-z0-9_\-]+)/(engage|release)$", key)
+    return (m.group(1), m.group(2) == "engage") if m else None
 
 
 def robot_id_of(key: str) -> int | None:

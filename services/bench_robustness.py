@@ -128,16 +128,16 @@ def malformed(session: zenoh.Session, keys: Keys, seconds: float = 0.0, distinct
                                                               heading=[0.0, 0.0]))],
         keys.target_set: [msgspec.msgpack.encode({"type": "Target/1", "ids": [0, 1], "x": [0.0, 1e308],
                                                   "y": [0.0, 0.0], "height_m": 5e-324})],
-        keys.estop: [Codec(EStop).encode(EStop(engaged=True, source="x" * (8 << 20)))],
+        keys.estop("x"): [Codec(EStop).encode(EStop(engaged=True, source="x" * (8 << 20)))],
     }
     big = b"\x00" * (20 << 20)
     n = 0
     end = time.monotonic() + seconds
     first = True
     while first or time.monotonic() < end:
-        for key in (keys.detections, keys.commands, keys.target_set, keys.estop, keys.robot_cmd(0), keys.acks,
+        for key in (keys.detections, keys.commands, keys.target_set, keys.estop("x"), keys.robot_cmd(0), keys.acks,
                     keys.truth):
-            for data in junk if key != keys.estop else junk[:3]:
+            for data in junk if key != keys.estop("x") else junk[:3]:
                 session.put(key, data)
                 n += 1
             for data in typed.get(key, []) if first else []:

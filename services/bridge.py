@@ -21,7 +21,7 @@ import threading
 import time
 from typing import Protocol
 
-from skyherd.protocol.keys import Keys
+from skyherd.protocol.keys import Keys, estop_of
 from skyherd.protocol.messages import CommandAck, CommandBatch, EStop, VelocityCommand
 from skyherd.sim.scenario import load
 
@@ -124,7 +124,7 @@ class BridgeService:
         self._lock = threading.Lock()
         self._ack = rt.publisher(rt.keys.acks, CommandAck)
         rt.subscribe(rt.keys.commands, CommandBatch, self.on_batch)
-        rt.subscribe(rt.keys.estop, EStop, self.on_estop)
+        rt.subscribe(rt.keys.estop_all, EStop, self.on_estop)
 
     def _zero(self, rid: int, reason: str) -> None:
         self.transport.send(VelocityCommand(robot=rid, v=0.0, omega=0.0, issued_ns=time.time_ns(), reason=reason))
@@ -178,10 +178,19 @@ class BridgeService:
     def estop_engaged(self) -> bool:
         return bool(self.estops)
 
-    def on_estop(self, msg: EStop, _key: str) -> None:
+    def on_estop(self, msg: EStop, key: str) -> None:
         """Each source engages and releases its own stop: the drone adapter releasing its hold
-        does not release an operator's."""
-        source = msg.source or "unnamed"
+        does not release an operator's. The source and the action are the key's
+        (``bridge/estop/<source>/<engage|release>``, which the router's ACL binds to
+        certificates); a payload that says otherwise is refused, not believed."""
+        parsed = estop_of(key)
+        if parsed is None:
+            self.rt.reject(key, "not an e-stop key (bridge/estop/<source>/<engage|release>)")
+            return
+        source, engage = parsed
+        if msg.engaged != engage or (msg.source and msg.source != source):
+            self.rt.reject(key, f"e-stop payload (engaged={msg.engaged}, source={msg.source!r}) contradicts its key")
+            return
         with self._lock:
             changed = (source in self.estops) != msg.engaged
             if msg.engaged:

@@ -533,11 +533,14 @@ def _cmd_estop(args: argparse.Namespace) -> int:
     keys = Keys(args.fleet)
     if not 0 < len(args.source) <= 64:  # the schema's bound: a longer name would be refused unseen
         raise SystemExit(f"skyherd: --source must be 1 to 64 characters, got {len(args.source)}")
+    if not Keys.valid_name(args.source):
+        raise SystemExit(f"skyherd: --source {args.source!r}: letters, digits, '_' or '-' only (it is part of the key)")
+    key = keys.estop(args.source, engage=not args.release)
     msg = EStop(engaged=not args.release, source=args.source, stamp_ns=time.time_ns())
     with zenoh.open(zenoh_config(args)) as session:
         # Blocking congestion control and the highest priority: a release sent with the default
         # (drop) was once lost silently.
-        pub = session.declare_publisher(keys.estop, congestion_control=zenoh.CongestionControl.BLOCK,
+        pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
                                         priority=zenoh.Priority.REAL_TIME, express=True)
         # Put as soon as a subscriber (the bridge) is matched, not after a fixed pause (0.3 s was
         # most of the 0.8-0.9 s from the call to the wire).
@@ -568,14 +571,14 @@ def _cmd_estop(args: argparse.Namespace) -> int:
         sub.undeclare()
     what = "released" if args.release else "ENGAGED"
     if matched and not confirmed:
-        print(f"skyherd: e-stop {what.lower()} sent on {keys.estop}, but the bridge did not confirm it within 2 s: "
+        print(f"skyherd: e-stop {what.lower()} sent on {key}, but the bridge did not confirm it within 2 s: "
               f"check `skyherd status`", file=sys.stderr)
         return 1
     if not matched:
-        print(f"skyherd: e-stop {what} on {keys.estop}, but no bridge is listening there (is the stack up, and "
+        print(f"skyherd: e-stop {what} on {key}, but no bridge is listening there (is the stack up, and "
               f"--fleet right?): not delivered, and a bridge that starts later will not know of it", file=sys.stderr)
         return 1
-    print(f"skyherd: e-stop {what} on {keys.estop} (confirmed by the bridge)", file=sys.stderr)
+    print(f"skyherd: e-stop {what} on {key} (confirmed by the bridge)", file=sys.stderr)
     return 0
 
 

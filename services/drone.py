@@ -156,7 +156,7 @@ class DroneAdapter:
         self._link_stop = threading.Event()
         self._send_lock = threading.Lock()  # pymavlink's sequence counter is not thread-safe
         self._pose_pub = rt.publisher(rt.keys.drone_pose, DronePose) if rt else None
-        self._estop_pub = rt.publisher(rt.keys.estop, EStop) if rt else None
+        self._estop_pubs = {e: rt.publisher(rt.keys.estop("drone", e), EStop) for e in (True, False)} if rt else None
 
     def _open(self):
         return open_link(self.connection, self.source_system, self._signing_key)
@@ -386,9 +386,9 @@ class DroneAdapter:
             self.rt.degraded = phase in ("lost", "connecting", "failed", "paused")
 
     def _estop(self, engaged: bool, why: str) -> None:
-        if self._estop_pub is not None:
+        if self._estop_pubs is not None:
             for _ in range(3):
-                self._estop_pub.put(EStop(engaged=engaged, source="drone", stamp_ns=time.time_ns()))
+                self._estop_pubs[engaged].put(EStop(engaged=engaged, source="drone", stamp_ns=time.time_ns()))
         log.warning("drone: robots %s: %s", "held" if engaged else "released", why)
 
     # ------------------------------------------------------------------ the flight

@@ -127,7 +127,7 @@ def test_keys_are_rooted_at_the_fleet():
     assert k.detections == "skyherd/alpha/camera/detections"
     assert k.robot_cmd(7) == "skyherd/alpha/robot/7/cmd" and robot_id_of(k.robot_cmd(7)) == 7
     assert robot_id_of("skyherd/alpha/robot/x/cmd") is None
-    every = [k.detections, k.commands, k.estop, k.acks, k.truth, k.drone_pose, k.controller_telemetry,
+    every = [k.detections, k.commands, k.estop("operator"), k.acks, k.truth, k.drone_pose, k.controller_telemetry,
              k.status("bridge"), k.liveliness("bridge"), k.robot_cmd_all]
     assert all(key.startswith("skyherd/alpha/") for key in every)
     with pytest.raises(ValueError, match="fleet name"):

@@ -154,7 +154,8 @@ def test_adapter_drives_ros2_robots_after_the_bridge(tmp_path):
     bridge_thread.start()
     test_rt = Runtime("controller", keys, client_config(endpoint))
     batches = test_rt.publisher(keys.commands, CommandBatch)
-    estop = test_rt.publisher(keys.estop, EStop)
+    estop = test_rt.publisher(keys.estop("operator"), EStop)
+    release = test_rt.publisher(keys.estop("operator", engage=False), EStop)
     listener = subprocess.Popen([ROS_PY, str(NODES / "listener.py"), *topics], stdout=subprocess.PIPE, text=True,
                                 env=env)
     # Started from the main environment, as a user's `skyherd ros2 robots` is: it re-executes
@@ -204,7 +205,7 @@ def test_adapter_drives_ros2_robots_after_the_bridge(tmp_path):
         heard.drain()
         time.sleep(0.5)
         assert all(m["lx"] == 0 and m["az"] == 0 for m in heard.drain() if "topic" in m)  # held while engaged
-        estop.put(EStop(engaged=False, source="operator", stamp_ns=time.time_ns()))
+        release.put(EStop(engaged=False, source="operator", stamp_ns=time.time_ns()))
         heard.until(lambda m: m.get("topic") == "/robot2/cmd_vel" and m["lx"] > 0, 5)
         # The bridge goes away: the adapter's own watchdog zeroes robots whose commands stopped.
         sending.clear()

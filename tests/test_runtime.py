@@ -113,9 +113,9 @@ def test_handler_errors_make_health_degraded_with_the_reason():
         def broken(msg, key):
             raise ZeroDivisionError("a bug")
 
-        rt.subscribe(rt.keys.estop, EStop, broken)
+        rt.subscribe(rt.keys.estop("t"), EStop, broken)
         time.sleep(0.3)
-        rt.session.put(rt.keys.estop, Codec(EStop).encode(EStop(engaged=True, source="t")))
+        rt.session.put(rt.keys.estop("t"), Codec(EStop).encode(EStop(engaged=True, source="t")))
         deadline = time.monotonic() + 3
         while rt.counters["errors"] == 0 and time.monotonic() < deadline:
             time.sleep(0.02)
@@ -206,16 +206,18 @@ def test_a_put_on_a_wildcard_key_reaches_no_service():
     got = []
     try:
         with Runtime("bridge", keys, client_config(endpoint)) as rt, zenoh.open(client_config(endpoint)) as rogue:
-            rt.subscribe(keys.estop, EStop, lambda msg, key: got.append(key))
+            rt.subscribe(keys.estop_all, EStop, lambda msg, key: got.append(key))
             time.sleep(0.5)
             payload = Codec(EStop).encode(EStop(engaged=False, source="operator"))
-            for key in (f"{keys.base}/**", f"{keys.base}/bridge/est$*", f"{keys.base}/*/estop", keys.estop):
+            release = keys.estop("operator", engage=False)
+            for key in (f"{keys.base}/**", f"{keys.base}/bridge/est$*/operator/release", f"{keys.base}/*/estop/*/*",
+                        release):
                 rogue.put(key, payload)
             deadline = time.monotonic() + 5
             while not got and time.monotonic() < deadline:
                 time.sleep(0.05)
             time.sleep(0.3)
-            assert got == [keys.estop]
+            assert got == [release]
             assert rt.counters["rejected"] == 3
     finally:
         router.close()

@@ -66,14 +66,21 @@ def test_estop_holds_every_robot_until_released(fig5_stack):
     stack, mon = fig5_stack
     assert mon.wait_for(_moving, timeout_s=10)
     with zenoh.open(client_config(stack.endpoint)) as session:
-        pub = session.declare_publisher(stack.keys.estop)
+        pub = session.declare_publisher(stack.keys.estop("test"))
+        release = session.declare_publisher(stack.keys.estop("test", engage=False))
         time.sleep(0.3)
         pub.put(Codec(EStop).encode(EStop(engaged=True, source="test")))
         assert mon.wait_for(lambda o: max(map(abs, o.last_truth.v)) == 0, timeout_s=0.5)
         time.sleep(0.5)  # commands keep coming; the robots must stay put
         assert max(map(abs, mon.obs.last_truth.v)) == 0
         assert stack.running["bridge"].runtime.counters["estopped"] > 0
-        pub.put(Codec(EStop).encode(EStop(engaged=False, source="test")))
+        pub.put(Codec(EStop).encode(EStop(engaged=False, source="test")))  # a release on the engage key: refused
+        time.sleep(0.5)
+        assert max(map(abs, mon.obs.last_truth.v)) == 0
+        release.put(Codec(EStop).encode(EStop(engaged=False, source="other")))  # its payload contradicts its key
+        time.sleep(0.5)
+        assert max(map(abs, mon.obs.last_truth.v)) == 0
+        release.put(Codec(EStop).encode(EStop(engaged=False, source="test")))
         assert mon.wait_for(_moving, timeout_s=3)
 
 
@@ -291,16 +298,16 @@ def test_the_estop_holds_across_a_bridge_restart(tmp_path):
 
     with Runtime("bridge", Keys("latch"), router_config(endpoint), connect_wait_s=0.0) as rt:
         first = BridgeService(rt, [0, 1], 1.0, 3.0, transport=Robots(), latch=latch)
-        first.on_estop(EStop(engaged=True, source="operator"), "k")
-        first.on_estop(EStop(engaged=True, source="drone"), "k")
-        first.on_estop(EStop(engaged=False, source="drone"), "k")
+        first.on_estop(EStop(engaged=True, source="operator"), rt.keys.estop("operator"))
+        first.on_estop(EStop(engaged=True, source="drone"), rt.keys.estop("drone"))
+        first.on_estop(EStop(engaged=False, source="drone"), rt.keys.estop("drone", engage=False))
         # ...killed here. The next bridge, same latch:
         second = BridgeService(rt, [0, 1], 1.0, 3.0, transport=Robots(), latch=latch)
         assert second.estop_engaged and second.estops == {"operator"}
         sent.clear()
         second.on_batch(batch(1), "k")
         assert not any(c.v for c in sent) and rt.counters["estopped"] == 1
-        second.on_estop(EStop(engaged=False, source="operator"), "k")
+        second.on_estop(EStop(engaged=False, source="operator"), rt.keys.estop("operator", engage=False))
         third = BridgeService(rt, [0, 1], 1.0, 3.0, transport=Robots(), latch=latch)
         assert not third.estop_engaged
         third.on_batch(batch(2), "k")
