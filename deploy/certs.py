@@ -7,6 +7,8 @@ certificate, signed by one CA that every router and client trusts:
 * ``init DIR``: a new CA (``ca.pem``, ``ca.key``) and ``NAME.pem`` / ``NAME.key`` for the router,
   every service and every operator; the common name is ``NAME.FLEET.skyherd`` (:func:`identity`).
 * ``add NAME --dir DIR``: one more, signed by the CA already there.
+* ``router-config``: the router's config for one fleet -- mutual TLS with these certificates and
+  the default-deny ACL of :mod:`skyherd.deploy.acl` (the shipped ``zenoh-router.json5`` is it).
 
 The router's certificate carries the host names and addresses clients connect to (``--host``;
 ``localhost`` and ``127.0.0.1`` always), as TLS clients check the name they dialled. Private keys
@@ -26,9 +28,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 # Everything that opens a Zenoh session in a skyherd stack (the launcher's service names) and the
-# ROS 2 adapter; operators are people (or their consoles) that engage and release the e-stop.
+# ROS 2 adapter (``skyherd ros2 robots``); operators are people (or their consoles) that engage and release the e-stop.
 SERVICES: tuple[str, ...] = ("router", "fleet", "vehicle", "drone", "camera", "controller", "bridge", "recorder",
-                             "ros2-robots")
+                             "health-watch", "ros2")
 OPERATORS: tuple[str, ...] = ("operator",)
 DAYS = 365
 
@@ -180,12 +182,23 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument("--host", action="append", default=[], metavar="NAME|ADDRESS",
                    help="a name or address this identity listens at (repeatable)")
     p.add_argument("--days", type=int, default=DAYS, help=f"validity (default {DAYS})")
+    p = sub.add_parser("router-config", help="print a router config: mutual TLS, default-deny ACL for one fleet")
+    p.add_argument("--dir", default="/etc/skyherd/tls", help="where the router finds ca.pem, router.pem, router.key")
+    p.add_argument("--fleet", default="default", help="fleet name (default default)")
+    p.add_argument("--listen", default="tls/0.0.0.0:7447", help="endpoint (default tls/0.0.0.0:7447)")
+    p.add_argument("--operators", default=",".join(OPERATORS), help="comma-separated operator identities")
     return parser
 
 
 def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) -> int:
     args = args or build_parser().parse_args(argv)
     try:
+        if args.certs_command == "router-config":
+            from .acl import router_file
+
+            print(router_file(args.fleet, args.dir, args.listen, operators=[x for x in args.operators.split(",") if x]),
+                  end="")
+            return 0
         if args.certs_command == "init":
             split = lambda s: [x for x in s.split(",") if x]  # noqa: E731
             issued = init(args.dir, args.fleet, split(args.services), split(args.operators), args.host, args.days)

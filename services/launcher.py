@@ -115,10 +115,12 @@ class ThreadStack:
     target: object | None = None  # a Target for the controller instead of the scenario's
     jpeg_rate_hz: float = 0.0
     telemetry: object | None = None  # a TelemetryPlan: every service logs to Rerun
+    tls_dir: str | None = None  # `skyherd certs init` output: mutual TLS and the default-deny ACL
     running: dict[str, _Running] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        self.endpoint = self.endpoint or f"tcp/127.0.0.1:{free_port()}"
+        scheme = "tls" if self.tls_dir else "tcp"
+        self.endpoint = self.endpoint or f"{scheme}/127.0.0.1:{free_port()}"
         self.world = World.from_scenario(self.scenario, self.seed)
         self.keys = Keys(self.fleet)
 
@@ -135,13 +137,30 @@ class ThreadStack:
         self.running["vehicle"] = _Running(stop, thread)
         thread.start()
 
+    def session_config(self, name: str, identity: str | None = None):
+        """The Zenoh config of the service ``name`` (its certificate ``identity``, default the
+        same name, under ``tls_dir``); ``router``: the embedded router's."""
+        if self.tls_dir is None:
+            return router_config(self.endpoint) if name == "router" else client_config(self.endpoint)
+        import zenoh
+
+        from skyherd.deploy.acl import router_file
+
+        from .runtime import tls_client_config
+
+        d = self.tls_dir
+        if name == "router":
+            return zenoh.Config.from_json5(router_file(self.fleet, str(d), self.endpoint))
+        who = identity or name
+        return tls_client_config(self.endpoint, f"{d}/ca.pem", f"{d}/{who}.pem", f"{d}/{who}.key")
+
     def _spawn(self, name: str, make) -> None:
         stop = threading.Event()
         ready = threading.Event()
         slot = _Running(stop)
 
         def body() -> None:
-            conf = router_config(self.endpoint) if name == "router" else client_config(self.endpoint)
+            conf = self.session_config(name)
             tel = self.telemetry.telemetry(name) if self.telemetry is not None else None
             with Runtime(name, self.keys, conf, telemetry=tel) as rt:
                 slot.runtime = rt

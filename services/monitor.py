@@ -142,11 +142,12 @@ class Monitor:
 
 
 def observe(endpoint: str, fleet: str, target_shape_m: np.ndarray,
-            connect_wait_s: float | None = None) -> tuple[Runtime, Monitor]:
+            connect_wait_s: float | None = None, conf=None) -> tuple[Runtime, Monitor]:
     """A monitor on a fresh client session to ``endpoint`` (waiting for its router as a
-    service does, or ``connect_wait_s``: 0 fails at once)."""
+    service does, or ``connect_wait_s``: 0 fails at once); ``conf``: that session's config
+    instead (an operator's TLS identity, say)."""
     from .runtime import client_config
 
     kw = {} if connect_wait_s is None else {"connect_wait_s": connect_wait_s}
-    rt = Runtime("monitor", Keys(fleet), client_config(endpoint), **kw)
+    rt = Runtime("monitor", Keys(fleet), conf if conf is not None else client_config(endpoint), **kw)
     return rt, Monitor(rt, target_shape_m)

@@ -10,23 +10,12 @@ from skyherd.services.launcher import free_port
 from skyherd.services.runtime import client_config
 
 
-def test_router_acl_blocks_robot_commands_from_observers():
-    """deploy/zenoh-router.json5's rule, with the loopback interface standing in for the
-    observers' certificates (TLS identities need certificates a test cannot mint)."""
-    conf = zenoh.Config.from_file(str(resources.files("skyherd.deploy") / "zenoh-router.json5"))
-    port = free_port()
-    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    conf.insert_json5("transport/link/tls", "{}")
-    conf.insert_json5("access_control/subjects", json.dumps([{"id": "observers", "interfaces": ["lo"]}]))
-    got = []
-    with zenoh.open(conf), zenoh.open(client_config(f"tcp/127.0.0.1:{port}")) as sink, \
-            zenoh.open(client_config(f"tcp/127.0.0.1:{port}")) as source:
-        sink.declare_subscriber("skyherd/**", lambda s: got.append(str(s.key_expr)))
-        time.sleep(0.5)
-        for key in ("skyherd/f/controller/commands", "skyherd/f/robot/3/cmd", "skyherd/f/camera/detections"):
-            source.put(key, b"x")
-        time.sleep(0.5)
-    assert got == ["skyherd/f/camera/detections"]
+def test_the_shipped_router_file_is_the_generated_one():
+    """deploy/zenoh-router.json5 is `skyherd certs router-config` for fleet default: its ACL is the
+    key table's (tests/test_acl.py drives that ACL through a real mTLS router)."""
+    from skyherd.deploy.acl import router_file
+
+    assert (resources.files("skyherd.deploy") / "zenoh-router.json5").read_text() == router_file()
 
 
 def test_supervisor_templates_are_packaged():
@@ -79,16 +68,18 @@ def test_the_documented_tls_router_listens_on_tls_only_and_wants_a_certificate_f
         endpoint = f"tls/127.0.0.1:{port}"
         ident = lambda d, n: tls_client_config(endpoint, d / "ca.pem", d / f"{n}.pem", d / f"{n}.key")  # noqa: E731
         got = []
-        with zenoh.open(ident(good, "controller")) as sink, zenoh.open(ident(good, "camera")) as source:
-            sink.declare_subscriber("skyherd/default/**", lambda s: got.append(str(s.key_expr)))
+        with zenoh.open(ident(good, "bridge")) as sink, zenoh.open(ident(good, "camera")) as source, \
+                zenoh.open(ident(good, "controller")) as controller:
+            sink.declare_subscriber("skyherd/default/robot/3/cmd", lambda s: got.append(str(s.key_expr)))
+            controller.declare_subscriber("skyherd/default/camera/detections", lambda s: got.append(str(s.key_expr)))
             time.sleep(0.5)
-            source.put("skyherd/default/robot/3/cmd", b"x")  # the camera is an observer: denied
+            source.put("skyherd/default/robot/3/cmd", b"x")  # only the bridge commands robots: denied
             source.put("skyherd/default/camera/detections", b"x")
             deadline = time.monotonic() + 5
             while not got and time.monotonic() < deadline:
                 time.sleep(0.05)
             time.sleep(0.3)
-        # Two identities of its CA talk through it, and its ACL knows the camera's certificate.
+        # Identities of its CA talk through it, and its ACL knows the camera's certificate.
         assert got == ["skyherd/default/camera/detections"]
         refused = {
             "plain tcp": client_config(f"tcp/127.0.0.1:{port}"),
