@@ -318,6 +318,17 @@ def _cmd_up(args: argparse.Namespace) -> int:
 
     from . import supervisor
 
+    site = None
+    if args.site or args.host:
+        from skyherd.deploy.site import SiteError, load as load_site
+
+        if not (args.site and args.host):
+            raise SystemExit("skyherd: --site and --host go together: which site, and which of its hosts this is")
+        try:
+            site = load_site(args.site)
+            site.host(args.host)
+        except SiteError as exc:
+            raise SystemExit(f"skyherd: {exc}") from None
     plan, viewer, url = _telemetry_plan(args, str(Path(args.run_dir).resolve() / "rrd"))
     if viewer and not supervisor._port_free(args.rerun_port):
         raise SystemExit(f"skyherd: tcp port {args.rerun_port} is in use (a Rerun viewer already running?): pass "
@@ -326,7 +337,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
                   drone=not args.no_drone, autopilot=args.autopilot or ("auto" if args.mavlink else "ardupilot"),
                   extra=_stack_extra(args),
                   telemetry=plan, viewer=viewer, viewer_url=url, mavlink_url=args.mavlink, ros2=_ros2_plan(args),
-                  say=lambda line: print(f"skyherd: {line}", file=sys.stderr, flush=True))
+                  say=lambda line: print(f"skyherd: {line}", file=sys.stderr, flush=True), site=site, host=args.host)
     print(f"skyherd: {args.scenario} is up (run dir {args.run_dir}); `skyherd status` watches it, "
           "`skyherd down` stops it", file=sys.stderr)
     from .bridge import read_latch
@@ -386,6 +397,16 @@ def _format_status(rows: list[dict]) -> str:
 def _cmd_status(args: argparse.Namespace) -> int:
     from . import supervisor
 
+    if args.site:
+        from skyherd.deploy.site import SiteError, load as load_site
+
+        try:
+            ok, rows = supervisor.site_status(load_site(args.site), args.identity)
+        except SiteError as exc:
+            print(f"skyherd: {exc}", file=sys.stderr)
+            return 2
+        print(json.dumps({"ok": ok, "services": rows}) if args.json else _format_status(rows))
+        return 0 if ok else 1
     ok, rows = supervisor.status(args.run_dir)
     print(json.dumps({"ok": ok, "services": rows}) if args.json else _format_status(rows))
     return 0 if ok else 1
@@ -730,10 +751,17 @@ def build_parser() -> argparse.ArgumentParser:
     drone_args(p)
     vision_args(p)
     viewer_args(p)
+    g = p.add_argument_group("several hosts")
+    g.add_argument("--site", metavar="SITE.toml", help="a site file (deploy/site.py): start this host's services of it, "
+                   "over mutual TLS with their own certificates; the scenario, fleet and port come from the file")
+    g.add_argument("--host", metavar="NAME", help="which of the site's hosts this is (with --site)")
     p.set_defaults(func=_cmd_up)
     p = sub.add_parser("status", help="each service's state, health and message rates; exit 0 only if all run")
     stack_args(p, scenario=False)
     p.add_argument("--json", action="store_true")
+    p.add_argument("--site", metavar="SITE.toml", help="every host's services of a site, through its router")
+    p.add_argument("--as", dest="identity", default=None, metavar="NAME",
+                   help="with --site: the certificate to look with (default: the site's first operator)")
     p.set_defaults(func=_cmd_status)
     p = sub.add_parser("down", help="stop the stack; leaves no process behind")
     stack_args(p, scenario=False)

@@ -97,6 +97,9 @@ class FleetService:
         now = time.monotonic()
         with self._lock:
             fresh = now - self._cmd_at <= self.firmware_timeout_s
+            lapsed = int(np.count_nonzero(~fresh & ((self.v != 0.0) | (self.omega != 0.0))))
+            if lapsed:  # moving robots whose commands stopped coming: their own timeout stops them
+                self.rt.counters["firmware_stops"] += lapsed
             self.v = np.where(fresh, self._cmd_v, 0.0)
             self.omega = np.where(fresh, self._cmd_w, 0.0)
         dt = dt_wall * self.speed

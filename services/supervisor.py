@@ -85,14 +85,23 @@ def write_config(run: RunDir, scenario: str, port: int, fleet: str, speed: float
                  autopilot: str = "ardupilot", mavlink_port: int | None = None,
                  extra: dict[str, list[str]] | None = None, telemetry=None,
                  viewer: list[str] | None = None, viewer_url: str | None = None, mavlink_url: str | None = None,
-                 ros2=None) -> dict:
+                 ros2=None, site=None, host: str | None = None) -> dict:
     """Fill deploy/supervisord.conf.in for this run; returns what was started (stack.json).
-    ``telemetry``: a TelemetryPlan; ``viewer``: the Rerun viewer's command, started first."""
+    ``telemetry``: a TelemetryPlan; ``viewer``: the Rerun viewer's command, started first.
+    ``site`` (a :class:`skyherd.deploy.site.Site`) and ``host``: that host's services only, each
+    connecting over mutual TLS with its own certificate (configs written to ``<run>/zenoh/``)."""
     endpoint = f"tcp/127.0.0.1:{port}"
-    services = ((("viewer",) if viewer else ())
-                + stack_services(drone, telemetry is not None and telemetry.recorder, mavlink_url is not None,
-                                 ros2 is not None)
-                + ("health-watch",))  # last: restarts a service that runs but no longer reports
+    if site is not None:
+        endpoint, scenario, fleet = site.endpoint, site.scenario, site.fleet
+        services = site.local_services(host)
+        drone = "drone" in services
+        site.check_certs(s for s in services if s != "vehicle")
+        (run.path / "zenoh").mkdir(parents=True, exist_ok=True)
+    else:
+        services = ((("viewer",) if viewer else ())
+                    + stack_services(drone, telemetry is not None and telemetry.recorder, mavlink_url is not None,
+                                     ros2 is not None)
+                    + ("health-watch",))  # last: restarts a service that runs but no longer reports
     mavlink_port = (mavlink_port or free_udp_port()) if drone and mavlink_url is None else None
     deploy = resources.files("skyherd.deploy")
     main_tpl = (deploy / "supervisord.conf.in").read_text()
@@ -109,10 +118,17 @@ def write_config(run: RunDir, scenario: str, port: int, fleet: str, speed: float
             cmd = service_command(name, scenario, endpoint, fleet, speed, mavlink_port, autopilot, extra, telemetry,
                                   estop_latch=str(run.path / "estop.json"), keep_target=str(run.path / "target.json"),
                                   mavlink_url=mavlink_url, ros2=ros2)
+        if site is not None and name != "vehicle":
+            conf = run.path / "zenoh" / f"{name}.json5"
+            conf.write_text(site.router_json5() if name == "router" else site.client_json5(name))
+            cmd += ["--config", str(conf)]
+            if name == "camera" and site.has("drone") and "--pose-from-drone" not in cmd:
+                cmd.append("--pose-from-drone")  # the drone flies on another host: its pose comes over Zenoh
         programs.append(prog_tpl.format(name=name, command=shlex.join(cmd).replace("%", "%%"),
                                         priority=priority * 10, run_dir=run.path))
     run.conf.write_text(main_tpl.format(run_dir=run.path, cwd=Path.cwd(), fleet=fleet, programs="\n".join(programs)))
     info = {"scenario": scenario, "endpoint": endpoint, "fleet": fleet, "speed": speed, "services": list(services),
+            "site": None if site is None else str(site.path), "host": host,
             "extra": extra or {}, "telemetry": telemetry.to_dict() if telemetry is not None else None,
             "viewer": viewer_url,
             "ros2": None if ros2 is None else {"domain_id": ros2.domain_id, "discovery": ros2.discovery},
@@ -126,22 +142,29 @@ def up(scenario: str, run_dir: str = DEFAULT_RUN_DIR, port: int = DEFAULT_PORT, 
        speed: float = 1.0, foreground: bool = False, wait_s: float = 20.0, drone: bool = True,
        autopilot: str = "ardupilot", extra: dict[str, list[str]] | None = None, telemetry=None,
        viewer: list[str] | None = None, viewer_url: str | None = None, say=None, mavlink_url: str | None = None,
-       ros2=None) -> dict:
+       ros2=None, site=None, host: str | None = None) -> dict:
     """Start the stack under supervisord; returns the process table once all are RUNNING and
-    the router listens. ``say(line)``, if given, hears how the start-up goes meanwhile."""
+    the router listens. ``say(line)``, if given, hears how the start-up goes meanwhile.
+    ``site`` and ``host``: only that host's services of a site (the router's port is checked only
+    where the router runs)."""
     from skyherd.sim.scenario import load
 
+    address = "127.0.0.1"
+    if site is not None:
+        scenario, port = site.scenario, site.port
+        address = site.router_host.address
     load(scenario)  # a bad scenario fails here, with its message, not in five log files
     run = RunDir(Path(run_dir).resolve())
     pid = run.supervisord_pid()
     if pid is not None:
         raise StackError(f"a stack is already up in {run.path} (supervisord pid {pid}); `skyherd down` first")
-    if not _port_free(port):
-        raise StackError(f"tcp port {port} on 127.0.0.1 is already in use (another stack?); pass --port")
+    router_here = site is None or "router" in site.host(host).services
+    if router_here and not _port_free(port, address):
+        raise StackError(f"tcp port {port} on {address} is already in use (another stack?); pass --port")
     run.path.mkdir(parents=True, exist_ok=True)
     (run.path / "target.json").unlink(missing_ok=True)  # kept across controller restarts, not across stacks
     write_config(run, scenario, port, fleet, speed, drone, autopilot, extra=extra, telemetry=telemetry, viewer=viewer,
-                 viewer_url=viewer_url, mavlink_url=mavlink_url, ros2=ros2)
+                 viewer_url=viewer_url, mavlink_url=mavlink_url, ros2=ros2, site=site, host=host)
     cmd = [sys.executable, "-m", "supervisor.supervisord", "-c", str(run.conf)]
     if foreground:
         os.execv(sys.executable, cmd + ["-n"])  # Ctrl-C stops supervisord and, with it, every service
@@ -149,28 +172,29 @@ def up(scenario: str, run_dir: str = DEFAULT_RUN_DIR, port: int = DEFAULT_PORT, 
     try:
         started = time.monotonic()
         procs = wait_running(run, wait_s, say)
-        wait_listening(port, max(wait_s - (time.monotonic() - started), 1.0), run)
-        if say is not None:
-            say(f"router listening on 127.0.0.1:{port}")
+        if router_here:
+            wait_listening(port, max(wait_s - (time.monotonic() - started), 1.0), run, address)
+            if say is not None:
+                say(f"router listening on {address}:{port}")
         return procs
     except StackError:
         down(str(run.path))  # do not leave a half-started stack behind
         raise
 
 
-def _port_free(port: int) -> bool:
+def _port_free(port: int, address: str = "127.0.0.1") -> bool:
     import socket
 
     with socket.socket() as s:
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
-            s.bind(("127.0.0.1", port))
+            s.bind((address, port))
         except OSError:
             return False
     return True
 
 
-def wait_listening(port: int, wait_s: float, run: RunDir) -> None:
+def wait_listening(port: int, wait_s: float, run: RunDir, address: str = "127.0.0.1") -> None:
     """Until the router takes connections: RUNNING only means the process has started, and a
     client opened straight after (``up`` returning) must not find nobody there."""
     import socket
@@ -178,11 +202,11 @@ def wait_listening(port: int, wait_s: float, run: RunDir) -> None:
     end = time.monotonic() + wait_s
     while True:
         try:
-            with socket.create_connection(("127.0.0.1", port), timeout=1.0):
+            with socket.create_connection((address, port), timeout=1.0):
                 return
         except OSError:
             if time.monotonic() > end:
-                raise StackError(f"the router is running but not listening on 127.0.0.1:{port} after "
+                raise StackError(f"the router is running but not listening on {address}:{port} after "
                                  f"{wait_s:.0f} s; logs in {run.path / 'logs'}") from None
             time.sleep(0.1)
 
@@ -254,7 +278,12 @@ def status(run_dir: str = DEFAULT_RUN_DIR, listen_s: float = 1.5) -> tuple[bool,
         raise StackError(f"no stack is up in {run.path} (`skyherd up` starts one)")
     info = json.loads(run.stack.read_text())
     procs = {p["name"]: p for p in processes(run)}
-    alive, health = _zenoh_health(info["endpoint"], info["fleet"], listen_s)
+    conf = None
+    if info.get("site"):  # a host of a site: look through its router, over TLS
+        from skyherd.deploy.site import load as load_site
+
+        conf = _site_conf(load_site(info["site"]), None)
+    alive, health = _zenoh_health(info["endpoint"], info["fleet"], listen_s, conf)
     rows = []
     for name in info["services"]:
         p = procs.get(name, {})
@@ -274,7 +303,47 @@ def status(run_dir: str = DEFAULT_RUN_DIR, listen_s: float = 1.5) -> tuple[bool,
     return ok, rows
 
 
-def _zenoh_health(endpoint: str, fleet: str, listen_s: float):
+def _site_identity(site, identity: str | None) -> str:
+    """The certificate a status look uses: the one asked for, else the site's first operator
+    whose files are here, else this host's health-watch (health only, no liveliness)."""
+    if identity:
+        site.check_certs([identity])
+        return identity
+    for name in (*site.operators, "health-watch"):
+        if (site.certs / f"{name}.pem").is_file() and (site.certs / f"{name}.key").is_file():
+            return name
+    site.check_certs([site.operators[0] if site.operators else "operator"])  # says what is missing
+    return "operator"
+
+
+def _site_conf(site, identity: str | None):
+    import zenoh
+
+    return zenoh.Config.from_json5(site.client_json5(_site_identity(site, identity)))
+
+
+def site_status(site, identity: str | None = None, listen_s: float = 1.5) -> tuple[bool, list[dict]]:
+    """Every host's services of a site as the router sees them (liveliness and health; process
+    states are each host's own: `skyherd status` there)."""
+    alive, health = _zenoh_health(site.endpoint, site.fleet, listen_s, _site_conf(site, identity))
+    rows = []
+    for host in site.hosts.values():
+        for name in site.local_services(host.name):
+            if name == "health-watch":  # one per host, all on one key: each host's own `skyherd status` shows it
+                continue
+            h = health.get(name)
+            rows.append({
+                "service": name, "host": host.name, "state": host.name, "pid": None, "uptime_s": None,
+                "alive": None if name in ZENOH_LESS else name in alive,
+                "health": h.state if h else (None if name in ZENOH_LESS else "silent"),
+                "detail": h.detail if h else "", "rates": dict(h.rates) if h else {},
+                "counters": dict(h.counters) if h else {},
+            })
+    ok = all(r["alive"] is not False and r["health"] != "silent" for r in rows)
+    return ok, rows
+
+
+def _zenoh_health(endpoint: str, fleet: str, listen_s: float, conf=None):
     """Liveliness tokens present now, and the latest health report of each service."""
     import zenoh
 
@@ -295,7 +364,7 @@ def _zenoh_health(endpoint: str, fleet: str, listen_s: float):
             pass
 
     try:
-        session = zenoh.open(client_config(endpoint))
+        session = zenoh.open(conf if conf is not None else client_config(endpoint))
     except zenoh.ZError:
         return set(), {}
     try:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 # Scripts the ROS 2 tests run under the ROS 2 interpreter (rclpy at import): not test modules.
-collect_ignore = ["ros2_nodes"]
+collect_ignore = ["ros2_nodes", "site_nodes"]
 
 
 @pytest.fixture

@@ -1,0 +1,186 @@
+"""Issue 12: a site over several hosts -- three network namespaces made here (veth pairs on a
+bridge in a fourth), only addresses inside them, real mutual TLS with certificates minted here,
+each host's services started by `skyherd up --site SITE --host NAME` under its own supervisord.
+The fleet converges through the router; a partitioned robots host stops its robots and
+reconverges when healed; a killed router comes back and every service reconnects by itself."""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from skyherd.deploy import certs
+
+HOSTS = ("ground", "companion", "robots")
+PLACE = {"ground": ["router", "controller"], "companion": ["vehicle", "drone", "camera"], "robots": ["bridge", "fleet"]}
+
+
+def _sh(*cmd: str, check: bool = True) -> subprocess.CompletedProcess:
+    return subprocess.run(cmd, capture_output=True, text=True, check=check)
+
+
+class Net:
+    """Namespaces ``<tag>-<host>`` on a bridge in ``<tag>-sw``, host i at 10.<n>.0.<i+1>/24."""
+
+    def __init__(self):
+        self.tag = f"sk{secrets.token_hex(3)}"
+        self.subnet = f"10.{200 + secrets.randbelow(50)}.0"
+        self.ns = {h: f"{self.tag}-{h}" for h in HOSTS}
+        self.address = {h: f"{self.subnet}.{i + 1}" for i, h in enumerate(HOSTS)}
+        self.made: list[str] = []
+
+    def up(self) -> None:
+        sw = f"{self.tag}-sw"
+        for ns in (sw, *self.ns.values()):
+            _sh("ip", "netns", "add", ns)
+            self.made.append(ns)
+            _sh("ip", "-n", ns, "link", "set", "lo", "up")
+        _sh("ip", "-n", sw, "link", "add", "br0", "type", "bridge")
+        _sh("ip", "-n", sw, "link", "set", "br0", "up")
+        for i, h in enumerate(HOSTS):
+            a, b = f"{self.tag}h{i}", f"{self.tag}s{i}"
+            _sh("ip", "link", "add", a, "netns", self.ns[h], "type", "veth", "peer", "name", b, "netns", sw)
+            _sh("ip", "-n", self.ns[h], "addr", "add", f"{self.address[h]}/24", "dev", a)
+            _sh("ip", "-n", self.ns[h], "link", "set", a, "up")
+            _sh("ip", "-n", sw, "link", "set", b, "master", "br0")
+            _sh("ip", "-n", sw, "link", "set", b, "up")
+
+    def link(self, host: str, up: bool) -> None:
+        i = HOSTS.index(host)
+        _sh("ip", "-n", self.ns[host], "link", "set", f"{self.tag}h{i}", "up" if up else "down")
+
+    def run(self, host: str, *cmd: str, **kw):
+        return subprocess.run(["ip", "netns", "exec", self.ns[host], *cmd], capture_output=True, text=True, **kw)
+
+    def popen(self, host: str, *cmd: str):
+        return subprocess.Popen(["ip", "netns", "exec", self.ns[host], *cmd], stdout=subprocess.PIPE,
+                                stderr=subprocess.DEVNULL, stdin=subprocess.PIPE, text=True)
+
+    def down(self) -> None:
+        for ns in self.made:
+            _sh("ip", "netns", "del", ns, check=False)
+
+
+def _can_make_namespaces() -> str | None:
+    if os.geteuid() != 0:
+        return "network namespaces need root"
+    probe = f"skprobe{secrets.token_hex(3)}"
+    r = _sh("ip", "netns", "add", probe, check=False)
+    if r.returncode:
+        return f"`ip netns add` failed: {r.stderr.strip()}"
+    _sh("ip", "netns", "del", probe, check=False)
+    return None
+
+
+class Watch:
+    """tests/site_nodes/watch.py inside the ground namespace: the latest line it printed."""
+
+    def __init__(self, net: Net, site: Path):
+        self.proc = net.popen("ground", sys.executable, str(Path(__file__).parent / "site_nodes" / "watch.py"),
+                              str(site), "--seconds", "600")
+        self.last: dict = {}
+        self.lines: list[dict] = []
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            try:
+                self.last = json.loads(line)
+                self.lines.append(self.last)
+            except ValueError:
+                pass
+
+    def until(self, pred, timeout: float, what: str) -> dict:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if self.last and pred(self.last):
+                return self.last
+            time.sleep(0.2)
+        raise AssertionError(f"{what}: not within {timeout:.0f} s; last {self.last}")
+
+    def close(self) -> None:
+        self.proc.kill()
+        self.proc.wait(timeout=10)
+
+
+@pytest.fixture
+def site(tmp_path):
+    why = _can_make_namespaces()
+    if why:
+        pytest.skip(why)
+    net = Net()
+    try:
+        net.up()
+        certs.init(tmp_path / "tls", fleet="site", hosts=[net.address["ground"]])
+        hosts = "\n".join(f'[hosts.{h}]\naddress = "{net.address[h]}"\nservices = {json.dumps(PLACE[h])}\n'
+                          for h in HOSTS)
+        path = tmp_path / "site.toml"
+        path.write_text(f'fleet = "site"\nscenario = "fig5"\ncerts = "tls"\nport = 7447\n{hosts}')
+        for h in HOSTS:
+            r = net.run(h, sys.executable, "-m", "skyherd.services.cli", "up", "--site", str(path), "--host", h,
+                        "--run-dir", str(tmp_path / f"run-{h}"), "--speed", "2", timeout=120)
+            assert r.returncode == 0, (h, r.stdout, r.stderr)
+        yield net, path, tmp_path
+    finally:
+        for h in HOSTS:
+            if (tmp_path / f"run-{h}" / "supervisord.pid").exists():
+                net.run(h, sys.executable, "-m", "skyherd.services.cli", "down", "--run-dir",
+                        str(tmp_path / f"run-{h}"), timeout=60)
+        net.down()
+
+
+def test_three_hosts_converge_over_mtls_survive_a_partition_and_a_router_restart(site):
+    net, path, tmp = site
+    w = Watch(net, path)
+    try:
+        tol = 0.1
+        w.until(lambda o: o["error"] is not None and o["error"] < tol and {"bridge", "camera", "controller", "drone",
+                                                                          "fleet"} <= set(o["services"]),
+                timeout=150, what="fig5 converges across three hosts")
+        status = net.run("ground", sys.executable, "-m", "skyherd.services.cli", "status", "--site", str(path),
+                         "--json", timeout=60)
+        rows = json.loads(status.stdout)["services"]
+        assert status.returncode == 0, rows
+        assert {r["service"]: r["host"] for r in rows if r["service"] != "vehicle"} == {
+            "router": "ground", "controller": "ground", "drone": "companion", "camera": "companion",
+            "bridge": "robots", "fleet": "robots"}
+        # The robots' host loses the network: no command reaches a robot, and each stops on its
+        # own timeout (0.15 s; the bridge's watchdog, 0.2 s, zeroes them too); healed, they move
+        # again and the formation is held.
+        stops = w.last["watchdog_stops"] or 0
+        lapses = w.last["firmware_stops"] or 0
+        net.link("robots", False)
+        time.sleep(1.0)
+        cut = w.last
+        time.sleep(2.0)
+        assert w.last["truths"] == cut["truths"] and w.last["acks"] == cut["acks"]  # really cut off
+        net.link("robots", True)
+        w.until(lambda o: (o["watchdog_stops"] or 0) > stops and (o["firmware_stops"] or 0) > lapses
+                and "bridge" in o["fresh"] and o["acks"] > cut["acks"]
+                and o["error"] < tol,
+                timeout=60, what="the bridge stopped the robots while cut off, and the formation is back")
+        # The router is killed and comes back: every service reconnects by itself, and frames,
+        # commands and the truth flow again (counted after the restart, not remembered).
+        ctl = [sys.executable, "-m", "supervisor.supervisorctl", "-c", str(tmp / "run-ground" / "supervisord.conf")]
+        assert net.run("ground", *ctl, "stop", "router", timeout=60).returncode == 0
+        time.sleep(2.0)
+        gone = w.last
+        assert net.run("ground", *ctl, "start", "router", timeout=60).returncode == 0
+        every = {"bridge", "camera", "controller", "drone", "fleet"}
+        w.until(lambda o: every <= set(o["fresh"]) and o["truths"] > gone["truths"] + 20
+                and o["acks"] > gone["acks"] + 20 and o["error"] < tol,
+                timeout=90, what="every service back through the restarted router")
+        for h in HOSTS:
+            logs = tmp / f"run-{h}" / "logs"
+            for f in logs.glob("*.log"):
+                assert "Traceback" not in f.read_text(errors="replace"), f
+    finally:
+        w.close()
