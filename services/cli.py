@@ -465,6 +465,20 @@ def _cmd_watch(args: argparse.Namespace) -> int:
 
     run = RunDir(Path(args.run_dir).resolve())
     info = json.loads(run.stack.read_text()) if run.stack.is_file() and run.supervisord_pid() else {}
+    conf = None
+    site_file = args.site or info.get("site")
+    if site_file:  # through the site's router, with an operator's certificate
+        from skyherd.deploy.site import SiteError, load as load_site
+
+        from .supervisor import _site_conf
+
+        try:
+            site = load_site(site_file)
+            conf = _site_conf(site, args.identity)
+        except SiteError as exc:
+            print(f"skyherd: {exc}", file=sys.stderr)
+            return 2
+        info = {**info, "endpoint": site.endpoint, "fleet": site.fleet, "scenario": site.scenario}
     if not info and args.run_dir != DEFAULT_RUN_DIR and not args.connect:
         print(f"skyherd: no stack is up in {run.path} (--connect ENDPOINT watches one started elsewhere)",
               file=sys.stderr)
@@ -483,7 +497,7 @@ def _cmd_watch(args: argparse.Namespace) -> int:
     import zenoh
 
     try:
-        rt, mon = observe(endpoint, fleet, shape, connect_wait_s=3.0)
+        rt, mon = observe(endpoint, fleet, shape, connect_wait_s=3.0, conf=conf)
     except zenoh.ZError as exc:
         why = str(exc).split(" at /", 1)[0].rstrip(". ")  # zenoh appends its own source path
         print(f"skyherd: no router answers at {endpoint} ({why}); is a stack up? (--connect ENDPOINT)", file=sys.stderr)
@@ -801,6 +815,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--target", default=None, metavar="FILE.json", help="...or this target file")
     p.add_argument("--duration", type=float, default=10.0, metavar="S", help="seconds to watch (default 10)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--site", metavar="SITE.toml", help="a site's stack, through its router over mutual TLS")
+    p.add_argument("--as", dest="identity", default=None, metavar="NAME",
+                   help="with --site: the certificate to watch with (default: the site's first operator)")
     stack_args(p, scenario=False)
     p.set_defaults(func=_cmd_watch)
 

@@ -142,21 +142,13 @@ def test_three_hosts_converge_over_mtls_survive_a_partition_and_a_router_restart
     w = Watch(net, path)
     try:
         tol = 0.1
-        w.until(lambda o: o["error"] is not None and o["error"] < tol and {"bridge", "camera", "controller", "drone",
-                                                                          "fleet"} <= set(o["services"]),
-                timeout=150, what="fig5 converges across three hosts")
-        status = net.run("ground", sys.executable, "-m", "skyherd.services.cli", "status", "--site", str(path),
-                         "--json", timeout=60)
-        rows = json.loads(status.stdout)["services"]
-        assert status.returncode == 0, rows
-        assert {r["service"]: r["host"] for r in rows if r["service"] != "vehicle"} == {
-            "router": "ground", "controller": "ground", "drone": "companion", "camera": "companion",
-            "bridge": "robots", "fleet": "robots"}
-        # The robots' host loses the network: no command reaches a robot, and each stops on its
-        # own timeout (0.15 s; the bridge's watchdog, 0.2 s, zeroes them too); healed, they move
-        # again and the formation is held.
-        stops = w.last["watchdog_stops"] or 0
-        lapses = w.last["firmware_stops"] or 0
+        every = {"bridge", "camera", "controller", "drone", "fleet"}
+        w.until(lambda o: (o["speed"] or 0) > 0.05 and every <= set(o["fresh"]), timeout=150,
+                what="the robots driven across three hosts")
+        # The robots' host loses the network while they drive: no command reaches a robot, and
+        # each stops on its own timeout (0.15 s; the bridge's watchdog, 0.2 s, zeroes them too);
+        # healed, they move again and the formation is reached.
+        stops, lapses = w.last["watchdog_stops"] or 0, w.last["firmware_stops"] or 0
         net.link("robots", False)
         time.sleep(1.0)
         cut = w.last
@@ -164,9 +156,22 @@ def test_three_hosts_converge_over_mtls_survive_a_partition_and_a_router_restart
         assert w.last["truths"] == cut["truths"] and w.last["acks"] == cut["acks"]  # really cut off
         net.link("robots", True)
         w.until(lambda o: (o["watchdog_stops"] or 0) > stops and (o["firmware_stops"] or 0) > lapses
-                and "bridge" in o["fresh"] and o["acks"] > cut["acks"]
-                and o["error"] < tol,
-                timeout=60, what="the bridge stopped the robots while cut off, and the formation is back")
+                and "bridge" in o["fresh"] and o["acks"] > cut["acks"], timeout=60,
+                what="every moving robot stopped while cut off, and commands flow again")
+        w.until(lambda o: o["error"] is not None and o["error"] < tol, timeout=120,
+                what="fig5 converges across three hosts")
+        status = net.run("ground", sys.executable, "-m", "skyherd.services.cli", "status", "--site", str(path),
+                         "--json", timeout=60)
+        rows = json.loads(status.stdout)["services"]
+        assert status.returncode == 0, rows
+        assert {r["service"]: r["host"] for r in rows if r["service"] != "vehicle"} == {
+            "router": "ground", "controller": "ground", "drone": "companion", "camera": "companion",
+            "bridge": "robots", "fleet": "robots"}
+        watch = net.run("ground", sys.executable, "-m", "skyherd.services.cli", "watch", "--site", str(path),
+                        "--duration", "3", "--json", timeout=60)
+        report = json.loads(watch.stdout)
+        assert watch.returncode == 0 and report["formation_error_m"] < tol, (watch.stdout, watch.stderr)
+        assert {"bridge", "camera", "controller", "drone", "fleet", "router"} <= set(report["services"])
         # The router is killed and comes back: every service reconnects by itself, and frames,
         # commands and the truth flow again (counted after the restart, not remembered).
         ctl = [sys.executable, "-m", "supervisor.supervisorctl", "-c", str(tmp / "run-ground" / "supervisord.conf")]
@@ -174,7 +179,6 @@ def test_three_hosts_converge_over_mtls_survive_a_partition_and_a_router_restart
         time.sleep(2.0)
         gone = w.last
         assert net.run("ground", *ctl, "start", "router", timeout=60).returncode == 0
-        every = {"bridge", "camera", "controller", "drone", "fleet"}
         w.until(lambda o: every <= set(o["fresh"]) and o["truths"] > gone["truths"] + 20
                 and o["acks"] > gone["acks"] + 20 and o["error"] < tol,
                 timeout=90, what="every service back through the restarted router")
