@@ -217,6 +217,14 @@ def _cmd_bench(args: argparse.Namespace) -> int:
                  "vs cv2.estimateAffinePartial2D(LMEDS)")
         cols = [("robots", "d"), ("tick_us", ".1f"), ("cv2_us", ".1f"), ("ratio", ".2f"), ("filter_us", ".1f"),
                 ("paper_tick_us", ".1f"), ("paper_ratio", ".2f"), ("pairs_in_range", "d"), ("gate_us", ".1f")]
+    elif args.what == "hosts":
+        from .bench_hosts import bench_hosts, format_table
+
+        result = bench_hosts(progress=not args.json)
+        print(json.dumps(result) if args.json else
+              "frame -> command accepted by the bridge, fig5, three network-namespace hosts over mutual TLS vs one "
+              "host on loopback TCP (same run)\n" + format_table(result))
+        return 0
     elif args.what == "latency":
         from .bench_latency import bench_latency
 
@@ -647,12 +655,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="benchmarks")
     p.add_argument("what", choices=["controller", "latency", "codec", "vision", "telemetry", "formation", "scale", "ros2",
-                                    "robustness"],
+                                    "robustness", "hosts"],
                    help="controller: one tick vs OpenCV's estimator; latency: end to end through the processes vs "
                         "raw Zenoh; codec: the wire encoding; vision: marker detection vs the bare ArUco detector; "
                         "telemetry: the control processes' CPU with Rerun telemetry on vs off; formation: the "
                         "crowded/crossing suite, one row per case x method; scale: 100-3000 robots headless, end "
-                        "to end; robustness: a live stack under bad input, kills and freezes")
+                        "to end; robustness: a live stack under bad input, kills and freezes; hosts: frame -> "
+                        "bridge across three network-namespace hosts over mutual TLS vs loopback TCP (root)")
     p.add_argument("--json", action="store_true", help="print a JSON list of rows")
     g = p.add_argument_group("formation suite")
     g.add_argument("--cases", help="comma-separated cases (default: all)")

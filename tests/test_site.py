@@ -7,9 +7,6 @@ reconverges when healed; a killed router comes back and every service reconnects
 from __future__ import annotations
 
 import json
-import os
-import secrets
-import subprocess
 import sys
 import threading
 import time
@@ -18,66 +15,9 @@ from pathlib import Path
 import pytest
 
 from skyherd.deploy import certs
+from skyherd.deploy.netns import HOSTS, Net, can_make_namespaces
 
-HOSTS = ("ground", "companion", "robots")
 PLACE = {"ground": ["router", "controller"], "companion": ["vehicle", "drone", "camera"], "robots": ["bridge", "fleet"]}
-
-
-def _sh(*cmd: str, check: bool = True) -> subprocess.CompletedProcess:
-    return subprocess.run(cmd, capture_output=True, text=True, check=check)
-
-
-class Net:
-    """Namespaces ``<tag>-<host>`` on a bridge in ``<tag>-sw``, host i at 10.<n>.0.<i+1>/24."""
-
-    def __init__(self):
-        self.tag = f"sk{secrets.token_hex(3)}"
-        self.subnet = f"10.{200 + secrets.randbelow(50)}.0"
-        self.ns = {h: f"{self.tag}-{h}" for h in HOSTS}
-        self.address = {h: f"{self.subnet}.{i + 1}" for i, h in enumerate(HOSTS)}
-        self.made: list[str] = []
-
-    def up(self) -> None:
-        sw = f"{self.tag}-sw"
-        for ns in (sw, *self.ns.values()):
-            _sh("ip", "netns", "add", ns)
-            self.made.append(ns)
-            _sh("ip", "-n", ns, "link", "set", "lo", "up")
-        _sh("ip", "-n", sw, "link", "add", "br0", "type", "bridge")
-        _sh("ip", "-n", sw, "link", "set", "br0", "up")
-        for i, h in enumerate(HOSTS):
-            a, b = f"{self.tag}h{i}", f"{self.tag}s{i}"
-            _sh("ip", "link", "add", a, "netns", self.ns[h], "type", "veth", "peer", "name", b, "netns", sw)
-            _sh("ip", "-n", self.ns[h], "addr", "add", f"{self.address[h]}/24", "dev", a)
-            _sh("ip", "-n", self.ns[h], "link", "set", a, "up")
-            _sh("ip", "-n", sw, "link", "set", b, "master", "br0")
-            _sh("ip", "-n", sw, "link", "set", b, "up")
-
-    def link(self, host: str, up: bool) -> None:
-        i = HOSTS.index(host)
-        _sh("ip", "-n", self.ns[host], "link", "set", f"{self.tag}h{i}", "up" if up else "down")
-
-    def run(self, host: str, *cmd: str, **kw):
-        return subprocess.run(["ip", "netns", "exec", self.ns[host], *cmd], capture_output=True, text=True, **kw)
-
-    def popen(self, host: str, *cmd: str):
-        return subprocess.Popen(["ip", "netns", "exec", self.ns[host], *cmd], stdout=subprocess.PIPE,
-                                stderr=subprocess.DEVNULL, stdin=subprocess.PIPE, text=True)
-
-    def down(self) -> None:
-        for ns in self.made:
-            _sh("ip", "netns", "del", ns, check=False)
-
-
-def _can_make_namespaces() -> str | None:
-    if os.geteuid() != 0:
-        return "network namespaces need root"
-    probe = f"skprobe{secrets.token_hex(3)}"
-    r = _sh("ip", "netns", "add", probe, check=False)
-    if r.returncode:
-        return f"`ip netns add` failed: {r.stderr.strip()}"
-    _sh("ip", "netns", "del", probe, check=False)
-    return None
 
 
 class Watch:
@@ -113,7 +53,7 @@ class Watch:
 
 @pytest.fixture
 def site(tmp_path):
-    why = _can_make_namespaces()
+    why = can_make_namespaces()
     if why:
         pytest.skip(why)
     net = Net()
