@@ -38,7 +38,8 @@ def test_the_documented_tls_router_listens_on_tls_only_and_wants_a_certificate_f
     """Issue 12, S1: `skyherd router --config deploy/zenoh-router.json5`, as deploy/README says,
     listened on plain tcp/127.0.0.1:7447 (the default --listen replaced the file's TLS endpoint):
     TLS clients could not connect, and any local client without a certificate could. Real
-    certificates, minted by `skyherd certs`, and a real router process."""
+    certificates, minted by `skyherd certs`, and a real router process; no certificate, another CA's
+    and an expired one are refused."""
     import os
     import subprocess
     import sys
@@ -51,6 +52,10 @@ def test_the_documented_tls_router_listens_on_tls_only_and_wants_a_certificate_f
     good, other = tmp_path / "certs", tmp_path / "other"
     certs.init(good)  # fleet "default": the common names the shipped ACL lists
     certs.init(other)  # a CA the router does not trust
+    import datetime as dt
+
+    long_ago = dt.datetime.now(dt.timezone.utc) - dt.timedelta(days=3)
+    certs.add(good, "stale", now=long_ago, days=1)  # this CA's, expired two days ago
     port = free_port()
     cfg = _router_config_with(tmp_path, good, port)
     proc = subprocess.Popen([sys.executable, "-m", "skyherd.services.cli", "router", "--config", str(cfg),
@@ -86,6 +91,7 @@ def test_the_documented_tls_router_listens_on_tls_only_and_wants_a_certificate_f
             "no certificate": tls_client_config(endpoint, good / "ca.pem"),
             "another CA's certificate": tls_client_config(endpoint, good / "ca.pem", other / "camera.pem",
                                                           other / "camera.key"),
+            "an expired certificate": tls_client_config(endpoint, good / "ca.pem", good / "stale.pem", good / "stale.key"),
         }
         for why, conf in refused.items():
             with pytest.raises(zenoh.ZError):

@@ -2,7 +2,8 @@
 bridge in a fourth), only addresses inside them, real mutual TLS with certificates minted here,
 each host's services started by `skyherd up --site SITE --host NAME` under its own supervisord.
 The fleet converges through the router; a partitioned robots host stops its robots and
-reconverges when healed; a killed router comes back and every service reconnects by itself."""
+reconverges when healed; a partitioned drone host leaves the robots held until it is back; a
+killed router comes back and every service reconnects by itself."""
 
 from __future__ import annotations
 
@@ -112,6 +113,18 @@ def test_three_hosts_converge_over_mtls_survive_a_partition_and_a_router_restart
         report = json.loads(watch.stdout)
         assert watch.returncode == 0 and report["formation_error_m"] < tol, (watch.stdout, watch.stderr)
         assert {"bridge", "camera", "controller", "drone", "fleet", "router"} <= set(report["services"])
+        # The drone's host (camera, drone adapter, its vehicle) is cut off: no frame, no batch, and the
+        # bridge's watchdog holds every robot; healed, frames and commands resume.
+        stops = w.last["watchdog_stops"] or 0
+        net.link("companion", False)
+        time.sleep(1.0)
+        cut = w.last
+        time.sleep(2.0)
+        assert w.last["acks"] == cut["acks"] and (w.last["speed"] or 0) == 0  # no batch accepted, robots held
+        assert w.last["truths"] > cut["truths"]  # the robots' host still reports: only the camera is gone
+        net.link("companion", True)
+        w.until(lambda o: (o["watchdog_stops"] or 0) > stops and o["acks"] > cut["acks"] + 20 and o["error"] < tol,
+                timeout=60, what="the camera back: commands resume")
         # The router is killed and comes back: every service reconnects by itself, and frames,
         # commands and the truth flow again (counted after the restart, not remembered).
         ctl = [sys.executable, "-m", "supervisor.supervisorctl", "-c", str(tmp / "run-ground" / "supervisord.conf")]
