@@ -1,2 +1,4 @@
-"""Deployment files shipped with the package: the supervisord template, the Zenoh router
-configuration for real hosts, and systemd units."""
+"""Deployment: what starts, watches and stops a stack (launcher, supervisor, monitor,
+stack_run), what spans several hosts (site files, certificates, the router's ACL, namespace
+hosts for tests), and the files shipped for it: the supervisord templates, the Zenoh router
+configuration for real hosts, systemd units."""

@@ -141,7 +141,7 @@ def _format_summary(s: dict) -> str:
 def _cmd_bench_formation(args: argparse.Namespace) -> int:
     from skyherd.sim import suite
 
-    from .bench_formation import bench_formation, format_rows, format_summary, summarise
+    from skyherd.bench.formation import bench_formation, format_rows, format_summary, summarise
 
     def pick(value, allowed, what):
         chosen = tuple(allowed) if value is None else tuple(x.strip() for x in value.split(","))
@@ -174,7 +174,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "formation":
         return _cmd_bench_formation(args)
     if args.what == "scale":
-        from .bench_scale import bench_scale
+        from skyherd.bench.scale import bench_scale
 
         methods = [m.strip() for m in (args.methods or "cbf").split(",")]
         bad = [m for m in methods if m not in ("cbf", "gyroscopic")]
@@ -188,7 +188,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         for r in rows:
             r.setdefault("growth", None)
     elif args.what == "robustness":
-        from .bench_robustness import bench_robustness
+        from skyherd.bench.robustness import bench_robustness
 
         rows = bench_robustness(progress=not args.json)
         title = ("a live stack (fig5, 3x, under the supervisor) under every kind of bad input, then a kill and a freeze "
@@ -201,7 +201,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             for c, _ in cols:
                 r.setdefault(c, None)
     elif args.what == "ros2":
-        from .bench_ros2 import bench_ros2
+        from skyherd.bench.ros2 import bench_ros2
 
         rows = bench_ros2(progress=not args.json and sys.stderr.isatty())
         title = ("the ROS 2 hop: bridge -> Zenoh -> ros2 adapter -> DDS -> rclpy callback, against the same commands "
@@ -210,7 +210,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         cols = [("robots", "d"), ("commands", "d"), ("lost", "d"), ("zenoh_p50_ms", ".3f"), ("ros_p50_ms", ".3f"),
                 ("added_p50_ms", ".3f"), ("added_p99_ms", ".3f"), ("floor_p50_ms", ".3f"), ("over_floor_p50_ms", ".3f")]
     elif args.what == "controller":
-        from .bench import bench_controller
+        from skyherd.bench.controller import bench_controller
 
         rows = bench_controller()
         title = ("one controller tick (fit + goals + control + safety filter; paper_: the gyroscopic term instead) "
@@ -218,7 +218,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         cols = [("robots", "d"), ("tick_us", ".1f"), ("cv2_us", ".1f"), ("ratio", ".2f"), ("filter_us", ".1f"),
                 ("paper_tick_us", ".1f"), ("paper_ratio", ".2f"), ("pairs_in_range", "d"), ("gate_us", ".1f")]
     elif args.what == "hosts":
-        from .bench_hosts import bench_hosts, format_table
+        from skyherd.bench.hosts import bench_hosts, format_table
 
         result = bench_hosts(progress=not args.json)
         print(json.dumps(result) if args.json else
@@ -226,7 +226,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
               "host on loopback TCP (same run)\n" + format_table(result))
         return 0
     elif args.what == "latency":
-        from .bench_latency import bench_latency
+        from skyherd.bench.latency import bench_latency
 
         rows = bench_latency(progress=not args.json and sys.stderr.isatty())
         title = ("frame capture -> command accepted by the bridge, through the processes, vs raw Zenoh over the "
@@ -234,7 +234,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         cols = [("robots", "d"), ("p50_ms", ".3f"), ("p99_ms", ".3f"), ("compute_p50_ms", ".3f"),
                 ("floor_p50_ms", ".3f"), ("ratio", ".2f"), ("frames", "d"), ("dropped", "d")]
     elif args.what == "telemetry":
-        from .bench_telemetry import bench_telemetry
+        from skyherd.bench.telemetry import bench_telemetry
 
         rows = bench_telemetry(progress=not args.json and sys.stderr.isatty())
         title = ("CPU per commanded frame of the control processes (all threads): Rerun telemetry off, on (the "
@@ -242,7 +242,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         cols = [("robots", "d"), ("process", "s"), ("off_us", ".0f"), ("on_us", ".0f"), ("ratio", ".3f"),
                 ("inline_us", ".0f"), ("inline_ratio", ".3f"), ("frames", "d")]
     elif args.what == "vision":
-        from .bench_vision import bench_vision
+        from skyherd.bench.vision import bench_vision
 
         rows = bench_vision(progress=not args.json and sys.stderr.isatty())
         title = ("marker detection per frame on one core: the pipeline (full frame) vs bare "
@@ -250,7 +250,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         cols = [("resolution", "s"), ("robots", "d"), ("ms", ".2f"), ("bare_ms", ".2f"), ("ratio", ".3f"),
                 ("roi_ms", ".2f"), ("roi_fps", ".0f"), ("full_fps", ".0f"), ("roi_full_frames", ".2f"), ("found", ".3f")]
     else:
-        from .bench_latency import bench_codec
+        from skyherd.bench.latency import bench_codec
 
         rows = bench_codec()
         title = "encode + decode of one message, msgspec MessagePack (validating) vs json (stdlib, no validation)"
@@ -295,7 +295,7 @@ def _stack_extra(args: argparse.Namespace) -> dict[str, list[str]]:
 def _ros2_plan(args: argparse.Namespace):
     if args.robots != "ros2":
         return None
-    from .launcher import Ros2Plan
+    from skyherd.deploy.launcher import Ros2Plan
 
     try:
         return Ros2Plan.make()
@@ -324,7 +324,7 @@ def _telemetry_plan(args: argparse.Namespace, save_dir: str | None):
 def _cmd_up(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from . import supervisor
+    from skyherd.deploy import supervisor
 
     site = None
     if args.site or args.host:
@@ -403,7 +403,7 @@ def _format_status(rows: list[dict]) -> str:
 
 
 def _cmd_status(args: argparse.Namespace) -> int:
-    from . import supervisor
+    from skyherd.deploy import supervisor
 
     if args.site:
         from skyherd.deploy.site import SiteError, load as load_site
@@ -421,7 +421,7 @@ def _cmd_status(args: argparse.Namespace) -> int:
 
 
 def _cmd_down(args: argparse.Namespace) -> int:
-    from . import supervisor
+    from skyherd.deploy import supervisor
 
     pids = supervisor.down(args.run_dir)
     print(f"skyherd: stopped {len(pids)} service(s)" if pids else "skyherd: nothing was running", file=sys.stderr)
@@ -439,7 +439,7 @@ def _cmd_down(args: argparse.Namespace) -> int:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from .stack_run import run_stack
+    from skyherd.deploy.stack_run import run_stack
 
     from .telemetry import TelemetryPlan
 
@@ -466,10 +466,10 @@ def _cmd_watch(args: argparse.Namespace) -> int:
 
     from skyherd.sim.scenario import World, load
 
-    from .monitor import observe
+    from skyherd.deploy.monitor import observe
     from .runtime import DEFAULT_ROUTER
-    from .stack_run import Progress
-    from .supervisor import DEFAULT_RUN_DIR, RunDir
+    from skyherd.deploy.stack_run import Progress
+    from skyherd.deploy.supervisor import DEFAULT_RUN_DIR, RunDir
 
     run = RunDir(Path(args.run_dir).resolve())
     info = json.loads(run.stack.read_text()) if run.stack.is_file() and run.supervisord_pid() else {}
@@ -478,7 +478,7 @@ def _cmd_watch(args: argparse.Namespace) -> int:
     if site_file:  # through the site's router, with an operator's certificate
         from skyherd.deploy.site import SiteError, load as load_site
 
-        from .supervisor import _site_conf
+        from skyherd.deploy.supervisor import _site_conf
 
         try:
             site = load_site(site_file)
@@ -716,7 +716,7 @@ def build_parser() -> argparse.ArgumentParser:
     viewer_page.build_parser(p)
     p.set_defaults(func=lambda a: viewer_page.main(args=a))
 
-    from .supervisor import DEFAULT_PORT, DEFAULT_RUN_DIR
+    from skyherd.deploy.supervisor import DEFAULT_PORT, DEFAULT_RUN_DIR
 
     def stack_args(p, scenario: bool = True) -> None:
         if scenario:
@@ -865,7 +865,7 @@ def _plain_text(parser: argparse.ArgumentParser) -> None:
 def main(argv: list[str] | None = None) -> int:
     from skyherd.sim.scenario import ScenarioError
 
-    from .supervisor import StackError
+    from skyherd.deploy.supervisor import StackError
 
     raw = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(raw)

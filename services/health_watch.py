@@ -72,7 +72,7 @@ def watch(rt: Runtime, run_dir: Path, stop: threading.Event, silent_s: float, gr
     import os
     import signal
 
-    from .supervisor import RunDir, processes
+    from skyherd.deploy.supervisor import RunDir, processes
 
     run = RunDir(run_dir)
     hw = HealthWatch(silent_s, grace_s)

@@ -65,6 +65,23 @@ def add_common_args(parser: argparse.ArgumentParser, scenario: bool = True) -> N
 ROUTER_LIMITS: dict[str, int] = {"transport/unicast/accept_timeout": 1000, "transport/unicast/accept_pending": 1000}
 
 
+def free_port() -> int:
+    """A TCP port on the loopback nobody listens on right now."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def free_udp_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
     """``zenoh.Config`` from the common flags. Multicast scouting is off unless asked for: on one
     machine everything meets at the router, and a lab network stays quiet."""

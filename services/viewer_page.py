@@ -141,7 +141,7 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
 
 
 def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) -> int:
-    from .launcher import free_port
+    from .runtime import free_port
     from .telemetry import rerun_command
 
     args = args or build_parser().parse_args(argv)

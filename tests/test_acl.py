@@ -12,7 +12,7 @@ import zenoh
 
 from skyherd.deploy import acl, certs
 from skyherd.protocol.keys import Keys
-from skyherd.services.launcher import free_port
+from skyherd.deploy.launcher import free_port
 from skyherd.services.runtime import tls_client_config
 
 FLEET = "acl"
@@ -161,8 +161,8 @@ def test_the_live_stack_converges_over_mutual_tls_under_the_default_deny_acl(tmp
     """Every service of the live stack on its own certificate, through a router whose ACL lets
     each do exactly what the table says: if a service needed a key the table forgets, the
     formation would not be reached. An operator watches; nothing is rejected anywhere."""
-    from skyherd.services.launcher import ThreadStack
-    from skyherd.services.monitor import observe
+    from skyherd.deploy.launcher import ThreadStack
+    from skyherd.deploy.monitor import observe
     from skyherd.sim.scenario import load
 
     d = tmp_path / "certs"

@@ -77,7 +77,7 @@ def test_status_and_down_without_a_stack(tmp_path):
     assert proc.returncode == 2 and "no stack is up" in proc.stderr
     proc = run("down", "--run-dir", str(tmp_path))
     assert "nothing was running" in proc.stderr
-    from skyherd.services.launcher import free_port
+    from skyherd.deploy.launcher import free_port
 
     proc = run("watch", "--run-dir", str(tmp_path), "--connect", f"tcp/127.0.0.1:{free_port()}", "--duration", "1",
                check=False)
@@ -88,7 +88,7 @@ def test_status_and_down_without_a_stack(tmp_path):
 
 
 def test_up_status_down_through_the_cli(tmp_path):
-    from skyherd.services.launcher import free_port
+    from skyherd.deploy.launcher import free_port
 
     import threading
 

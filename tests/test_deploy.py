@@ -6,7 +6,7 @@ from importlib import resources
 
 import zenoh
 
-from skyherd.services.launcher import free_port
+from skyherd.deploy.launcher import free_port
 from skyherd.services.runtime import client_config
 
 
@@ -143,7 +143,7 @@ def test_half_open_connections_do_not_lock_new_sessions_out_of_the_router():
     embedded router (`skyherd up`) and the shipped router file both bound it now."""
     import socket
 
-    from skyherd.services.launcher import router_config
+    from skyherd.deploy.launcher import router_config
 
     shipped = zenoh.Config.from_file(str(resources.files("skyherd.deploy") / "zenoh-router.json5"))
     for key in ("transport/unicast/accept_timeout", "transport/unicast/accept_pending"):

@@ -145,7 +145,7 @@ def test_robots_driving_backwards_keep_a_right_heading_from_image_motion():
 
 
 def test_scale_scenarios_load_by_name_and_bench_scale_reports_the_whole_process():
-    from skyherd.services.bench_scale import bench_scale
+    from skyherd.bench.scale import bench_scale
     from skyherd.sim.scale import scale_scenario
 
     sc = load("scale:300")

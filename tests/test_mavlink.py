@@ -15,8 +15,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mav  # noqa: E402
 
 from skyherd.protocol.mavlink_modes import ARDUPILOT_FLAVOUR, FLAVOURS, PX4_FLAVOUR  # noqa: E402
 from skyherd.services.drone import DroneAdapter  # noqa: E402
-from skyherd.services.launcher import ThreadStack, free_udp_port  # noqa: E402
-from skyherd.services.monitor import observe  # noqa: E402
+from skyherd.deploy.launcher import ThreadStack, free_udp_port  # noqa: E402
+from skyherd.deploy.monitor import observe  # noqa: E402
 from skyherd.sim.mavlink_vehicle import SimulatedVehicle, load_signing_key  # noqa: E402
 from skyherd.sim.scenario import World, load  # noqa: E402
 
@@ -339,7 +339,7 @@ def test_a_paused_adapter_says_so_in_its_health():
     """Issue 11: a drone stuck in `paused` (no frames, the robots standing) reported health "ok"."""
     from types import SimpleNamespace
 
-    from skyherd.services.launcher import free_udp_port
+    from skyherd.deploy.launcher import free_udp_port
 
     rt = SimpleNamespace(detail="", degraded=False)
     adapter = DroneAdapter(None, f"udpin:127.0.0.1:{free_udp_port()}", World.from_scenario(load("fig5")).trajectory,
@@ -392,7 +392,7 @@ class TcpFlight(Flight):
 
 
 def free_port() -> int:
-    from skyherd.services.launcher import free_port as tcp_port
+    from skyherd.deploy.launcher import free_port as tcp_port
 
     return tcp_port()
 

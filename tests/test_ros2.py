@@ -24,7 +24,7 @@ import pytest
 from skyherd.protocol.keys import Keys
 from skyherd.protocol.messages import CommandBatch, EStop, FrameHeader, VelocityCommand
 from skyherd.services.bridge import BridgeService
-from skyherd.services.launcher import free_port, router_config
+from skyherd.deploy.launcher import free_port, router_config
 from skyherd.services.ros2_env import INSTALL_HINT, ros2_python
 from skyherd.services.ros2_robots import TopicMap, TopicMapError, load_topic_map
 from skyherd.services.runtime import Runtime, client_config
@@ -116,7 +116,8 @@ def test_topic_map_template_explicit_entries_and_clear_errors(tmp_path):
 
 def test_without_ros2_nothing_imports_rclpy():
     """The main environment never loads ROS 2 unless asked: the CLI, every parser, the launcher."""
-    code = ("import sys; from skyherd.services import cli, launcher, ros2_robots, ros2_fleet; cli.build_parser(); "
+    code = ("import sys; from skyherd.services import cli, ros2_robots, ros2_fleet; from skyherd.deploy import launcher; "
+            "cli.build_parser(); "
             "assert 'rclpy' not in sys.modules, 'rclpy imported'")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
@@ -271,8 +272,8 @@ def test_closed_loop_through_ros2_converges(monkeypatch):
     """``skyherd run fig5 --robots ros2``: the simulated robots are rclpy nodes on their cmd_vel,
     driven by the adapter after the bridge; the stack converges as it does on Zenoh alone."""
     from skyherd.services.cli import _ros2_plan, build_parser
-    from skyherd.services.launcher import ProcessStack
-    from skyherd.services.monitor import observe
+    from skyherd.deploy.launcher import ProcessStack
+    from skyherd.deploy.monitor import observe
     from skyherd.sim.scenario import World, load
 
     env = ros_env()
@@ -299,8 +300,8 @@ def test_closed_loop_through_ros2_converges(monkeypatch):
 def test_supervised_stack_runs_the_ros2_services_under_the_ros2_interpreter(tmp_path):
     """`up --robots ros2`: the fleet and the adapter are programs of their own, under rclpy's
     interpreter, on the stack's domain with discovery on localhost."""
-    from skyherd.services.launcher import Ros2Plan
-    from skyherd.services.supervisor import RunDir, write_config
+    from skyherd.deploy.launcher import Ros2Plan
+    from skyherd.deploy.supervisor import RunDir, write_config
 
     run = RunDir(tmp_path)
     plan = Ros2Plan("/opt/ros-python", 42)

@@ -47,7 +47,7 @@ def test_a_service_started_before_its_router_waits_for_it():
     import zenoh
 
     from skyherd.protocol.keys import Keys
-    from skyherd.services.launcher import free_port, router_config
+    from skyherd.deploy.launcher import free_port, router_config
     from skyherd.services.runtime import Runtime, client_config
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -103,7 +103,7 @@ def test_handler_errors_make_health_degraded_with_the_reason():
 
     from skyherd.protocol.keys import Keys
     from skyherd.protocol.messages import Codec, EStop
-    from skyherd.services.launcher import free_port, router_config
+    from skyherd.deploy.launcher import free_port, router_config
     from skyherd.services.runtime import Runtime
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -164,7 +164,7 @@ def test_ctrl_c_while_a_service_waits_for_its_router_is_a_clean_exit():
     import sys
     import time
 
-    from skyherd.services.launcher import free_port
+    from skyherd.deploy.launcher import free_port
 
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen([sys.executable, "-m", "skyherd.services.cli", "bridge", "--fleet", "ctrlc",
@@ -197,7 +197,7 @@ def test_a_put_on_a_wildcard_key_reaches_no_service():
 
     from skyherd.protocol.keys import Keys
     from skyherd.protocol.messages import Codec, EStop
-    from skyherd.services.launcher import free_port, router_config
+    from skyherd.deploy.launcher import free_port, router_config
     from skyherd.services.runtime import Runtime, client_config
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"

@@ -13,8 +13,8 @@ import pytest
 import zenoh
 
 from skyherd.protocol.messages import Codec, CommandBatch, EStop, FrameHeader
-from skyherd.services.launcher import ThreadStack, free_port
-from skyherd.services.monitor import observe
+from skyherd.deploy.launcher import ThreadStack, free_port
+from skyherd.deploy.monitor import observe
 from skyherd.services.runtime import client_config
 from skyherd.sim.scenario import World, load
 
@@ -129,7 +129,7 @@ def test_garbage_on_every_subscribed_key_is_dropped_and_counted(fig5_stack):
 
 
 def test_supervisor_restarts_a_killed_service_and_down_leaves_nothing(tmp_path):
-    from skyherd.services import supervisor
+    from skyherd.deploy import supervisor
 
     run_dir = str(tmp_path / "run")
     port = free_port()
@@ -203,7 +203,7 @@ def test_up_returns_only_once_the_router_listens(tmp_path):
     import socket
     import threading
 
-    from skyherd.services.supervisor import RunDir, StackError, wait_listening
+    from skyherd.deploy.supervisor import RunDir, StackError, wait_listening
 
     port = free_port()
     with pytest.raises(StackError, match=f"not listening on 127.0.0.1:{port}"):
@@ -281,7 +281,7 @@ def test_the_estop_holds_across_a_bridge_restart(tmp_path):
     restart. The sources holding it are latched in a file the next bridge reads first."""
     from skyherd.protocol.keys import Keys
     from skyherd.services.bridge import BridgeService
-    from skyherd.services.launcher import router_config
+    from skyherd.deploy.launcher import router_config
     from skyherd.services.runtime import Runtime
 
     latch = str(tmp_path / "state" / "estop.json")
@@ -324,7 +324,7 @@ def test_a_target_set_at_run_time_outlives_a_controller_restart(tmp_path):
     from skyherd.protocol.keys import Keys
     from skyherd.protocol.messages import Target
     from skyherd.services.controller import ControllerService, kept_target
-    from skyherd.services.launcher import router_config
+    from skyherd.deploy.launcher import router_config
     from skyherd.services.runtime import Runtime
 
     world = World.from_scenario(load("fig5"))
@@ -360,7 +360,7 @@ def test_a_frozen_service_is_replaced(tmp_path):
     """Issue 11: a SIGSTOPped controller was never restarted (status said alive for ~10 s, then
     NO, forever). The stack's health watcher kills it after 5 s of silence; supervisord restarts
     it; the new one commands again."""
-    from skyherd.services import supervisor
+    from skyherd.deploy import supervisor
 
     run_dir = str(tmp_path / "run")
     port = free_port()
@@ -405,8 +405,8 @@ def test_soak_a_flood_of_bad_input_leaves_memory_logs_and_the_formation_alone(tm
     no handler exception, RSS and logs flat, the formation kept."""
     import zenoh as z
 
-    from skyherd.services import supervisor
-    from skyherd.services.bench_robustness import Watcher, _dir_bytes, _rss_mb, malformed
+    from skyherd.deploy import supervisor
+    from skyherd.bench.robustness import Watcher, _dir_bytes, _rss_mb, malformed
     from skyherd.services.runtime import client_config
 
     run_dir = str(tmp_path / "run")

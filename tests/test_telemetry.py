@@ -16,8 +16,8 @@ import cv2
 import numpy as np
 import pytest
 
-from skyherd.services.launcher import ThreadStack, free_port
-from skyherd.services.monitor import observe
+from skyherd.deploy.launcher import ThreadStack, free_port
+from skyherd.deploy.monitor import observe
 from skyherd.services.telemetry import (TelemetryError, TelemetryPlan, Telemetry, merge_recordings, proxy_url,
                                         rerun_command, viewer_command)
 from skyherd.sim.scenario import load

@@ -8,7 +8,7 @@ import urllib.request
 
 import pytest
 
-from skyherd.services.launcher import free_port
+from skyherd.deploy.launcher import free_port
 from skyherd.services.viewer_page import GUARD, PageServer, offline_page
 
 PAGE = """<!doctype html><html><head>

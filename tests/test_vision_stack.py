@@ -10,8 +10,8 @@ import numpy as np
 import zenoh
 
 from skyherd.protocol.messages import Codec, Image, Target
-from skyherd.services.launcher import ThreadStack
-from skyherd.services.monitor import observe
+from skyherd.deploy.launcher import ThreadStack
+from skyherd.deploy.monitor import observe
 from skyherd.services.runtime import client_config
 from skyherd.services.target import load_target, save_target, target_from_image, target_shape_m
 from skyherd.services.vision import CameraModel
@@ -127,7 +127,7 @@ def test_a_bad_live_target_is_refused_and_the_old_one_kept():
 
 
 def test_snapshot_without_a_stack_says_so(capsys):
-    from skyherd.services.launcher import free_port
+    from skyherd.deploy.launcher import free_port
     from skyherd.services.target import main as target_main
 
     rc = target_main(["snapshot", "--connect", f"tcp/127.0.0.1:{free_port()}", "--timeout", "0.5"])

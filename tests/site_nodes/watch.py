@@ -9,7 +9,7 @@ import time
 import zenoh
 
 from skyherd.deploy.site import load
-from skyherd.services.monitor import observe
+from skyherd.deploy.monitor import observe
 from skyherd.sim.scenario import World, load as load_scenario
 
 p = argparse.ArgumentParser()

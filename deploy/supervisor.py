@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
-from .launcher import ZENOH_LESS, free_udp_port, service_command, stack_services
+from skyherd.deploy.launcher import ZENOH_LESS, free_udp_port, service_command, stack_services
 
 DEFAULT_RUN_DIR = ".skyherd"
 DEFAULT_PORT = 7447
@@ -240,7 +240,7 @@ def wait_running(run: RunDir, wait_s: float, say=None) -> dict:
 def recording_of(run_dir: str = DEFAULT_RUN_DIR) -> str | None:
     """After ``down``: merge the services' telemetry files into the recording ``up --save``
     asked for; its path, or None when nothing was to be saved."""
-    from .telemetry import TelemetryPlan
+    from skyherd.services.telemetry import TelemetryPlan
 
     run = RunDir(Path(run_dir).resolve())
     if not run.stack.is_file():
@@ -350,7 +350,7 @@ def _zenoh_health(endpoint: str, fleet: str, listen_s: float, conf=None):
     from skyherd.protocol.keys import Keys
     from skyherd.protocol.messages import Codec, ServiceHealth
 
-    from .runtime import client_config
+    from skyherd.services.runtime import client_config
 
     keys = Keys(fleet)
     codec = Codec(ServiceHealth)

@@ -20,10 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .bench_latency import _scenario_file
-from .launcher import ProcessStack
-from .monitor import observe
-from .telemetry import TelemetryPlan
+from skyherd.bench.latency import _scenario_file
+from skyherd.deploy.launcher import ProcessStack
+from skyherd.deploy.monitor import observe
+from skyherd.services.telemetry import TelemetryPlan
 
 CONTROL: tuple[str, ...] = ("camera", "controller", "bridge")
 SIZES: tuple[int, ...] = (20, 100)

@@ -6,8 +6,8 @@ import time
 
 from skyherd.sim.scenario import World, load
 
-from .launcher import ProcessStack
-from .monitor import observe
+from skyherd.deploy.launcher import ProcessStack
+from skyherd.deploy.monitor import observe
 
 
 class Progress:
@@ -82,7 +82,7 @@ def run_stack(scenario: str, duration_s: float, speed: float = 1.0, fleet: str =
     shape = world.target_shape_m
     ctl_flags = (extra or {}).get("controller", [])
     if "--target" in ctl_flags:  # the formation error is measured against what the controller drives to
-        from .target import load_target, target_shape_m
+        from skyherd.services.target import load_target, target_shape_m
 
         shape = target_shape_m(load_target(ctl_flags[ctl_flags.index("--target") + 1]), world.n)
     stack = ProcessStack(scenario, fleet=fleet, speed=speed, extra=extra, drone=drone, autopilot=autopilot,

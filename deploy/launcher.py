@@ -15,11 +15,11 @@ from dataclasses import dataclass, field
 from skyherd.protocol.keys import Keys
 from skyherd.sim.scenario import Scenario, World
 
-from .bridge import BridgeService
-from .camera import CameraService, make_source
-from .controller import ControllerService
-from .fleet import FleetService
-from .runtime import ROUTER_LIMITS, Runtime, client_config, log
+from skyherd.services.bridge import BridgeService
+from skyherd.services.camera import CameraService, make_source
+from skyherd.services.controller import ControllerService
+from skyherd.services.fleet import FleetService
+from skyherd.services.runtime import ROUTER_LIMITS, Runtime, client_config, free_port, free_udp_port, log
 
 SERVICES: tuple[str, ...] = ("router", "fleet", "camera", "controller", "bridge")
 DRONE_SERVICES: tuple[str, ...] = ("vehicle", "drone")  # the simulated autopilot and the MAVLink adapter
@@ -48,7 +48,7 @@ class Ros2Plan:
     def make(cls, domain_id: int | None = None, discovery: str = "localhost") -> "Ros2Plan":
         import os
 
-        from .ros2_env import INSTALL_HINT, private_domain_id, ros2_python
+        from skyherd.services.ros2_env import INSTALL_HINT, private_domain_id, ros2_python
 
         python = ros2_python()
         if python is None:
@@ -60,19 +60,6 @@ class Ros2Plan:
 
     def flags(self) -> list[str]:
         return ["--domain-id", str(self.domain_id), "--discovery", self.discovery]
-
-
-def free_port() -> int:
-    """A TCP port on the loopback nobody listens on right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def router_config(endpoint: str):
@@ -146,7 +133,7 @@ class ThreadStack:
 
         from skyherd.deploy.acl import router_file
 
-        from .runtime import tls_client_config
+        from skyherd.services.runtime import tls_client_config
 
         d = self.tls_dir
         if name == "router":
@@ -181,7 +168,7 @@ class ThreadStack:
         w, sc = self.world, self.scenario
         self._spawn("router", lambda rt: None)
         if self.telemetry is not None and self.telemetry.recorder:
-            from .recorder import RecorderService
+            from skyherd.services.recorder import RecorderService
 
             self._spawn("recorder", lambda rt: RecorderService(rt, w))
         wheels = (sc.robots.wheel_base_m, sc.robots.wheel_max_mps) if sc.robots.wheel_base_m is not None else None
@@ -191,7 +178,7 @@ class ThreadStack:
         self._spawn("controller", lambda rt: ControllerService.from_world(rt, w, self.avoidance, self.target))
         self._spawn("fleet", lambda rt: FleetService(rt, w, self.speed))
         if self.drone:
-            from .drone import DroneAdapter
+            from skyherd.services.drone import DroneAdapter
 
             self._spawn_vehicle()
             self._spawn("drone", lambda rt: DroneAdapter(rt, f"udpin:127.0.0.1:{self.mavlink_port}", w.trajectory,

@@ -45,7 +45,7 @@ def observe_site(site_file: str, seconds: float) -> dict:
     from skyherd.deploy.site import load
     from skyherd.sim.scenario import World, load as load_scenario
 
-    from .monitor import observe
+    from skyherd.deploy.monitor import observe
 
     site = load(site_file)
     world = World.from_scenario(load_scenario(site.scenario))
@@ -62,8 +62,8 @@ def bench_hosts(seconds: float = 10.0, progress: bool = False) -> dict:
     from skyherd.deploy.netns import HOSTS, Net, can_make_namespaces
     from skyherd.sim.scenario import World, load
 
-    from .launcher import ProcessStack
-    from .monitor import observe
+    from skyherd.deploy.launcher import ProcessStack
+    from skyherd.deploy.monitor import observe
 
     why = can_make_namespaces()
     if why:
@@ -93,7 +93,7 @@ def bench_hosts(seconds: float = 10.0, progress: bool = False) -> dict:
                             "--run-dir", str(tmp / f"run-{h}"), timeout=120)
                 if r.returncode:
                     raise RuntimeError(f"up on {h} failed: {r.stderr.strip()[-500:]}")
-            r = net.run("ground", sys.executable, "-m", "skyherd.services.bench_hosts", "--observe", str(site),
+            r = net.run("ground", sys.executable, "-m", "skyherd.bench.hosts", "--observe", str(site),
                         "--seconds", str(seconds), timeout=seconds + 120)
             if r.returncode:
                 raise RuntimeError(f"the observer failed: {r.stderr.strip()[-500:]}")
@@ -121,7 +121,7 @@ def format_table(r: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m skyherd.services.bench_hosts")
+    p = argparse.ArgumentParser(prog="python -m skyherd.bench.hosts")
     p.add_argument("--observe", metavar="SITE", help="(inside the ground namespace) measure and print JSON")
     p.add_argument("--seconds", type=float, default=10.0)
     a = p.parse_args(argv)

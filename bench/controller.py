@@ -12,9 +12,9 @@ from typing import Callable
 
 import numpy as np
 
-from .core.avoidance import AvoidanceParams
-from .core.formation import ControllerParams, FormationController
-from .core.gating import DetectionGate
+from skyherd.services.core.avoidance import AvoidanceParams
+from skyherd.services.core.formation import ControllerParams, FormationController
+from skyherd.services.core.gating import DetectionGate
 
 SIZES: tuple[int, ...] = (4, 20, 100, 1000)
 SPACING_M: float = 2.0  # target grid spacing; avoidance influence 2 m, so neighbours interact
@@ -70,7 +70,7 @@ def bench_controller(sizes: tuple[int, ...] = SIZES, seed: int = 0, budget_s: fl
     barrier filter), ``paper_tick`` the paper's gyroscopic term; ``filter_us`` the safety filter
     alone on the same frame; ``gate_us`` the outlier gate's cost on a clean frame (the stage
     before the tick)."""
-    from .core.safety import Limits, SafetyParams, barrier_filter
+    from skyherd.services.core.safety import Limits, SafetyParams, barrier_filter
 
     import cv2
     from scipy.spatial import cKDTree

@@ -20,7 +20,7 @@ import numpy as np
 
 from skyherd.sim.camera import CameraPose, Intrinsics, project
 
-from .vision import CameraModel, MarkerDetector
+from skyherd.services.vision import CameraModel, MarkerDetector
 
 RESOLUTIONS: dict[str, Intrinsics] = {
     "720p": Intrinsics(1280, 720, 900.0, 900.0, 640.0, 360.0),

@@ -20,7 +20,7 @@ METHODS: tuple[str, ...] = ("cbf", "gyroscopic")
 
 def run_case(args: tuple) -> dict:
     """One suite run -> its row (module level: runs in a worker process)."""
-    from .simulation import simulate
+    from skyherd.services.simulation import simulate
 
     case, method, assignment = args
     sc = suite.build(case, method=method, assignment=assignment)

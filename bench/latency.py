@@ -24,9 +24,9 @@ import numpy as np
 
 from skyherd.protocol.messages import CommandBatch, Codec, Detections, FrameHeader
 
-from .launcher import ProcessStack
-from .monitor import observe
-from .runtime import client_config
+from skyherd.deploy.launcher import ProcessStack
+from skyherd.deploy.monitor import observe
+from skyherd.services.runtime import client_config
 
 SIZES: tuple[int, ...] = (4, 20, 100)
 RATE_HZ: float = 30.0
@@ -85,7 +85,7 @@ def _floor(endpoint: str, n: int, frames: int) -> list[float]:
     import zenoh
 
     det_size, cmd_size = _payload_sizes(n)
-    proc = subprocess.Popen([sys.executable, "-m", "skyherd.services.bench_latency", "relay", endpoint,
+    proc = subprocess.Popen([sys.executable, "-m", "skyherd.bench.latency", "relay", endpoint,
                              str(cmd_size)], stdin=subprocess.PIPE)
     got: list[float] = []
     done = threading.Event()

@@ -26,8 +26,8 @@ import numpy as np
 from skyherd.protocol.keys import Keys
 from skyherd.protocol.messages import CommandBatch, FrameHeader
 
-from .ros2_env import INSTALL_HINT, private_domain_id, ros2_python
-from .runtime import Runtime, client_config
+from skyherd.services.ros2_env import INSTALL_HINT, private_domain_id, ros2_python
+from skyherd.services.runtime import Runtime, client_config
 
 SIZES: tuple[int, ...] = (4, 20, 100)
 RATE_HZ: float = 30.0
@@ -35,7 +35,7 @@ SECONDS: float = 6.0
 
 
 def _scenario(n: int, folder: str) -> str:
-    from .bench_latency import _scenario_file
+    from skyherd.bench.latency import _scenario_file
     from pathlib import Path
 
     return str(_scenario_file(n, Path(folder)))
@@ -44,8 +44,8 @@ def _scenario(n: int, folder: str) -> str:
 def bench_ros2(sizes=SIZES, seconds: float = SECONDS, progress: bool = False) -> list[dict]:
     import tempfile
 
-    from .bridge import BridgeService
-    from .launcher import free_port, router_config
+    from skyherd.services.bridge import BridgeService
+    from skyherd.deploy.launcher import free_port, router_config
 
     python = ros2_python()
     if python is None:
@@ -68,7 +68,7 @@ def bench_ros2(sizes=SIZES, seconds: float = SECONDS, progress: bool = False) ->
                       "--domain-id", env["ROS_DOMAIN_ID"]]
             adapter = subprocess.Popen([python, "-m", "skyherd.services.ros2_robots", *common, "--type", "twist_stamped",
                                         "--timeout", "5"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            probe = subprocess.Popen([python, "-m", "skyherd.services.bench_ros2", "--probe", out, "--robots", str(n),
+            probe = subprocess.Popen([python, "-m", "skyherd.bench.ros2", "--probe", out, "--robots", str(n),
                                       *common], env=env, stdout=subprocess.PIPE, text=True)
             try:
                 probe.stdout.readline()  # "ready": subscribed on both sides
@@ -117,11 +117,11 @@ def _floor(python: str, n: int, seconds: float, env: dict) -> list[float]:
 
     with tempfile.TemporaryDirectory(prefix="skyherd-bench-ros2-floor-") as tmp:
         out = os.path.join(tmp, "floor.json")
-        sub = subprocess.Popen([python, "-m", "skyherd.services.bench_ros2", "--floor-sub", out, "--robots", str(n)],
+        sub = subprocess.Popen([python, "-m", "skyherd.bench.ros2", "--floor-sub", out, "--robots", str(n)],
                                env=env, stdout=subprocess.PIPE, text=True)
         try:
             sub.stdout.readline()
-            pub = subprocess.run([python, "-m", "skyherd.services.bench_ros2", "--floor-pub", str(seconds),
+            pub = subprocess.run([python, "-m", "skyherd.bench.ros2", "--floor-pub", str(seconds),
                                   "--robots", str(n)], env=env, timeout=seconds + 60)
             time.sleep(0.5)
             sub.terminate()
@@ -195,8 +195,8 @@ def _probe(argv: list[str]) -> int:
     """The probe process (under the ROS 2 interpreter): hears every command on Zenoh and on ROS 2."""
     import argparse
 
-    from .ros2_env import add_ros_args, apply_discovery, require_ros2
-    from .runtime import add_common_args, zenoh_config
+    from skyherd.services.ros2_env import add_ros_args, apply_discovery, require_ros2
+    from skyherd.services.runtime import add_common_args, zenoh_config
 
     p = argparse.ArgumentParser(prog="bench_ros2 probe")
     p.add_argument("--probe", required=True)
@@ -204,7 +204,7 @@ def _probe(argv: list[str]) -> int:
     add_common_args(p)
     add_ros_args(p)
     args = p.parse_args(argv)
-    require_ros2("skyherd.services.bench_ros2", argv)
+    require_ros2("skyherd.bench.ros2", argv)
     apply_discovery(args.domain_id, args.discovery)
 
     import rclpy

@@ -44,7 +44,7 @@ class Watcher:
     """Truth and acks with their wall stamps, and the formation error against a shape."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, shape: np.ndarray):
-        from .core.homography import rigid_alignment_rms
+        from skyherd.services.core.homography import rigid_alignment_rms
 
         self._rms = rigid_alignment_rms
         self.shape = shape
@@ -106,7 +106,7 @@ def _dir_bytes(path: Path) -> int:
 
 
 def _counters(run_dir: str) -> dict[str, dict]:
-    from . import supervisor
+    from skyherd.deploy import supervisor
 
     _, rows = supervisor.status(run_dir)
     return {r["service"]: r["counters"] for r in rows}
@@ -158,9 +158,9 @@ def _set_target(session, keys: Keys, target: Target) -> None:
 
 
 def bench_robustness(progress: bool = False) -> list[dict]:
-    from . import supervisor
-    from .launcher import free_port
-    from .target import target_shape_m
+    from skyherd.deploy import supervisor
+    from skyherd.deploy.launcher import free_port
+    from skyherd.services.target import target_shape_m
     from skyherd.sim.scenario import World, load
 
     def say(msg):
@@ -181,7 +181,7 @@ def bench_robustness(progress: bool = False) -> list[dict]:
         supervisor.up("fig5", run_dir=run_dir, port=port, fleet=FLEET, speed=SPEED, drone=False)
         keys = Keys(FLEET)
         try:
-            from .runtime import client_config
+            from skyherd.services.runtime import client_config
 
             with zenoh.open(client_config(f"tcp/127.0.0.1:{port}")) as session:
                 w = Watcher(session, keys, world.target_shape_m)

@@ -16,9 +16,9 @@ from skyherd.protocol.keys import Keys
 from skyherd.protocol.messages import CommandAck, DronePose, RobotStates, ServiceHealth
 from skyherd.sim.kinematics import pairwise_min_distance
 
-from .core.homography import rigid_alignment_rms
-from .runtime import Runtime
-from .simulation import converged_time
+from skyherd.services.core.homography import rigid_alignment_rms
+from skyherd.services.runtime import Runtime
+from skyherd.services.simulation import converged_time
 
 
 @dataclass
@@ -146,7 +146,7 @@ def observe(endpoint: str, fleet: str, target_shape_m: np.ndarray,
     """A monitor on a fresh client session to ``endpoint`` (waiting for its router as a
     service does, or ``connect_wait_s``: 0 fails at once); ``conf``: that session's config
     instead (an operator's TLS identity, say)."""
-    from .runtime import client_config
+    from skyherd.services.runtime import client_config
 
     kw = {} if connect_wait_s is None else {"connect_wait_s": connect_wait_s}
     rt = Runtime("monitor", Keys(fleet), conf if conf is not None else client_config(endpoint), **kw)
