@@ -58,8 +58,7 @@ def observe_site(site_file: str, seconds: float) -> dict:
 
 
 def bench_hosts(seconds: float = 10.0, progress: bool = False) -> dict:
-    from skyherd.deploy import certs
-    from skyherd.deploy.netns import HOSTS, Net, can_make_namespaces
+    from skyherd.deploy.netns import Net, can_make_namespaces
     from skyherd.sim.scenario import World, load
 
     from skyherd.deploy.launcher import ProcessStack
@@ -83,26 +82,15 @@ def bench_hosts(seconds: float = 10.0, progress: bool = False) -> dict:
         try:
             say("three namespace hosts, mutual TLS ...")
             net.up()
-            certs.init(tmp / "tls", fleet="benchhosts", hosts=[net.address["ground"]])
-            hosts = "\n".join(f'[hosts.{h}]\naddress = "{net.address[h]}"\nservices = {json.dumps(PLACE[h])}\n'
-                              for h in HOSTS)
-            site = tmp / "site.toml"
-            site.write_text(f'fleet = "benchhosts"\nscenario = "fig5"\ncerts = "tls"\nport = 7447\n{hosts}')
-            for h in HOSTS:
-                r = net.run(h, sys.executable, "-m", "skyherd.services.cli", "up", "--site", str(site), "--host", h,
-                            "--run-dir", str(tmp / f"run-{h}"), timeout=120)
-                if r.returncode:
-                    raise RuntimeError(f"up on {h} failed: {r.stderr.strip()[-500:]}")
+            site = net.write_site(tmp, "benchhosts", PLACE)
+            net.up_site(site, tmp)
             r = net.run("ground", sys.executable, "-m", "skyherd.bench.hosts", "--observe", str(site),
                         "--seconds", str(seconds), timeout=seconds + 120)
             if r.returncode:
                 raise RuntimeError(f"the observer failed: {r.stderr.strip()[-500:]}")
             across = json.loads(r.stdout)
         finally:
-            for h in HOSTS:
-                if (tmp / f"run-{h}" / "supervisord.pid").exists():
-                    net.run(h, sys.executable, "-m", "skyherd.services.cli", "down", "--run-dir",
-                            str(tmp / f"run-{h}"), timeout=60)
+            net.down_site(tmp)
             net.down()
     return {"loopback_tcp": loopback, "hosts_mtls": across,
             "ratio_p50": round(across["p50_ms"] / loopback["p50_ms"], 3),

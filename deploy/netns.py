@@ -55,6 +55,43 @@ class Net:
         return subprocess.Popen(["ip", "netns", "exec", self.ns[host], *cmd], stdout=subprocess.PIPE,
                                 stderr=subprocess.DEVNULL, stdin=subprocess.PIPE, text=True)
 
+    def write_site(self, directory, fleet: str, place: dict[str, list[str]], scenario: str = "fig5"):
+        """Certificates (the router's naming the address of the host that runs it) and a site file
+        placing ``place[host]`` on each host; returns the site file's path."""
+        import json
+        from pathlib import Path
+
+        from .certs import init
+
+        d = Path(directory)
+        router = next(h for h, services in place.items() if "router" in services)
+        init(d / "tls", fleet=fleet, hosts=[self.address[router]])
+        hosts = "\n".join(f'[hosts.{h}]\naddress = "{self.address[h]}"\nservices = {json.dumps(place[h])}\n'
+                          for h in self.hosts)
+        path = d / "site.toml"
+        path.write_text(f'fleet = "{fleet}"\nscenario = "{scenario}"\ncerts = "tls"\nport = 7447\n{hosts}')
+        return path
+
+    def up_site(self, site, runs, *flags: str) -> None:
+        """`skyherd up --site` on every host, inside its namespace; run dirs ``runs/run-<host>``."""
+        import sys
+
+        for h in self.hosts:
+            r = self.run(h, sys.executable, "-m", "skyherd.services.cli", "up", "--site", str(site), "--host", h,
+                         "--run-dir", f"{runs}/run-{h}", *flags, timeout=120)
+            if r.returncode:
+                raise RuntimeError(f"skyherd up on {h} failed: {r.stderr.strip()[-800:]}")
+
+    def down_site(self, runs) -> None:
+        """`skyherd down` on every host that has a stack up in ``runs``."""
+        import os
+        import sys
+
+        for h in self.hosts:
+            if os.path.exists(f"{runs}/run-{h}/supervisord.pid"):
+                self.run(h, sys.executable, "-m", "skyherd.services.cli", "down", "--run-dir", f"{runs}/run-{h}",
+                         timeout=60)
+
     def down(self) -> None:
         for ns in self.made:
             _sh("ip", "netns", "del", ns, check=False)

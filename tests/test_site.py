@@ -15,7 +15,6 @@ from pathlib import Path
 
 import pytest
 
-from skyherd.deploy import certs
 from skyherd.deploy.netns import HOSTS, Net, can_make_namespaces
 
 PLACE = {"ground": ["router", "controller"], "companion": ["vehicle", "drone", "camera"], "robots": ["bridge", "fleet"]}
@@ -60,21 +59,11 @@ def site(tmp_path):
     net = Net()
     try:
         net.up()
-        certs.init(tmp_path / "tls", fleet="site", hosts=[net.address["ground"]])
-        hosts = "\n".join(f'[hosts.{h}]\naddress = "{net.address[h]}"\nservices = {json.dumps(PLACE[h])}\n'
-                          for h in HOSTS)
-        path = tmp_path / "site.toml"
-        path.write_text(f'fleet = "site"\nscenario = "fig5"\ncerts = "tls"\nport = 7447\n{hosts}')
-        for h in HOSTS:
-            r = net.run(h, sys.executable, "-m", "skyherd.services.cli", "up", "--site", str(path), "--host", h,
-                        "--run-dir", str(tmp_path / f"run-{h}"), "--speed", "2", timeout=120)
-            assert r.returncode == 0, (h, r.stdout, r.stderr)
+        path = net.write_site(tmp_path, "site", PLACE)
+        net.up_site(path, tmp_path, "--speed", "2")
         yield net, path, tmp_path
     finally:
-        for h in HOSTS:
-            if (tmp_path / f"run-{h}" / "supervisord.pid").exists():
-                net.run(h, sys.executable, "-m", "skyherd.services.cli", "down", "--run-dir",
-                        str(tmp_path / f"run-{h}"), timeout=60)
+        net.down_site(tmp_path)
         net.down()
 
 
