@@ -99,8 +99,12 @@ class Net:
 
 def can_make_namespaces() -> str | None:
     """None if this process can make network namespaces, else why not."""
+    import shutil
+
     if os.geteuid() != 0:
         return "network namespaces need root"
+    if shutil.which("ip") is None:
+        return "no `ip` command (iproute2) to make network namespaces with"
     probe = f"skprobe{secrets.token_hex(3)}"
     r = _sh("ip", "netns", "add", probe, check=False)
     if r.returncode:

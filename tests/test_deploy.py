@@ -34,6 +34,28 @@ def _router_config_with(tmp_path, certs_dir, port):
     return path
 
 
+def _listening_ports(pid: int) -> set[int]:
+    """TCP ports a process listens on, from /proc (its socket inodes against /proc/net/tcp*)."""
+    import os
+
+    inodes = set()
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        try:
+            target = os.readlink(f"/proc/{pid}/fd/{fd}")
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    ports = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        with open(table) as f:
+            for line in f.readlines()[1:]:
+                cols = line.split()
+                if cols[3] == "0A" and cols[9] in inodes:  # 0A: LISTEN
+                    ports.add(int(cols[1].rsplit(":", 1)[1], 16))
+    return ports
+
+
 def test_the_documented_tls_router_listens_on_tls_only_and_wants_a_certificate_from_its_ca(tmp_path):
     """Issue 12, S1: `skyherd router --config deploy/zenoh-router.json5`, as deploy/README says,
     listened on plain tcp/127.0.0.1:7447 (the default --listen replaced the file's TLS endpoint):
@@ -68,8 +90,7 @@ def test_the_documented_tls_router_listens_on_tls_only_and_wants_a_certificate_f
             seen += proc.stdout.readline()
         assert "router: up" in seen, seen
         # Nothing of the router's listens in the clear on the old default port.
-        sockets = subprocess.run(["ss", "-ltnpH"], capture_output=True, text=True).stdout
-        assert not [ln for ln in sockets.splitlines() if f"pid={proc.pid}," in ln and ":7447 " in ln], sockets
+        assert 7447 not in _listening_ports(proc.pid)
         endpoint = f"tls/127.0.0.1:{port}"
         ident = lambda d, n: tls_client_config(endpoint, d / "ca.pem", d / f"{n}.pem", d / f"{n}.key")  # noqa: E731
         got = []
@@ -98,6 +119,7 @@ def test_the_documented_tls_router_listens_on_tls_only_and_wants_a_certificate_f
                 zenoh.open(conf).close()
                 raise AssertionError(f"{why}: connected")
         assert f"listening on tls/127.0.0.1:{port}" in seen, seen  # and it says where
+        assert port in _listening_ports(proc.pid)  # (the /proc look sees its sockets at all)
     finally:
         proc.terminate()
         proc.wait(timeout=20)
