@@ -76,11 +76,17 @@ class Net:
         """`skyherd up --site` on every host, inside its namespace; run dirs ``runs/run-<host>``."""
         import sys
 
-        for h in self.hosts:
-            r = self.run(h, sys.executable, "-m", "skyherd.services.cli", "up", "--site", str(site), "--host", h,
-                         "--run-dir", f"{runs}/run-{h}", *flags, timeout=120)
-            if r.returncode:
-                raise RuntimeError(f"skyherd up on {h} failed: {r.stderr.strip()[-800:]}")
+        # All at once, as hosts booting together would: services wait for the router by themselves.
+        procs = {h: subprocess.Popen(["ip", "netns", "exec", self.ns[h], sys.executable, "-m", "skyherd.services.cli",
+                                      "up", "--site", str(site), "--host", h, "--run-dir", f"{runs}/run-{h}", *flags],
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for h in self.hosts}
+        failed = []
+        for h, p in procs.items():
+            out, err = p.communicate(timeout=120)
+            if p.returncode:
+                failed.append(f"{h}: {err.strip()[-800:]}")
+        if failed:
+            raise RuntimeError("skyherd up failed on " + "; ".join(failed))
 
     def down_site(self, runs) -> None:
         """`skyherd down` on every host that has a stack up in ``runs``."""

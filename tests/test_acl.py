@@ -167,7 +167,7 @@ def test_the_live_stack_converges_over_mutual_tls_under_the_default_deny_acl(tmp
 
     d = tmp_path / "certs"
     certs.init(d, fleet="tlsstack")
-    stack = ThreadStack(load("fig5"), fleet="tlsstack", speed=3.0, tls_dir=str(d)).start()
+    stack = ThreadStack(load("fig5"), fleet="tlsstack", speed=4.0, tls_dir=str(d)).start()
     rt, mon = observe(stack.endpoint, stack.fleet, stack.world.target_shape_m,
                       conf=stack.session_config("monitor", identity="operator"))
     try:

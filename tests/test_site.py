@@ -60,7 +60,7 @@ def site(tmp_path):
     try:
         net.up()
         path = net.write_site(tmp_path, "site", PLACE)
-        net.up_site(path, tmp_path, "--speed", "2")
+        net.up_site(path, tmp_path, "--speed", "3")
         yield net, path, tmp_path
     finally:
         net.down_site(tmp_path)

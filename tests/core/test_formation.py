@@ -257,12 +257,12 @@ def test_a_dense_target_with_goals_inside_it_is_approached_spread_then_contracte
     z = (g - g.mean(axis=0)) * scale / 5.0  # the robots on their spread goals
     res = ctl.tick(z, 5.0, np.zeros(50), dt=1 / 30)
     assert np.abs(res.goals_c - as_c(z)).max() * 5.0 < 1e-9
-    for _ in range(300):
-        ctl.tick(z, 5.0, np.zeros(50), dt=1 / 30)  # the robots stay put: the goals move off them...
+    for _ in range(100):
+        ctl.tick(z, 5.0, np.zeros(50), dt=0.1)  # the robots stay put: the goals move off them...
     assert 1.0 < ctl._spread < scale  # ...and contraction waits for the robots
-    for _ in range(3000):
+    for _ in range(1000):
         z = np.column_stack([res.goals_c.real, res.goals_c.imag])  # robots that keep up
-        res = ctl.tick(z, 5.0, np.zeros(50), dt=1 / 30)
+        res = ctl.tick(z, 5.0, np.zeros(50), dt=0.1)
     assert ctl._spread == 1.0
     assert_allclose(np.abs(res.goals_c - res.goals_c.mean()), np.abs(as_c(g / 5.0) - as_c(g / 5.0).mean()), atol=1e-9)
 
