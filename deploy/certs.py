@@ -7,6 +7,7 @@ certificate, signed by one CA that every router and client trusts:
 * ``init DIR``: a new CA (``ca.pem``, ``ca.key``) and ``NAME.pem`` / ``NAME.key`` for the router,
   every service and every operator; the common name is ``NAME.FLEET.skyherd`` (:func:`identity`).
 * ``add NAME --dir DIR``: one more, signed by the CA already there.
+* ``client-config NAME --connect EP``: a service's client config (systemd units use these).
 * ``router-config``: the router's config for one fleet -- mutual TLS with these certificates and
   the default-deny ACL of :mod:`skyherd.deploy.acl` (the shipped ``zenoh-router.json5`` is it).
 
@@ -164,6 +165,24 @@ def add(directory: str | Path, name: str, fleet: str = "default", hosts=(), days
     return _issue(d, name, identity(name, fleet), ca, ca_key, hosts, days, now)
 
 
+def client_file(name: str, directory: str | Path, endpoint: str) -> str:
+    """A Zenoh client config (JSON, which JSON5 reads) for identity ``name``: mutual TLS with its
+    certificate to the router at ``endpoint``, multicast scouting off."""
+    import json
+
+    _check_name(name)
+    d = Path(directory)
+    return json.dumps({
+        "mode": "client",
+        "connect": {"endpoints": [endpoint]},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {"link": {"tls": {"root_ca_certificate": str(d / "ca.pem"),
+                                       "connect_certificate": str(d / f"{name}.pem"),
+                                       "connect_private_key": str(d / f"{name}.key"),
+                                       "enable_mtls": True}}},
+    }, indent=2) + "\n"
+
+
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
     parser = parser or argparse.ArgumentParser(prog="skyherd certs", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="certs_command", required=True, metavar="ACTION")
@@ -187,12 +206,19 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument("--fleet", default="default", help="fleet name (default default)")
     p.add_argument("--listen", default="tls/0.0.0.0:7447", help="endpoint (default tls/0.0.0.0:7447)")
     p.add_argument("--operators", default=",".join(OPERATORS), help="comma-separated operator identities")
+    p = sub.add_parser("client-config", help="print a service's client config: its certificate, the router over TLS")
+    p.add_argument("name", help="the identity (its NAME.pem and NAME.key in --dir)")
+    p.add_argument("--dir", default="/etc/skyherd/tls", help="where ca.pem and the identity's pair are")
+    p.add_argument("--connect", required=True, metavar="ENDPOINT", help="the router, e.g. tls/10.0.0.1:7447")
     return parser
 
 
 def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) -> int:
     args = args or build_parser().parse_args(argv)
     try:
+        if args.certs_command == "client-config":
+            print(client_file(args.name, args.dir, args.connect), end="")
+            return 0
         if args.certs_command == "router-config":
             from .acl import router_file
 

@@ -29,7 +29,6 @@ Each host also runs a ``health-watch`` for its own services. Pure: parsing and v
 
 from __future__ import annotations
 
-import json
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -100,16 +99,9 @@ class Site:
 
     def client_json5(self, identity: str) -> str:
         """The Zenoh config of a client with ``identity``'s certificate, to this site's router."""
-        c = self.certs
-        return json.dumps({
-            "mode": "client",
-            "connect": {"endpoints": [self.endpoint]},
-            "scouting": {"multicast": {"enabled": False}},
-            "transport": {"link": {"tls": {"root_ca_certificate": str(c / "ca.pem"),
-                                           "connect_certificate": str(c / f"{identity}.pem"),
-                                           "connect_private_key": str(c / f"{identity}.key"),
-                                           "enable_mtls": True}}},
-        }, indent=2) + "\n"
+        from .certs import client_file
+
+        return client_file(identity, self.certs, self.endpoint)
 
     def router_json5(self) -> str:
         from .acl import router_file

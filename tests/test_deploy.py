@@ -157,6 +157,11 @@ def test_certs_init_mints_a_ca_and_one_identity_per_service_with_private_keys_ke
     assert main(["certs", "add", "../evil", "--dir", str(d)]) == 2
     err = capsys.readouterr().err
     assert "carol.pem exists" in err and "already holds a CA" in err and "has no CA" in err and "bad identity" in err
+    # A service's client config for a systemd unit: its own pair, the router over TLS, one Zenoh reads.
+    assert main(["certs", "client-config", "camera", "--dir", str(d), "--connect", "tls/10.0.0.1:7447"]) == 0
+    conf = zenoh.Config.from_json5(capsys.readouterr().out)
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tls/10.0.0.1:7447"]
+    assert json.loads(conf.get_json("transport/link/tls/connect_certificate")) == str(d / "camera.pem")
 
 
 def test_half_open_connections_do_not_lock_new_sessions_out_of_the_router():
