@@ -166,21 +166,13 @@ def add(directory: str | Path, name: str, fleet: str = "default", hosts=(), days
 
 
 def client_file(name: str, directory: str | Path, endpoint: str) -> str:
-    """A Zenoh client config (JSON, which JSON5 reads) for identity ``name``: mutual TLS with its
-    certificate to the router at ``endpoint``, multicast scouting off."""
-    import json
+    """A Zenoh client config for identity ``name``: mutual TLS with its certificate (in
+    ``directory``) to the router at ``endpoint``."""
+    from skyherd.services.runtime import tls_client_json
 
     _check_name(name)
     d = Path(directory)
-    return json.dumps({
-        "mode": "client",
-        "connect": {"endpoints": [endpoint]},
-        "scouting": {"multicast": {"enabled": False}},
-        "transport": {"link": {"tls": {"root_ca_certificate": str(d / "ca.pem"),
-                                       "connect_certificate": str(d / f"{name}.pem"),
-                                       "connect_private_key": str(d / f"{name}.key"),
-                                       "enable_mtls": True}}},
-    }, indent=2) + "\n"
+    return tls_client_json(endpoint, d / "ca.pem", d / f"{name}.pem", d / f"{name}.key")
 
 
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:

@@ -131,15 +131,13 @@ class ThreadStack:
             return router_config(self.endpoint) if name == "router" else client_config(self.endpoint)
         import zenoh
 
-        from skyherd.deploy.acl import router_file
-
-        from skyherd.services.runtime import tls_client_config
+        from .acl import router_file
+        from .certs import client_file
 
         d = self.tls_dir
-        if name == "router":
-            return zenoh.Config.from_json5(router_file(self.fleet, str(d), self.endpoint))
-        who = identity or name
-        return tls_client_config(self.endpoint, f"{d}/ca.pem", f"{d}/{who}.pem", f"{d}/{who}.key")
+        text = router_file(self.fleet, str(d), self.endpoint) if name == "router" else \
+            client_file(identity or name, d, self.endpoint)
+        return zenoh.Config.from_json5(text)
 
     def _spawn(self, name: str, make) -> None:
         stop = threading.Event()

@@ -38,11 +38,11 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
     setup_logging(args.log_level)
     args.mode = "router"
     conf = zenoh_config(args)
-    if not args.listen and conf.get_json("listen/endpoints") == zenoh.Config().get_json("listen/endpoints"):
+    default = zenoh.Config()
+    if not args.listen and conf.get_json("listen/endpoints") == default.get_json("listen/endpoints"):
         # Only when neither flag nor file says where: the file's endpoints (TLS, say) used to be
         # replaced by this plain-TCP default, so the documented mTLS router took anyone.
         conf.insert_json5("listen/endpoints", json.dumps([DEFAULT_ROUTER]))
-    default = zenoh.Config()
     for key, value in ROUTER_LIMITS.items():  # unless the file sets its own
         if conf.get_json(key) == default.get_json(key):
             conf.insert_json5(key, json.dumps(value))

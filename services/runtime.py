@@ -112,16 +112,20 @@ def client_config(endpoint: str) -> zenoh.Config:
     return conf
 
 
-def tls_client_config(endpoint: str, ca: str, cert: str | None = None, key: str | None = None) -> zenoh.Config:
-    """A client session to a TLS router: the CA it trusts and, for mutual TLS, this identity's
-    certificate and key (``skyherd certs``)."""
-    conf = client_config(endpoint)
-    conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(ca)))
+def tls_client_json(endpoint: str, ca, cert=None, key=None) -> str:
+    """A client's Zenoh config (JSON, which JSON5 reads) to a TLS router: the CA it trusts and,
+    for mutual TLS, this identity's certificate and key (``skyherd certs``); scouting off."""
+    tls = {"root_ca_certificate": str(ca)}
     if cert is not None:
-        conf.insert_json5("transport/link/tls/connect_certificate", json.dumps(str(cert)))
-        conf.insert_json5("transport/link/tls/connect_private_key", json.dumps(str(key)))
-        conf.insert_json5("transport/link/tls/enable_mtls", "true")
-    return conf
+        tls.update(connect_certificate=str(cert), connect_private_key=str(key), enable_mtls=True)
+    return json.dumps({"mode": "client", "connect": {"endpoints": [endpoint]},
+                       "scouting": {"multicast": {"enabled": False}}, "transport": {"link": {"tls": tls}}},
+                      indent=2) + "\n"
+
+
+def tls_client_config(endpoint: str, ca, cert=None, key=None) -> zenoh.Config:
+    """:func:`tls_client_json` as a ``zenoh.Config``."""
+    return zenoh.Config.from_json5(tls_client_json(endpoint, ca, cert, key))
 
 
 _NUMBERED = re.compile(r"/\d+(?=/|$)")

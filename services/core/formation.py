@@ -375,7 +375,7 @@ class FormationController:
             box = (view[0] + k, view[1] - k, view[2] + k, view[3] - k)
             shift = shift_into_box(goals_all, box)
             if shift:
-                td += shift
+                td -= shift * Ad  # goals = (w - t_d) conj(A_d): H^d still maps these goals
                 goals_all = goals_all + shift
                 g = goals_all[np.isfinite(goals_all)]
                 self.fits_view = bool(np.ptp(g.real) <= box[1] - box[0] and np.ptp(g.imag) <= box[3] - box[2])

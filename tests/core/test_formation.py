@@ -226,6 +226,9 @@ def test_goals_are_placed_inside_the_view_and_a_target_too_large_for_it_is_said(
     k = 0.05 * 0.5
     assert res.goals_c.real.max() <= 0.4 - k + 1e-12 and res.goals_c.real.min() >= -0.4 + k - 1e-12
     assert_allclose(np.diff(res.goals_c), np.diff(free.goals_c))  # translated, not reshaped
+    from skyherd.services.core.homography import goal_points_c
+
+    assert_allclose(goal_points_c(*res.desired, ctl.target_at(20.0)), res.goals_c, atol=1e-12)  # H^d says so too
     assert ctl.fits_view
     wide = FormationController(target * 3, 20.0, ControllerParams())
     res = wide.tick(z * 3, 20.0, np.zeros(5), view=view)
