@@ -18,13 +18,15 @@ from skyherd.sim.detection import detect, frame_dropped
 from skyherd.sim.kinematics import step_unicycle
 from skyherd.sim.metrics import (Contacts, omega_sign_flips_per_min, settled_path_m, time_limit_assigned_s,
                                  time_limit_s, wheel_infeasible_fraction)
-from skyherd.sim.scenario import Scenario, World
+from skyherd.sim.scenario import CameraRig, Scenario, World
 
 from .core.avoidance import AvoidanceParams
 from .core.control import Gains
 from .core.formation import ControllerParams, DeadlockParams, FormationController, Hold
 from .core.safety import Limits, SafetyParams
 from .core.gating import DetectionGate, GateParams
+from .core.multicam import MultiCameraController, Responsibility
+from .core.viewkeeping import KeepParams, correction, image_to_world
 from .core.homography import (as_complex, as_real, fit_similarity_c, pairwise_homographies, rigid_alignment_rms,
                               rigid_placement)
 
@@ -75,6 +77,10 @@ class Trace:
     held: list[int] = field(default_factory=list)  # robots held (not ACTIVE/AT_GOAL/PROBING)
     rejected: list[int] = field(default_factory=list)  # detections the outlier gate dropped
     dropped: list[bool] = field(default_factory=list)  # the frame was lost: last command kept
+    # several cameras (empty with one): every camera's pose, who sees whom, who answers for whom
+    cameras: list[np.ndarray] = field(default_factory=list)  # (C, 4) x, y, yaw, height
+    seen_by: list[np.ndarray] = field(default_factory=list)  # (N, C) bool: detected by camera c
+    responsible: list[np.ndarray] = field(default_factory=list)  # (N,) camera answering for it, -1: none
 
 
 @dataclass
@@ -105,6 +111,10 @@ class SimResult:
     tick_ms: float = 0.0  # the controller's mean cost per frame (gate + tick)
     at_goal: int = 0  # robots within the tolerance of the target placed on the final positions
     loop_wall_s: float = 0.0  # the closed loop alone
+    cameras: int = 1
+    robots_ever_unseen: int = 0  # robots that were, at some frame, outside every camera's view
+    handovers: int = 0  # times a robot passed from one camera's answer to another's
+    held_unseen_s: float = 0.0  # robot-seconds held because no camera saw them
 
     @property
     def limit_ratio(self) -> float | None:
@@ -128,6 +138,8 @@ class SimResult:
             "limit_s": self.limit_s, "limit_ratio": self.limit_ratio, "settled_path_m": self.settled_path_m,
             "omega_flips_per_min": self.omega_flips_per_min, "infeasible_fraction": self.infeasible_fraction,
             "deadlocked": self.deadlocked, "tick_ms": self.tick_ms, "at_goal": self.at_goal,
+            "cameras": self.cameras, "robots_ever_unseen": self.robots_ever_unseen, "handovers": self.handovers,
+            "held_unseen_s": self.held_unseen_s,
         }
 
 
@@ -169,6 +181,8 @@ def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = Non
     call's start) to the last metric; ``loop_wall_s`` the closed loop alone."""
     t_start = time.perf_counter() if started is None else started
     world = World.from_scenario(sc, seed)
+    if len(world.cameras) > 1 or world.cameras[0].spec.trajectory.keep_in_view:
+        return simulate_cameras(sc, world, avoidance, seed, progress, method, t_start)
     run_seed = sc.seed if seed is None else seed
     rng = np.random.default_rng(run_seed + 1)
     params = controller_params(sc, avoidance, method)
@@ -252,11 +266,20 @@ def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = Non
     loop_wall = time.perf_counter() - t0
     if bar is not None:
         bar.close()
+    return _scored(sc, world, params, tr, pose, ctl.perm, contacts, steps * dt, t_start, loop_wall,
+                   tick_s, ticks, run_seed)
+
+
+def _scored(sc: Scenario, world: World, params: ControllerParams, tr: Trace, pose: np.ndarray, perm: np.ndarray,
+            contacts: Contacts, sim_s: float, t_start: float, loop_wall: float, tick_s: float, ticks: int,
+            run_seed: int, **extra) -> SimResult:
+    """The run's figures from its trace (``pose``: the state after the last step)."""
+    shape = world.target_shape_m
     # Final state after the last step.
-    tr.t.append(steps * dt)
+    tr.t.append(sim_s)
     tr.pose.append(pose)
     tr.min_distance.append(contacts.update(pose[:, :2]))
-    tr.formation_error.append(rigid_alignment_rms(pose[:, :2], shape[ctl.perm]))
+    tr.formation_error.append(rigid_alignment_rms(pose[:, :2], shape[perm]))
 
     poses = np.asarray(tr.pose)
     steps_xy = np.diff(poses[:, :, :2], axis=0)
@@ -274,13 +297,13 @@ def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = Non
     r = sc.robots
     infeasible = (wheel_infeasible_fraction(vs, ws, r.wheel_base_m, r.wheel_max_mps)
                   if r.wheel_base_m is not None else None)
-    at_goal = int(np.count_nonzero(np.hypot(*(rigid_placement(pose[:, :2], shape[ctl.perm]) - pose[:, :2]).T)
+    at_goal = int(np.count_nonzero(np.hypot(*(rigid_placement(pose[:, :2], shape[perm]) - pose[:, :2]).T)
                                    <= sc.metrics.tolerance_m))
     settled = float(settled_path_m(t_arr, poses[:, :, :2]).max())
     flips = float(omega_sign_flips_per_min(t_arr[:-1], ws).max())
     return SimResult(
-        scenario=sc.name, robots=n, avoidance=params.avoidance.enabled, seed=run_seed,
-        sim_s=steps * dt, wall_s=time.perf_counter() - t_start, loop_wall_s=loop_wall,
+        scenario=sc.name, robots=world.n, avoidance=params.avoidance.enabled, seed=run_seed,
+        sim_s=sim_s, wall_s=time.perf_counter() - t_start, loop_wall_s=loop_wall,
         formation_error_m=float(err[-1]),
         converged_s=conv,
         tolerance_m=sc.metrics.tolerance_m, min_distance_m=float(np.min(tr.min_distance)),
@@ -290,4 +313,165 @@ def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = Non
         frames_dropped=int(np.sum(tr.dropped)), detections_rejected=int(np.sum(tr.rejected)),
         limit_s=limit, method=params.method if params.avoidance.enabled else "none",
         settled_path_m=settled, omega_flips_per_min=flips, infeasible_fraction=infeasible,
-        deadlocked=deadlocked, tick_ms=1e3 * tick_s / max(ticks, 1), at_goal=at_goal)
+        deadlocked=deadlocked, tick_ms=1e3 * tick_s / max(ticks, 1), at_goal=at_goal, **extra)
+
+
+class Flight:
+    """A simulated camera drone: its planned path plus what keeping its robots in view added
+    (a planar offset and a height), integrated frame by frame."""
+
+    def __init__(self, rig: CameraRig):
+        self.rig = rig
+        tr = rig.spec.trajectory
+        self.keep = (KeepParams(margin=tr.view_margin, max_speed=tr.keep_speed_mps,
+                                max_height=max(tr.max_height_m or rig.height_m, rig.height_m),
+                                nominal_height=rig.height_m) if tr.keep_in_view else None)
+        self.dx = self.dy = 0.0
+        self.height = rig.height_m
+        self.box = rig.intrinsics.view_box()
+
+    def pose(self, t: float) -> CameraPose:
+        x, y, yaw = self.rig.trajectory.pose(t)
+        return CameraPose(x + self.dx, y + self.dy, yaw, self.height)
+
+    def follow(self, points: np.ndarray, yaw: float, dt: float) -> None:
+        """Shift and climb for the responsible robots at calibrated ``points`` (M,) complex."""
+        if self.keep is None:
+            return
+        c = correction(points, self.box, self.height, self.keep)
+        wx, wy = image_to_world(c.vx, c.vy, yaw)
+        self.dx += wx * dt
+        self.dy += wy * dt
+        self.height = min(max(self.height + c.climb * dt, 1.0), self.keep.max_height)
+
+
+def in_some_view(pose: np.ndarray, flights: list[Flight], cams: list[CameraPose], margin_px: float) -> np.ndarray:
+    """(N, C) mask: robot inside camera c's image (geometry only: no dropout)."""
+    cols = []
+    for f, cam in zip(flights, cams):
+        pix = f.rig.intrinsics.to_pixels(project(pose[:, :2], cam))
+        cols.append(f.rig.intrinsics.in_view(pix, margin_px))
+    return np.column_stack(cols)
+
+
+def simulate_cameras(sc: Scenario, world: World, avoidance: bool | None, seed: int | None, progress: bool,
+                     method: str | None, t_start: float) -> SimResult:
+    """The closed loop with several cameras (or one that keeps its robots in view): every camera
+    detects, its own gate filters, :class:`~.core.multicam.MultiCameraController` fuses the
+    views and commands every robot some camera sees; robots none sees are held. A camera's lost
+    frame only removes its detections from that frame."""
+    run_seed = sc.seed if seed is None else seed
+    rng = np.random.default_rng(run_seed + 1)
+    params = controller_params(sc, avoidance, method)
+    flights = [Flight(rig) for rig in world.cameras]
+    C, n = len(flights), world.n
+    mctl = MultiCameraController(world.target_image, world.target_height_m, params, C,
+                                 [f.box for f in flights])
+    gates = [DetectionGate(n, gate_params(sc), seed=run_seed + c) for c in range(C)]
+    dt = 1.0 / sc.controller.rate_hz
+    steps = int(round(sc.duration_s / dt))
+    pose = world.initial_pose.copy()
+    tr = Trace()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=steps, unit="step", desc=f"simulate {sc.name}", leave=False, mininterval=0.25)
+    t0 = time.perf_counter()
+    v, omega = np.zeros(n), np.zeros(n)
+    latency = sc.noise.latency_s
+    lag_steps = int(round(latency / dt))
+    in_flight: deque[tuple[int, np.ndarray, np.ndarray]] = deque()
+    since = np.zeros(C)  # seconds since each camera's last frame
+    since_tick = 0.0
+    res = None
+    tick_s, ticks = 0.0, 0
+    contacts = Contacts(n, sc.robots.footprint_radius_m)
+    duty = Responsibility(n, [f.box for f in flights])
+    m_px = world.noise.margin_px  # where the detector stops seeing
+    sensed = [(f.box[0] + m_px / f.rig.intrinsics.fx, f.box[1] - m_px / f.rig.intrinsics.fx,
+               f.box[2] + m_px / f.rig.intrinsics.fy, f.box[3] - m_px / f.rig.intrinsics.fy) for f in flights]
+    answer, since_drop = None, 0
+    ever_unseen = np.zeros(n, dtype=bool)
+    held_unseen = 0.0
+    for k in range(steps):
+        t = k * dt
+        cams = [f.pose(t) for f in flights]
+        since += dt
+        since_tick += dt
+        points, heads, motions = [], [], []
+        lost = []
+        rejected = 0
+        for c, (f, cam) in enumerate(zip(flights, cams)):
+            if frame_dropped(world.noise, rng):
+                lost.append(True)
+                points.append(np.full((n, 2), np.nan))
+                heads.append(None)
+                motions.append(None)
+                continue
+            lost.append(False)
+            p, h = detect(pose, cam, f.rig.intrinsics, world.noise, rng)
+            g = gates[c].filter(p, cam.height, float(since[c]), h, sensed[c])
+            since[c] = 0.0
+            rejected += int(g.rejected.sum())
+            points.append(g.points)
+            heads.append(g.heading)
+            motions.append(g.motion)
+        dropped = all(lost)
+        if dropped:
+            since_drop += 1
+            if since_tick > WATCHDOG_S + 1e-9:
+                v, omega = np.zeros(n), np.zeros(n)
+        else:
+            c0 = time.perf_counter()
+            res = mctl.tick(points, [cam.height for cam in cams], heads, since_tick, motions, latency_s=latency,
+                            fresh=[not x for x in lost])
+            tick_s += time.perf_counter() - c0
+            ticks += 1
+            since_tick = 0.0
+            if lag_steps:
+                in_flight.append((k + lag_steps, res.v, res.omega))
+            else:
+                v, omega = res.v, res.omega
+            zs = [p.view(np.complex128).reshape(n) for p in points]
+            answer = duty.update(zs, dt * (1 + since_drop))
+            since_drop = 0
+            for c, (f, cam) in enumerate(zip(flights, cams)):
+                f.follow(np.where(duty.kept(zs, c), zs[c], np.nan), cam.yaw, dt)
+        while in_flight and in_flight[0][0] <= k:
+            _, v, omega = in_flight.popleft()
+        visible = in_some_view(pose, flights, cams, world.noise.margin_px)
+        out = ~visible.any(axis=1)
+        ever_unseen |= out
+        held_unseen += float(np.count_nonzero(out)) * dt
+        tr.t.append(t)
+        tr.pose.append(pose)
+        tr.camera.append((cams[0].x, cams[0].y, cams[0].yaw))
+        tr.cameras.append(np.array([[cm.x, cm.y, cm.yaw, cm.height] for cm in cams]))
+        tr.image.append(points[0])
+        tr.dropped.append(dropped)
+        tr.rejected.append(rejected)
+        tr.goals.append(as_real(res.goals[0]) if res is not None else np.full((n, 2), np.nan))
+        tr.v.append(v)
+        tr.omega.append(omega)
+        main = res.results.get(0) if res is not None else None
+        Ad, td = main.desired if main is not None else (complex("nan"), complex("nan"))
+        tr.hd.append(np.array([Ad.real, -Ad.imag, td.real, td.imag]))
+        tr.seen_by.append(visible)
+        tr.responsible.append(answer.copy() if answer is not None else np.full(n, -1))
+        tr.min_distance.append(contacts.update(pose[:, :2]))
+        perm = mctl.perm()
+        tr.formation_error.append(rigid_alignment_rms(pose[:, :2], world.target_shape_m[perm]))
+        tr.held.append(n if res is None else int(np.count_nonzero(res.status >= Hold.NOT_DETECTED)))
+        pose = step_unicycle(pose, v, omega, dt)
+        if bar is not None:
+            bar.update(1)
+            if k % 30 == 0:
+                bar.set_postfix(error_m=f"{tr.formation_error[-1]:.3f}", unseen=int(np.count_nonzero(out)),
+                                refresh=False)
+    loop_wall = time.perf_counter() - t0
+    if bar is not None:
+        bar.close()
+    return _scored(sc, world, params, tr, pose, mctl.perm(), contacts, steps * dt, t_start, loop_wall, tick_s,
+                   ticks, run_seed, cameras=C, robots_ever_unseen=int(np.count_nonzero(ever_unseen)),
+                   handovers=duty.handovers, held_unseen_s=held_unseen)

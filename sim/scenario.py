@@ -58,6 +58,21 @@ class TrajectorySpec(_Spec):
     # those local metres (x east, y north). The simulated stack always flies "home".
     origin: Literal["takeoff", "home"] | XY = "takeoff"
     transit_speed_mps: Pos = 2.0  # from wherever the drone is to the trajectory's start
+    # The drone shifts its path (and climbs, up to max_height_m) so that the robots it is
+    # responsible for stay inside its image, view_margin of the shorter side in (see
+    # services/core/viewkeeping.py); without it robots leaving every view are held.
+    keep_in_view: bool = False
+    view_margin: Annotated[float, msgspec.Meta(ge=0.0, le=0.4)] = 0.1
+    max_height_m: Pos | None = None  # None: the camera's height (no climbing)
+    keep_speed_mps: Pos = 1.5  # the fastest the correction moves the drone
+
+
+class CameraRigSpec(CameraSpec):
+    """One of several flying cameras (``[[cameras]]``): its lens, height, path and vehicle."""
+
+    name: str | None = None  # default cam0, cam1, ... (a key chunk: letters, digits, _ and -)
+    trajectory: TrajectorySpec = msgspec.field(default_factory=TrajectorySpec)
+    mavlink: str | None = None  # a real vehicle's pymavlink URL (default: a simulated one)
 
 
 class RandomPlacement(_Spec):
@@ -173,6 +188,10 @@ class Scenario(_Spec, kw_only=True):
     seed: int = 0
     camera: CameraSpec = msgspec.field(default_factory=CameraSpec)
     trajectory: TrajectorySpec = msgspec.field(default_factory=TrajectorySpec)
+    # Several cameras: a [[cameras]] array instead of [camera] + [trajectory]; [camera] +
+    # [trajectory] then mirror its first entry, so single-camera code reads them unchanged.
+    # camera_specs() gives the list either way.
+    cameras: list[CameraRigSpec] | None = None
     robots: RobotsSpec
     target: TargetSpec
     controller: ControllerSpec = msgspec.field(default_factory=ControllerSpec)
@@ -268,7 +287,35 @@ def derive_defaults(sc: Scenario) -> Scenario:
             influence_m=a.influence_m or 2.5 * s, eta=a.eta or k * k, k_ca=a.k_ca or 4.0,
             stop_margin_m=a.stop_margin_m if a.stop_margin_m is not None else 0.125 * s)
     m = rep(m, tolerance_m=m.tolerance_m or s / 8.0)
-    return rep(sc, robots=r, controller=c, avoidance=a, metrics=m)
+    return rep(sc, robots=r, controller=c, avoidance=a, metrics=m, **_cameras_filled(sc))
+
+
+_LENS = tuple(CameraSpec.__struct_fields__)
+
+
+def _cameras_filled(sc: Scenario) -> dict:
+    """A [[cameras]] array named (cam0, cam1, ... where unnamed), ``camera`` + ``trajectory``
+    its first entry. Without one, ``cameras`` stays None: [camera] + [trajectory] are the one
+    camera (and code may change them after load), see :func:`camera_specs`. Both forms given
+    and different: _check names the clash."""
+    if not sc.cameras:
+        return {}
+    rep = msgspec.structs.replace
+    rigs = [rep(r, name=r.name or f"cam{i}") for i, r in enumerate(sc.cameras)]
+    first = rigs[0]
+    camera = CameraSpec(**{f: getattr(first, f) for f in _LENS})
+    if (sc.camera != CameraSpec() and sc.camera != camera) or (sc.trajectory != TrajectorySpec()
+                                                               and sc.trajectory != first.trajectory):
+        return {"cameras": rigs}
+    return {"cameras": rigs, "camera": camera, "trajectory": first.trajectory}
+
+
+def camera_specs(sc: Scenario) -> list[CameraRigSpec]:
+    """Every camera of a scenario, each with its lens, its path and its name; one from
+    [camera] + [trajectory] when there is no [[cameras]] array."""
+    if sc.cameras:
+        return list(sc.cameras)
+    return [CameraRigSpec(**{f: getattr(sc.camera, f) for f in _LENS}, name="cam0", trajectory=sc.trajectory)]
 
 
 def from_dict(data: dict, source: str) -> Scenario:
@@ -336,6 +383,19 @@ def _check(sc: Scenario, src: str) -> None:
     def fail(key: str, why: str) -> None:
         raise ScenarioError(f"{src}: key `{key}`: {why}")
 
+    if sc.cameras is not None and not sc.cameras:
+        fail("cameras", "give at least one camera")
+    cams = camera_specs(sc)
+    first = cams[0]
+    if sc.camera != CameraSpec(**{f: getattr(first, f) for f in _LENS}) or sc.trajectory != first.trajectory:
+        fail("cameras", "give either [camera] + [trajectory] (one camera) or [[cameras]] (each with its own "
+                        "[cameras.trajectory]), not both")
+    names = [r.name for r in cams]
+    for i, name in enumerate(names):
+        if not re.fullmatch(r"[A-Za-z0-9_\-]+", name or ""):
+            fail(f"cameras[{i}].name", f"must be letters, digits, '_' or '-' (it becomes a key chunk), got {name!r}")
+        if names.index(name) != i:
+            fail(f"cameras[{i}].name", f"{name!r} is used twice; every camera needs its own name")
     c = sc.controller
     if not c.k_omega > c.k_v:
         fail("controller.k_omega", f"must exceed controller.k_v ({c.k_v}) for convergence from every heading, got {c.k_omega}")
@@ -383,23 +443,33 @@ def _check(sc: Scenario, src: str) -> None:
     elif size < n:
         fail("vision.dictionary", f"{v.dictionary} has {size} ids but there are {n} robots; pick a larger one "
                                   f"(or \"none\" for a fleet only ever simulated without pixels)")
-    tr = sc.trajectory
-    if tr.kind in ("circle", "spiral") and not tr.radius_m > 0:
-        fail("trajectory.radius_m", f"a {tr.kind} needs radius_m > 0")
-    if tr.kind == "spiral" and not tr.radius_end_m > 0:
-        fail("trajectory.radius_end_m", "a spiral needs radius_end_m > 0")
-    if tr.kind == "waypoints" and not tr.waypoints:
-        fail("trajectory.waypoints", "a waypoints trajectory needs at least one waypoint")
-    # Everything must start in view, or the formation cannot be seen at all.
+    for i, rig in enumerate(cams):
+        at = "trajectory" if len(cams) == 1 else f"cameras[{i}].trajectory"
+        tr = rig.trajectory
+        if tr.kind in ("circle", "spiral") and not tr.radius_m > 0:
+            fail(f"{at}.radius_m", f"a {tr.kind} needs radius_m > 0")
+        if tr.kind == "spiral" and not tr.radius_end_m > 0:
+            fail(f"{at}.radius_end_m", "a spiral needs radius_end_m > 0")
+        if tr.kind == "waypoints" and not tr.waypoints:
+            fail(f"{at}.waypoints", "a waypoints trajectory needs at least one waypoint")
+        if tr.max_height_m is not None and tr.max_height_m < rig.height_m:
+            fail(f"{at}.max_height_m", f"must be at least the camera's height_m ({rig.height_m}), got {tr.max_height_m}")
+    # Everything must start in view (of some camera), or the formation cannot be seen at all.
     try:
         world = World.from_scenario(sc)
     except ScenarioError as exc:
         raise ScenarioError(f"{src}: {exc}") from None
-    pix = world.intrinsics.to_pixels(project(world.initial_pose[:, :2], world.camera_pose(0.0)))
-    out = ~world.intrinsics.in_view(pix)
-    if out.any():
-        fail("robots", f"robot(s) {np.flatnonzero(out).tolist()} start outside the camera's view at t = 0 "
-                       f"(camera at {world.camera_pose(0.0)}); move them or raise camera.height_m")
+    seen = np.zeros(world.n, dtype=bool)
+    for rig in world.cameras:
+        pix = rig.intrinsics.to_pixels(project(world.initial_pose[:, :2], rig.pose(0.0)))
+        seen |= rig.intrinsics.in_view(pix)
+    if not seen.all():
+        one = len(world.cameras) == 1
+        where = (f"camera at {world.camera_pose(0.0)}" if one
+                 else "cameras at " + ", ".join(f"{r.name} {r.pose(0.0)}" for r in world.cameras))
+        fail("robots", f"robot(s) {np.flatnonzero(~seen).tolist()} start outside "
+                       f"{'the camera' if one else 'every camera'}'s view at t = 0 ({where}); move them or raise "
+                       f"camera.height_m")
     tgt_pix = world.intrinsics.to_pixels(world.target_image)
     if not world.intrinsics.in_view(tgt_pix).all():
         fail(key, "some target points fall outside the target image")
@@ -417,8 +487,37 @@ def aruco_dictionary_size(name: str) -> int | None:
 
 
 @dataclass(frozen=True)
+class CameraRig:
+    """One flying camera made concrete: its lens, its planned path at its height, and how it
+    keeps its robots in view (``spec``: the scenario's entry, trajectory included)."""
+
+    name: str
+    intrinsics: Intrinsics
+    trajectory: Trajectory
+    height_m: float
+    spec: CameraRigSpec
+
+    def pose(self, t: float) -> CameraPose:
+        x, y, yaw = self.trajectory.pose(t)
+        return CameraPose(x, y, yaw, self.height_m)
+
+    @classmethod
+    def from_spec(cls, cam: CameraRigSpec, duration_s: float) -> "CameraRig":
+        intr = Intrinsics(cam.width_px, cam.height_px, cam.fx, cam.fy,
+                          cam.width_px / 2 if cam.cx is None else cam.cx,
+                          cam.height_px / 2 if cam.cy is None else cam.cy)
+        tr = cam.trajectory
+        traj = Trajectory(kind=tr.kind, center=tuple(tr.center), radius_m=tr.radius_m, radius_end_m=tr.radius_end_m,
+                          duration_s=duration_s, speed_mps=tr.speed_mps, phase_deg=tr.phase_deg,
+                          clockwise=tr.clockwise, waypoints=tuple(map(tuple, tr.waypoints)), loop=tr.loop,
+                          yaw0_deg=tr.yaw_deg, yaw_rate_dps=tr.yaw_rate_dps, yaw_follows_path=tr.yaw_follows_path)
+        return cls(cam.name or "cam0", intr, traj, cam.height_m, cam)
+
+
+@dataclass(frozen=True)
 class World:
-    """A scenario made concrete: arrays the simulator and the controller use."""
+    """A scenario made concrete: arrays the simulator and the controller use. ``intrinsics``
+    and ``trajectory`` are the first camera's (the only one, in most scenarios)."""
 
     scenario: Scenario
     intrinsics: Intrinsics
@@ -428,6 +527,7 @@ class World:
     target_height_m: float
     target_shape_m: np.ndarray  # (N, 2) the target formation in metres, plan frame (for errors)
     noise: DetectionNoise
+    cameras: tuple[CameraRig, ...] = ()
 
     @property
     def n(self) -> int:
@@ -439,15 +539,8 @@ class World:
 
     @classmethod
     def from_scenario(cls, sc: Scenario, seed: int | None = None) -> "World":
-        cam = sc.camera
-        intr = Intrinsics(cam.width_px, cam.height_px, cam.fx, cam.fy,
-                          cam.width_px / 2 if cam.cx is None else cam.cx,
-                          cam.height_px / 2 if cam.cy is None else cam.cy)
-        tr = sc.trajectory
-        traj = Trajectory(kind=tr.kind, center=tuple(tr.center), radius_m=tr.radius_m, radius_end_m=tr.radius_end_m,
-                          duration_s=sc.duration_s, speed_mps=tr.speed_mps, phase_deg=tr.phase_deg,
-                          clockwise=tr.clockwise, waypoints=tuple(map(tuple, tr.waypoints)), loop=tr.loop,
-                          yaw0_deg=tr.yaw_deg, yaw_rate_dps=tr.yaw_rate_dps, yaw_follows_path=tr.yaw_follows_path)
+        rigs = tuple(CameraRig.from_spec(c, sc.duration_s) for c in camera_specs(sc))
+        intr, traj = rigs[0].intrinsics, rigs[0].trajectory
         if sc.robots.poses is not None:
             pose = np.array(sc.robots.poses, dtype=float)
             pose[:, 2] = np.radians(pose[:, 2])
@@ -466,7 +559,7 @@ class World:
         nz = sc.noise
         noise = DetectionNoise(nz.pixel_std, nz.heading_std_deg, nz.dropout, nz.outlier, nz.swap, nz.margin_px,
                                nz.frame_drop)
-        return cls(sc, intr, traj, pose, target, height, shape, noise)
+        return cls(sc, intr, traj, pose, target, height, shape, noise, rigs)
 
 
 _PLACEMENTS: dict[tuple[bytes, int], np.ndarray] = {}

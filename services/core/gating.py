@@ -79,9 +79,12 @@ class DetectionGate:
     def reset(self) -> None:
         self.__init__(self.n, self.params)
 
-    def filter(self, points: np.ndarray, height_m: float, dt: float, heading: np.ndarray | None = None) -> GateResult:
+    def filter(self, points: np.ndarray, height_m: float, dt: float, heading: np.ndarray | None = None,
+               view: tuple[float, float, float, float] | None = None) -> GateResult:
         """``points`` (N, 2) calibrated image points of this frame (NaN rows: not detected),
-        ``height_m`` the camera height, ``dt`` seconds since the previous frame."""
+        ``height_m`` the camera height, ``dt`` seconds since the previous frame. ``view``
+        ``(x0, x1, y0, y1)``: where the detector can see (calibrated); a robot whose coasted
+        place falls outside it has left the image, not been missed, and is not coasted."""
         p = self.params
         n = self.n
         z = np.ascontiguousarray(points, dtype=np.float64).view(np.complex128).reshape(n)
@@ -139,6 +142,9 @@ class DetectionGate:
             moved = tracked & ~use
             self._last[moved] = A * self._last[moved] + t
             self._heading[moved] += np.angle(A)
+        if view is not None and coast.any():
+            c = self._last
+            coast &= (c.real >= view[0]) & (c.real <= view[1]) & (c.imag >= view[2]) & (c.imag <= view[3])
         out[coast] = self._last[coast]
         h_out = None
         if h is not None:

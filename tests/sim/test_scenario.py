@@ -1,6 +1,6 @@
 import pytest
 
-from skyherd.sim.scenario import ScenarioError, World, builtin_names, load, parse
+from skyherd.sim.scenario import ScenarioError, World, builtin_names, camera_specs, load, parse
 
 GOOD = """
 name = "t"
@@ -13,9 +13,12 @@ camera = { x = 0.0, y = 0.0, height_m = 20.0 }
 
 
 def test_builtins_load_with_expected_sizes():
-    assert builtin_names() == ["fig5", "fig6", "square20"]
+    assert builtin_names() == ["fig5", "fig6", "relay", "square20", "wide40"]
     sizes = {name: World.from_scenario(load(name)).n for name in builtin_names()}
-    assert sizes == {"fig5": 4, "fig6": 6, "square20": 20}
+    assert sizes == {"fig5": 4, "fig6": 6, "relay": 15, "square20": 20, "wide40": 40}
+    cams = {name: [c.name for c in camera_specs(load(name))] for name in builtin_names()}
+    assert cams == {"fig5": ["cam0"], "fig6": ["cam0"], "relay": ["left", "middle", "right"], "square20": ["cam0"],
+                    "wide40": ["west", "east"]}
     fig5 = load("fig5")
     assert sorted(map(tuple, fig5.target.world_points)) == [(-10, -8), (-10, -3), (-5, -8), (-5, -3)]
     assert fig5.trajectory.kind == "circle" and load("fig6").trajectory.kind == "spiral"
@@ -71,7 +74,7 @@ def test_structural_errors():
 
 
 def test_missing_scenario_lists_builtins(tmp_path):
-    with pytest.raises(ScenarioError, match="fig5, fig6, square20"):
+    with pytest.raises(ScenarioError, match="fig5, fig6, relay, square20, wide40"):
         load("nope")
     with pytest.raises(ScenarioError, match="no such scenario file"):
         load(tmp_path / "absent.toml")
@@ -117,3 +120,53 @@ def test_grid_dart_throwing_places_exactly_what_the_all_pairs_check_did(seed):
     assert np.array_equal(got, np.column_stack([np.array(pts), heading]))
     d = np.hypot(*(got[:, None, :2] - got[None, :, :2]).transpose(2, 0, 1))
     assert d[np.triu_indices(40, 1)].min() >= 1.3
+
+
+TWO_CAMERAS = """
+name = "two"
+[[cameras]]
+name = "a"
+height_m = 20.0
+trajectory = { kind = "static", center = [-10.0, 0.0] }
+[[cameras]]
+height_m = 25.0
+fx = 800.0
+trajectory = { kind = "circle", center = [10.0, 0.0], radius_m = 1.0, speed_mps = 0.2, keep_in_view = true }
+[robots]
+poses = [[-20.0, 0.0, 0.0], [0.0, 0.0, 90.0], [20.0, 0.0, 0.0]]
+[target]
+world_points = [[-20.0, 1.0], [0.0, 1.0], [20.0, 1.0]]
+camera = { x = 0.0, y = 0.0, height_m = 60.0 }
+"""
+
+
+def test_cameras_array_each_with_its_own_lens_and_path():
+    sc = parse(TWO_CAMERAS.encode(), "two.toml")
+    a, b = sc.cameras
+    assert (a.name, b.name) == ("a", "cam1")  # unnamed ones are numbered by position
+    assert (a.height_m, b.height_m, b.fx) == (20.0, 25.0, 800.0)
+    assert a.trajectory.kind == "static" and b.trajectory.keep_in_view and not a.trajectory.keep_in_view
+    assert b.trajectory.max_height_m is None  # no climbing above the planned height
+    # [camera] + [trajectory] mirror the first entry, so single-camera code keeps working.
+    assert sc.camera.height_m == 20.0 and sc.trajectory.center == (-10.0, 0.0)
+    world = World.from_scenario(sc)
+    assert [r.name for r in world.cameras] == ["a", "cam1"]
+    assert world.cameras[1].pose(0.0).height == 25.0 and world.camera_pose(0.0).x == -10.0
+    # A single [camera] still loads, as one entry of the array.
+    one = parse(GOOD.encode(), "t.toml")
+    (only,) = camera_specs(one)
+    assert only.name == "cam0" and only.height_m == one.camera.height_m and only.trajectory == one.trajectory
+
+
+def test_cameras_array_errors_name_the_key():
+    with pytest.raises(ScenarioError, match=r"\[camera\] \+ \[trajectory\].*not both"):
+        parse((TWO_CAMERAS + "[camera]\nheight_m = 30.0\n").encode(), "x.toml")
+    with pytest.raises(ScenarioError, match=r"cameras\[1\]\.name.*used twice"):
+        parse(TWO_CAMERAS.replace("height_m = 25.0", 'name = "a"\nheight_m = 25.0').encode(), "x.toml")
+    with pytest.raises(ScenarioError, match=r"cameras\[0\]\.name.*key chunk"):
+        parse(TWO_CAMERAS.replace('name = "a"', 'name = "a/b"').encode(), "x.toml")
+    with pytest.raises(ScenarioError, match=r"cameras\[1\]\.trajectory\.max_height_m"):
+        parse(TWO_CAMERAS.replace("keep_in_view = true", "keep_in_view = true, max_height_m = 10.0").encode(), "x")
+    # A robot no camera sees at the start: named, with every camera's pose.
+    with pytest.raises(ScenarioError, match=r"robot\(s\) \[2\] start outside every camera's view.*a CameraPose"):
+        parse(TWO_CAMERAS.replace("[20.0, 0.0, 0.0]]", "[60.0, 0.0, 0.0]]").encode(), "x.toml")

@@ -1,0 +1,145 @@
+"""Several cameras tied through the robots they see in common (services/core/multicam.py)."""
+
+import numpy as np
+import pytest
+
+from skyherd.services.core.formation import ControllerParams, FormationController, Hold
+from skyherd.services.core.multicam import (LinkParams, MultiCameraController, Responsibility, build_mosaic,
+                                            depth_in_view, fit_link)
+from skyherd.sim.camera import CameraPose, Intrinsics, heading_to_image, project
+
+INTR = Intrinsics()
+BOX = INTR.view_box()
+
+
+def seen(ground: np.ndarray, cam: CameraPose) -> np.ndarray:
+    """Complex calibrated points of ``ground`` robots, NaN outside the image."""
+    p = project(ground, cam)
+    z = p[:, 0] + 1j * p[:, 1]
+    inside = INTR.in_view(INTR.to_pixels(p))
+    return np.where(inside, z, complex("nan"))
+
+
+ROW = np.column_stack([np.linspace(-28.0, 28.0, 15), np.tile([-1.0, 1.0, 0.0], 5)])
+CAMS = [CameraPose(-16.0, 0.0, 0.3, 20.0), CameraPose(0.0, 1.0, -0.2, 22.0), CameraPose(16.0, 0.0, 2.9, 18.0)]
+
+
+def test_link_recovers_the_similarity_between_two_images():
+    za, zb = seen(ROW, CAMS[0]), seen(ROW, CAMS[1])
+    both = np.isfinite(za) & np.isfinite(zb)
+    assert both.sum() >= 3
+    lk = fit_link(za, zb, 20.0, 22.0)
+    assert lk is not None and lk.shared == both.sum()
+    assert abs(lk.A) == pytest.approx(22.0 / 20.0)  # the heights' ratio
+    # It maps every robot b sees onto where a would see it, in a's image or beyond.
+    zb_all = project(ROW, CAMS[1]) @ [1, 1j]
+    za_all = project(ROW, CAMS[0]) @ [1, 1j]
+    assert np.abs(lk.A * zb_all + lk.t - za_all).max() < 1e-9
+
+
+def test_link_refused_when_the_views_do_not_tie():
+    za, zb = seen(ROW, CAMS[0]), seen(ROW, CAMS[1])
+    one = np.where(np.arange(15) == np.flatnonzero(np.isfinite(za) & np.isfinite(zb))[0], zb, complex("nan"))
+    assert fit_link(za, one, 20.0, 22.0) is None  # one robot in common fixes nothing
+    assert fit_link(za, zb, 20.0, 40.0) is None  # the heights say another scale: refused
+    swapped = zb.copy()
+    i, j = np.flatnonzero(np.isfinite(za) & np.isfinite(zb))[:2]
+    swapped[[i, j]] = swapped[[j, i]]  # one camera mixed up two ids
+    assert fit_link(za, swapped, 20.0, 22.0, params=LinkParams(residual_m=0.3)) is None
+
+
+def test_mosaic_chains_three_views_into_the_first():
+    z = [seen(ROW, c) for c in CAMS]
+    assert not (np.isfinite(z[0]) & np.isfinite(z[2])).any()  # the outer two never meet
+    m = build_mosaic(z, [c.height for c in CAMS])
+    assert len(m.components) == 1 and m.components[0].cameras == (0, 1, 2)
+    assert (m.owner == 0).all()
+    # Every robot, even those only the far camera sees, lands where camera 0 would see it.
+    truth = project(ROW, CAMS[0]) @ [1, 1j]
+    assert np.abs(m.points[0] - truth).max() < 1e-9
+    # Headings are carried by the maps' rotations: a robot's heading is one direction.
+    heads = [heading_to_image(np.full(15, 0.4), c) for c in CAMS]
+    m = build_mosaic(z, [c.height for c in CAMS], [np.where(np.isfinite(zc), h, np.nan) for zc, h in zip(z, heads)])
+    fused = m.heading[0]
+    assert np.abs(np.angle(np.exp(1j * (fused - heads[0])))).max() < 1e-9
+
+
+def test_views_split_without_two_robots_in_common():
+    z = [seen(ROW, c) for c in CAMS[:2]]
+    shared = np.flatnonzero(np.isfinite(z[0]) & np.isfinite(z[1]))
+    z[1][shared[1:]] = np.nan  # camera 1 loses all but one shared robot
+    m = build_mosaic(z, [20.0, 22.0])
+    assert [c.cameras for c in m.components] == [(0,), (1,)]
+    counts = [int(np.isfinite(p).sum()) for p in m.points]
+    big = int(np.argmax(counts))
+    assert m.owner[shared[0]] == big  # seen by both: commanded by the part that sees more
+    assert ((m.owner >= 0) == (np.isfinite(z[0]) | np.isfinite(z[1]))).all()
+
+
+def test_depth_and_responsibility_with_hysteresis_and_memory():
+    assert depth_in_view(np.array([0j]), (-1, 1, -1, 1))[0] == pytest.approx(1.0)
+    assert depth_in_view(np.array([1 + 0j]), (-1, 1, -1, 1))[0] == pytest.approx(0.0)
+    duty = Responsibility(1, [(-1, 1, -1, 1), (0, 2, -1, 1)])
+    nan = complex("nan")
+    # On the seam (x = 0.5 in a, x = 0.5 in b's frame too: equal depth) it stays where it was.
+    assert duty.update([np.array([0.2 + 0j]), np.array([0.2 + 0j])], 0.03)[0] == 0
+    assert duty.update([np.array([0.5 + 0j]), np.array([0.6 + 0j])], 0.03)[0] == 0  # b only slightly deeper
+    assert duty.update([np.array([nan]), np.array([0.6 + 0j])], 0.03)[0] == 0  # a lost one frame: no handover
+    assert duty.handovers == 0
+    assert duty.update([np.array([0.9 + 0j]), np.array([1.0 + 0j])], 0.03)[0] == 1  # b clearly deeper
+    assert duty.handovers == 1
+    assert duty.update([np.array([nan]), np.array([nan])], 1.0)[0] == -1  # nobody sees it any more
+
+
+def params() -> ControllerParams:
+    return ControllerParams()
+
+
+TARGET_GROUND = np.column_stack([np.linspace(-28.0, 28.0, 15), np.zeros(15)])
+TARGET_CAM = CameraPose(0.0, 0.0, 0.0, 60.0)
+
+
+def test_one_command_per_robot_and_nothing_for_the_unseen():
+    target = project(TARGET_GROUND, TARGET_CAM)
+    ground = ROW.copy()
+    ground[14] = [60.0, 0.0]  # out of every view
+    z = [seen(ground, c) for c in CAMS]
+    mctl = MultiCameraController(target, 60.0, params(), 3, [BOX] * 3)
+    pts = [np.column_stack([zc.real, zc.imag]) for zc in z]
+    out = mctl.tick(pts, [c.height for c in CAMS], None, 1 / 30)
+    assert out.status[14] == Hold.NOT_DETECTED and out.v[14] == 0 and out.omega[14] == 0 and out.unseen[14]
+    assert (out.owner_ref[:14] == 0).all()
+    # The same as one controller on the fused points in camera 0's frame: one virtual camera.
+    fused = out.mosaic.points[0]
+    ref = FormationController(target, 60.0, params())
+    res = ref.tick(np.column_stack([fused.real, fused.imag]), CAMS[0].height, None, 1 / 30)
+    assert np.allclose(out.v, res.v) and np.allclose(out.omega, res.omega)
+    # Goals shown in each camera are that camera's view of the same ground goals.
+    A, t = out.mosaic.components[0].maps[2]
+    assert np.allclose(out.goals[2][:14] * A + t, res.goals_c[:14])
+
+
+def test_links_carried_by_the_cameras_own_motion_when_no_robot_is_shared():
+    z = [seen(ROW, c) for c in CAMS[:2]]
+    mctl = MultiCameraController(project(ROW, TARGET_CAM), 60.0, params(), 2, [BOX] * 2)
+    pts = lambda zs: [np.column_stack([q.real, q.imag]) for q in zs]  # noqa: E731
+    mctl.tick(pts(z), [20.0, 22.0], None, 1 / 30, [(1 + 0j, 0j), (1 + 0j, 0j)])
+    # Both drones move; the robots they shared leave camera 1's detections this frame.
+    moved = [CameraPose(-15.5, 0.2, 0.32, 20.0), CameraPose(0.4, 1.1, -0.15, 22.0)]
+    motion = []
+    for before, after in zip(CAMS[:2], moved):
+        probe = np.array([[0.0, 0.0], [5.0, 1.0]])
+        a, b = project(probe, before) @ [1, 1j], project(probe, after) @ [1, 1j]
+        A = (b[1] - b[0]) / (a[1] - a[0])
+        motion.append((A, b[0] - A * a[0]))
+    z2 = [seen(ROW, c) for c in moved]
+    z2[1][np.isfinite(z2[0])] = np.nan
+    out = mctl.tick(pts(z2), [20.0, 22.0], None, 1 / 30, motion)
+    assert out.mosaic.components[0].cameras == (0, 1)  # still tied, by the carried link
+    A, t = out.mosaic.components[0].maps[1]
+    truth = project(ROW, moved[0]) @ [1, 1j]
+    assert np.abs(A * (project(ROW, moved[1]) @ [1, 1j]) + t - truth).max() < 1e-6
+    # ... for hold_s only: without shared robots for longer the views part.
+    for _ in range(40):
+        out = mctl.tick(pts(z2), [20.0, 22.0], None, 1 / 30, [(1 + 0j, 0j), (1 + 0j, 0j)])
+    assert len(out.mosaic.components) == 2
