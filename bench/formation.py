@@ -35,6 +35,7 @@ def run_case(args: tuple) -> dict:
         "deadlocked": r.deadlocked, "at_goal": r.at_goal, "formation_error_m": round(r.formation_error_m, 4),
         "settled_path_m": round(r.settled_path_m, 4), "omega_flips_per_min": round(r.omega_flips_per_min, 1),
         "infeasible_fraction": r.infeasible_fraction, "tick_ms": round(r.tick_ms, 3),
+        "cameras": r.cameras, "robots_ever_unseen": r.robots_ever_unseen, "handovers": r.handovers,
     }
 
 
@@ -69,8 +70,11 @@ def summarise(rows: list[dict]) -> list[dict]:
     counts as infinitely slow; one that starts in formation, limit 0, has no ratio), breaches,
     collisions, deadlocks, worst settled path, worst tick."""
     out = []
-    for m in dict.fromkeys(r["method"] for r in rows):
-        rs = [r for r in rows if r["method"] == m]
+    def group(r: dict) -> str:
+        return r["method"] + (" multi-cam" if r.get("cameras", 1) > 1 else "")
+
+    for m in dict.fromkeys(group(r) for r in rows):
+        rs = [r for r in rows if group(r) == m]
         ratios = np.array([np.inf if r["converged_s"] is None else r["limit_ratio"] for r in rs
                            if r["converged_s"] is None or r["limit_ratio"] is not None] or [np.nan])
         conv = [r for r in rs if r["converged_s"] is not None]
@@ -82,6 +86,7 @@ def summarise(rows: list[dict]) -> list[dict]:
             "min_distance_over_safety": min(r["min_distance_m"] / r["safety_radius_m"] for r in rs),
             "worst_settled_path_m": max((r["settled_path_m"] for r in conv), default=None),
             "worst_tick_ms": max(r["tick_ms"] for r in rs),
+            "robots_ever_unseen": sum(r.get("robots_ever_unseen", 0) for r in rs),
         })
     return out
 
@@ -89,7 +94,7 @@ def summarise(rows: list[dict]) -> list[dict]:
 def format_rows(rows: list[dict]) -> str:
     head = (f"{'case':16s} {'scale':5s} {'camera':6s} {'faults':6s} {'seed':>4s} {'method':15s} {'N':>3s} "
             f"{'conv s':>7s} {'limit s':>7s} {'ratio':>6s} {'min/safe':>8s} {'coll':>4s} {'dead':>4s} {'at goal':>7s} "
-            f"{'settled':>7s} {'infeas':>6s} {'tick ms':>7s}")
+            f"{'settled':>7s} {'infeas':>6s} {'tick ms':>7s} {'cams':>4s} {'unseen':>6s} {'handover':>8s}")
     lines = [head]
     for r in rows:
         conv = "never" if r["converged_s"] is None else f"{r['converged_s']:.1f}"
@@ -100,16 +105,18 @@ def format_rows(rows: list[dict]) -> str:
                      f"{r['min_distance_m'] / r['safety_radius_m']:>8.3f} {r['collisions']:>4d} "
                      f"{'yes' if r['deadlocked'] else 'no':>4s} {r['at_goal']:>3d}/{r['robots']:<3d} "
                      f"{r['settled_path_m']:>7.3f} {inf:>6s} "
-                     f"{r['tick_ms']:>7.3f}")
+                     f"{r['tick_ms']:>7.3f} {r.get('cameras', 1):>4d} {r.get('robots_ever_unseen', 0):>6d} "
+                     f"{r.get('handovers', 0):>8d}")
     return "\n".join(lines)
 
 
 def format_summary(summary: list[dict]) -> str:
-    lines = [f"{'method':15s} {'runs':>4s} {'conv':>4s} {'median':>6s} {'worst':>6s} {'breach':>6s} {'coll':>4s} "
-             f"{'dead':>4s} {'min/safe':>8s} {'settled':>7s} {'tick ms':>7s}"]
+    lines = [f"{'method':21s} {'runs':>4s} {'conv':>4s} {'median':>6s} {'worst':>6s} {'breach':>6s} {'coll':>4s} "
+             f"{'dead':>4s} {'min/safe':>8s} {'settled':>7s} {'tick ms':>7s} {'unseen':>6s}"]
     for s in summary:
         settled = "-" if s["worst_settled_path_m"] is None else f"{s['worst_settled_path_m']:.3f}"
-        lines.append(f"{s['method']:15s} {s['runs']:>4d} {s['converged']:>4d} {s['median_ratio']:>6.2f} "
+        lines.append(f"{s['method']:21s} {s['runs']:>4d} {s['converged']:>4d} {s['median_ratio']:>6.2f} "
                      f"{s['worst_ratio']:>6.2f} {s['breaches']:>6d} {s['collisions']:>4d} {s['deadlocked']:>4d} "
-                     f"{s['min_distance_over_safety']:>8.3f} {settled:>7s} {s['worst_tick_ms']:>7.3f}")
+                     f"{s['min_distance_over_safety']:>8.3f} {settled:>7s} {s['worst_tick_ms']:>7.3f} "
+                     f"{s.get('robots_ever_unseen', 0):>6d}")
     return "\n".join(lines)

@@ -132,6 +132,12 @@ def _format_summary(s: dict) -> str:
         f"faults            {s['frames_dropped']} frames lost, {s['detections_rejected']} detections rejected "
         f"by the outlier gate",
         f"path length       {', '.join(f'{x:.1f}' for x in s['path_length_m'])} m",
+    ]
+    if s.get("cameras", 1) > 1 or s.get("robots_ever_unseen"):
+        lines.append(f"cameras           {s['cameras']}: {s['handovers']} handovers between views, "
+                     f"{s['robots_ever_unseen']} robots ever outside every view "
+                     f"(held {s['held_unseen_s']:.1f} robot-seconds)")
+    lines += [
         f"time              {s['sim_s']:.1f} s simulated in {s['wall_s']:.2f} s wall "
         f"({s['speedup']:.0f}x real time)",
     ]
@@ -152,10 +158,12 @@ def _cmd_bench_formation(args: argparse.Namespace) -> int:
 
     if args.seeds < 1:
         raise SystemExit(f"skyherd bench formation: --seeds must be >= 1, got {args.seeds}")
-    cases = suite.cases(names=pick(args.cases, suite.CASES, "case"), scales=pick(args.scales, suite.SCALES, "scale"),
-                        cameras=pick(args.cameras, suite.CAMERAS, "camera"),
-                        faults={"both": (False, True), "on": (True,), "off": (False,)}[args.faults],
-                        seeds=tuple(range(args.seeds)))
+    names = pick(args.cases, suite.CASES + suite.MULTI_CASES, "case")
+    faults = {"both": (False, True), "on": (True,), "off": (False,)}[args.faults]
+    seeds = tuple(range(args.seeds))
+    cases = suite.cases(names=[x for x in names if x in suite.CASES], scales=pick(args.scales, suite.SCALES, "scale"),
+                        cameras=pick(args.cameras, suite.CAMERAS, "camera"), faults=faults, seeds=seeds)
+    cases += suite.multi_cases([x for x in names if x in suite.MULTI_CASES], faults=faults, seeds=seeds)
     methods = pick(args.methods, ("cbf", "gyroscopic"), "method")
     rows = bench_formation(cases, methods, assignment=args.assignment, progress=not args.json and sys.stderr.isatty())
     summary = summarise(rows)
@@ -664,7 +672,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "bridge across three network-namespace hosts over mutual TLS vs loopback TCP (root)")
     p.add_argument("--json", action="store_true", help="print a JSON list of rows")
     g = p.add_argument_group("formation suite")
-    g.add_argument("--cases", help="comma-separated cases (default: all)")
+    g.add_argument("--cases", help="comma-separated cases (default: all, the several-camera ones wide40 and relay "
+                                   "included)")
     g.add_argument("--scales", help="lab,paper (default: both)")
     g.add_argument("--cameras", help="static,circle,spiral (default: all)")
     g.add_argument("--faults", choices=["both", "on", "off"], default="both", help="detector faults (default: both)")

@@ -38,11 +38,29 @@ def plot_run(result: SimResult, path: str | Path, compare: SimResult | None = No
     def top_view(ax, res: SimResult, title: str) -> None:
         p = np.asarray(res.trace.pose)
         c = np.asarray(res.trace.camera)
-        ax.plot(c[:, 0], c[:, 1], color="0.5", lw=1, label="camera")
-        ax.plot(c[0, 0], c[0, 1], "s", mfc="none", mec="0.3", ms=9)
-        ax.plot(c[0, 0], c[0, 1], "o", mfc="none", mec="0.3", ms=5)
-        fov = footprint_in_view(res.world.intrinsics, CameraPose(*c[0], res.world.scenario.camera.height_m))
-        ax.fill(fov[:, 0], fov[:, 1], color="0.8", alpha=0.25, lw=0, label="camera view at t=0")
+        if res.trace.cameras:  # several cameras (or one keeping its robots in view): each path and view
+            rigs = np.asarray(res.trace.cameras)  # (T, C, 4)
+            shades = plt.cm.Set2(np.arange(rigs.shape[1]) % 8)
+            for j, rig in enumerate(res.world.cameras):
+                path = rigs[:, j]
+                ax.plot(path[:, 0], path[:, 1], color=shades[j], lw=1)
+                ax.plot(path[0, 0], path[0, 1], "s", mfc="none", mec=shades[j], ms=9)
+                for k, alpha, label in ((0, 0.18, "view at t=0"), (-1, 0.0, "view at the end")):
+                    fov = footprint_in_view(rig.intrinsics, CameraPose(*path[k]))
+                    if alpha:
+                        ax.fill(fov[:, 0], fov[:, 1], color=shades[j], alpha=alpha, lw=0, label=f"{rig.name} {label}")
+                    else:
+                        ax.plot(*np.vstack([fov, fov[:1]]).T, color=shades[j], lw=1, ls=":",
+                                label=f"{rig.name} {label}")
+            c = np.vstack([rigs[:, :, :2].reshape(-1, 2)]
+                          + [footprint_in_view(r.intrinsics, CameraPose(*rigs[k, j])) for j, r in enumerate(res.world.cameras)
+                             for k in (0, -1)])
+        else:
+            ax.plot(c[:, 0], c[:, 1], color="0.5", lw=1, label="camera")
+            ax.plot(c[0, 0], c[0, 1], "s", mfc="none", mec="0.3", ms=9)
+            ax.plot(c[0, 0], c[0, 1], "o", mfc="none", mec="0.3", ms=5)
+            fov = footprint_in_view(res.world.intrinsics, CameraPose(*c[0], res.world.scenario.camera.height_m))
+            ax.fill(fov[:, 0], fov[:, 1], color="0.8", alpha=0.25, lw=0, label="camera view at t=0")
         for k in range(n):
             ax.plot(p[:, k, 0], p[:, k, 1], color=colors[k], lw=2)
             for pose, face in ((p[0, k], "none"), (p[-1, k], colors[k])):
@@ -77,7 +95,8 @@ def plot_run(result: SimResult, path: str | Path, compare: SimResult | None = No
     ax.plot(tgt[:, 0], tgt[:, 1], "kx", ms=8, label="target image")
     ax.invert_yaxis()
     ax.set_aspect("equal")
-    ax.set_title("image plane (calibrated; y down)")
+    ax.set_title("image plane (calibrated; y down)" if not tr.cameras
+                 else f"image plane of {result.world.cameras[0].name} (calibrated; y down)")
     ax.legend(fontsize=7)
 
     v, w = np.asarray(tr.v), np.asarray(tr.omega)

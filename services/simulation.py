@@ -454,7 +454,7 @@ def simulate_cameras(sc: Scenario, world: World, avoidance: bool | None, seed: i
         tr.goals.append(as_real(res.goals[0]) if res is not None else np.full((n, 2), np.nan))
         tr.v.append(v)
         tr.omega.append(omega)
-        main = res.results.get(0) if res is not None else None
+        main = res.results.get(mctl.main) if res is not None else None
         Ad, td = main.desired if main is not None else (complex("nan"), complex("nan"))
         tr.hd.append(np.array([Ad.real, -Ad.imag, td.real, td.imag]))
         tr.seen_by.append(visible)

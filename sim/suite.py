@@ -20,6 +20,11 @@ The cases (robots, start -> target):
 * ``cluster12_ring``: a tight hexagonal cluster (1.5 safety radii) spreading to a ring
 * ``away10``: ten robots in a row, each starting faced directly away from its goal
 
+Several cameras (``MULTI_CASES``, built-in scenarios at their own scale, camera ``multi``):
+
+* ``wide40``: 40 robots over twice one camera's footprint, two drones keeping their robots in view
+* ``relay``: three static cameras in a row, robots handed from the middle view to the outer ones
+
 Pure: returns :class:`~skyherd.sim.scenario.Scenario` objects, validated like files.
 """
 
@@ -36,6 +41,7 @@ SCALES: dict[str, float] = {"lab": 1.0, "paper": 5.0}
 CAMERAS: tuple[str, ...] = ("static", "circle", "spiral")
 CASES: tuple[str, ...] = ("fig5", "fig6", "crowd20_circle", "crowd30_circle", "crowd50_grid", "crowd16_line", "swap8",
                           "square20", "cluster12_ring", "away10")
+MULTI_CASES: tuple[str, ...] = ("wide40", "relay")  # several cameras: the built-in scenarios of that name
 CAMERA_M: dict[str, float] = {"crowd16_line": 6.0}  # cases whose shape needs a wider view than 5 m gives
 FAULTS: dict = {"pixel_std": 1.0, "dropout": 0.1, "outlier": 0.05, "swap": 0.01, "frame_drop": 0.1}
 
@@ -136,6 +142,8 @@ def build(case: Case, method: str = "cbf", assignment: str = "fixed", duration_s
           camera_m: float | None = None) -> Scenario:
     """The scenario of one case, validated like a file; ``camera_m`` overrides its camera's height
     (lab scale)."""
+    if case.name in MULTI_CASES:
+        return _multi(case, method, assignment, duration_s)
     k = SCALES[case.scale]
     rng = np.random.default_rng(1000 + case.seed)
     robots, target = _geometry(case.name, rng)
@@ -171,6 +179,25 @@ def build(case: Case, method: str = "cbf", assignment: str = "fixed", duration_s
     return from_dict(d, f"suite case {case.label}")
 
 
+def _multi(case: Case, method: str, assignment: str, duration_s: float | None) -> Scenario:
+    """A several-camera case: the built-in scenario, with the suite's faults, method, assignment."""
+    import msgspec
+
+    from .scenario import revalidate
+
+    sc = load(case.name)
+    rep = msgspec.structs.replace
+    sc = rep(sc, name=case.label, seed=case.seed, duration_s=duration_s or sc.duration_s,
+             target=rep(sc.target, assignment=assignment), avoidance=rep(sc.avoidance, method=method),
+             noise=rep(sc.noise, **FAULTS) if case.faults else sc.noise)
+    return revalidate(sc, f"suite case {case.label}")
+
+
+def multi_cases(names=MULTI_CASES, faults=(False, True), seeds=(0,)) -> list[Case]:
+    """The several-camera cases asked for (scale ``paper``: they are; camera ``multi``)."""
+    return [Case(n, "paper", "multi", f, seed) for n in names for f in faults for seed in seeds]
+
+
 def _scaled_robots(robots: dict, k: float) -> dict:
     out = dict(robots)
     if "random" in out:
@@ -193,6 +220,10 @@ def from_label(label: str) -> Scenario:
     (defaults: lab, static, no faults, seed 0, fixed ids) -- what ``skyherd simulate suite:...``
     and the live stack's ``--scenario suite:...`` load."""
     parts = [x for x in label.split("/") if x]
+    if parts and parts[0] in MULTI_CASES:
+        return build(Case(parts[0], "paper", "multi", "faults" in parts,
+                          next((int(x[1:]) for x in parts if x.startswith("s") and x[1:].isdigit()), 0)),
+                     assignment="optimal" if "assign" in parts else "fixed")
     if not parts or parts[0] not in CASES:
         raise KeyError(f"no suite case {label!r}: expected NAME[/lab|paper][/static|circle|spiral][/faults]"
                        f"[/sSEED][/assign] with NAME one of {', '.join(CASES)}")

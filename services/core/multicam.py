@@ -15,7 +15,7 @@ over the robots ``S`` both see:
 Two robots that do not coincide fix the four unknowns; more make the fit least squares.
 
 Cameras linked this way form the components of the *overlap graph*. In each component the
-lowest-numbered camera is the reference; the others' points are carried into its image along a
+camera fewest links from all others is the reference (the lowest-numbered among equals); the others' points are carried into its image along a
 spanning tree (links sharing the most robots first), and a robot seen by several cameras gets the
 mean of its mapped points and of its mapped headings (``angle + arg A``): one point per robot,
 so one command, whichever cameras see it. The component is then one virtual camera at the
@@ -62,7 +62,7 @@ class LinkParams:
     # Tracking (MultiCameraController): each frame the last link is carried by both cameras' own
     # image motion, then moved ``blend`` of the way to the fresh fit; without a fresh fit it lives
     # on carried alone for ``hold_s`` (a lost frame or a dropped detection does not split the views).
-    blend: float = 0.25
+    blend: float = 0.1
     hold_s: float = 1.0
 
 
@@ -133,13 +133,23 @@ def build_mosaic(points: list[np.ndarray], heights: list[float], headings: list[
     if links is None:
         links = [lk for a in range(C) for b in range(a + 1, C)
                  if (lk := fit_link(points[a], points[b], heights[a], heights[b], a, b, params)) is not None]
-    # Components: a spanning tree per component, grown from its lowest camera along the links that
-    # share the most robots (Prim's, maximum weight): the best-determined maps chain first.
+    # Components first (union of linked cameras), then per component a spanning tree grown from
+    # its centre (the camera fewest links away from all others: every map chains as few fits as
+    # possible) along the links that share the most robots (Prim's, maximum weight).
+    adj: dict[int, set[int]] = {c: set() for c in range(C)}
+    for lk in links:
+        adj[lk.a].add(lk.b)
+        adj[lk.b].add(lk.a)
     placed: dict[int, tuple[complex, complex]] = {}
     components: list[Component] = []
-    for ref in range(C):
-        if ref in placed:
+    for start in range(C):
+        if start in placed:
             continue
+        members, frontier = {start}, [start]
+        while frontier:
+            frontier = [b for a in frontier for b in adj[a] if b not in members]
+            members.update(frontier)
+        ref = min(sorted(members), key=lambda c: _eccentricity(c, adj))
         maps = {ref: (1 + 0j, 0j)}
         placed[ref] = maps[ref]
         while True:
@@ -180,6 +190,17 @@ def build_mosaic(points: list[np.ndarray], heights: list[float], headings: list[
     for i in reversed(order):  # the component seeing the most robots writes last, so it wins
         owner[np.isfinite(fused[i])] = i
     return Mosaic(components, fused, fused_heading, seen, owner, links)
+
+
+def _eccentricity(c: int, adj: dict[int, set[int]]) -> int:
+    """Hops from camera ``c`` to the farthest camera linked to it (breadth first)."""
+    seen, frontier, hops = {c}, [c], 0
+    while True:
+        frontier = [b for a in frontier for b in adj[a] if b not in seen]
+        if not frontier:
+            return hops
+        seen.update(frontier)
+        hops += 1
 
 
 def depth_in_view(z: np.ndarray, box: Box) -> np.ndarray:
@@ -277,6 +298,11 @@ class MultiCameraController:
         self._idle: dict[int, float] = {}  # seconds since each controller last ticked
         self._main: int | None = None  # the reference of the component commanding the most robots
         self._links: dict[tuple[int, int], tuple[complex, complex, float, int]] = {}  # A, t, age s, shared
+
+    @property
+    def main(self) -> int | None:
+        """The reference camera of the part commanding the most robots (None before any)."""
+        return self._main
 
     def perm(self) -> np.ndarray:
         """Robot -> target point, as the main component's controller assigns them."""

@@ -53,15 +53,16 @@ def test_mosaic_chains_three_views_into_the_first():
     assert not (np.isfinite(z[0]) & np.isfinite(z[2])).any()  # the outer two never meet
     m = build_mosaic(z, [c.height for c in CAMS])
     assert len(m.components) == 1 and m.components[0].cameras == (0, 1, 2)
+    assert m.components[0].ref == 1  # the middle one: one link from each end, no map chains two
     assert (m.owner == 0).all()
-    # Every robot, even those only the far camera sees, lands where camera 0 would see it.
-    truth = project(ROW, CAMS[0]) @ [1, 1j]
+    # Every robot, even those only an outer camera sees, lands where the middle one would see it.
+    truth = project(ROW, CAMS[1]) @ [1, 1j]
     assert np.abs(m.points[0] - truth).max() < 1e-9
     # Headings are carried by the maps' rotations: a robot's heading is one direction.
     heads = [heading_to_image(np.full(15, 0.4), c) for c in CAMS]
     m = build_mosaic(z, [c.height for c in CAMS], [np.where(np.isfinite(zc), h, np.nan) for zc, h in zip(z, heads)])
     fused = m.heading[0]
-    assert np.abs(np.angle(np.exp(1j * (fused - heads[0])))).max() < 1e-9
+    assert np.abs(np.angle(np.exp(1j * (fused - heads[1])))).max() < 1e-9
 
 
 def test_views_split_without_two_robots_in_common():
@@ -108,11 +109,11 @@ def test_one_command_per_robot_and_nothing_for_the_unseen():
     pts = [np.column_stack([zc.real, zc.imag]) for zc in z]
     out = mctl.tick(pts, [c.height for c in CAMS], None, 1 / 30)
     assert out.status[14] == Hold.NOT_DETECTED and out.v[14] == 0 and out.omega[14] == 0 and out.unseen[14]
-    assert (out.owner_ref[:14] == 0).all()
-    # The same as one controller on the fused points in camera 0's frame: one virtual camera.
+    assert (out.owner_ref[:14] == 1).all()
+    # The same as one controller on the fused points in the middle camera's frame: one virtual camera.
     fused = out.mosaic.points[0]
     ref = FormationController(target, 60.0, params())
-    res = ref.tick(np.column_stack([fused.real, fused.imag]), CAMS[0].height, None, 1 / 30)
+    res = ref.tick(np.column_stack([fused.real, fused.imag]), CAMS[1].height, None, 1 / 30)
     assert np.allclose(out.v, res.v) and np.allclose(out.omega, res.omega)
     # Goals shown in each camera are that camera's view of the same ground goals.
     A, t = out.mosaic.components[0].maps[2]
