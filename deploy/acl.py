@@ -9,16 +9,19 @@ Who may do what, per fleet (``s`` = ``skyherd/<fleet>/``):
 ================  ==================================================  =======================================
 identity          puts                                                subscribes
 ================  ==================================================  =======================================
-controller        ``controller/commands``, ``controller/telemetry``   ``camera/detections``, ``bridge/ack``,
+controller        ``controller/commands``, ``controller/telemetry``   ``camera/detections``,
+                                                                      ``camera/*/detections``, ``bridge/ack``,
                   (and answers ``controller/target`` queries)         ``controller/target/set``
 bridge            ``robot/*/cmd``, ``bridge/ack``                     ``controller/commands``, ``bridge/estop/*/*``
 fleet             ``sim/truth``                                       ``robot/*/cmd``
 ros2              --                                                  ``robot/*/cmd``
 camera            ``camera/detections``, ``camera/image``             ``sim/truth``, ``drone/pose``
+camera-<c>        ``camera/<c>/detections``, ``camera/<c>/image``     ``sim/truth``, ``drone/<c>/pose``
 drone             ``drone/pose``, ``bridge/estop/drone/*``            --
-recorder          --                                                  ``controller/*``, ``camera/*``,
+drone-<c>         ``drone/<c>/pose``                                  --
+recorder          --                                                  ``controller/*``, ``camera/**``,
                                                                       ``bridge/ack``, ``status/*``, ``sim/truth``,
-                                                                      ``drone/pose``
+                                                                      ``drone/pose``, ``drone/*/pose``
 operator          ``bridge/estop/*/*`` (engage and release any stop),  everything of its fleet (read-only tools:
                   ``controller/target/set``                            ``status``, ``watch``, ``target snapshot``)
 ================  ==================================================  =======================================
@@ -41,7 +44,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from skyherd.protocol.keys import Keys
+from skyherd.protocol.keys import Keys, service_role
 
 from .certs import OPERATORS, identity
 
@@ -65,21 +68,27 @@ def grants(name: str, keys: Keys, operator: bool = False) -> Grants:
     """The grants of the service (or, ``operator``, the operator) called ``name``."""
     k = keys
     own = (k.status(name), k.estop(name))
+    role, camera = service_role(name)
+    if camera is not None:  # one of several cameras: the camera's grants, on that camera's own keys
+        # (no e-stop release: one of several drones holds no robot, its camera only goes silent)
+        g = grants(role, keys.for_camera(camera))
+        mine = tuple(x for x in g.put[2:] if "/bridge/estop/" not in x)
+        return Grants(put=(*own, *mine), sub=g.sub, alive=(k.liveliness(name),))
     if operator:
         tools = tuple(k.status(t) for t in OPERATOR_TOOLS)
         return Grants(put=(*own, *tools, f"{k.base}/bridge/estop/*/*", k.target_set),
                       sub=(f"{k.base}/**",), ask=(k.target, f"{k.base}/**"),
                       alive=(k.liveliness(name), *(k.liveliness(t) for t in OPERATOR_TOOLS)), watch_alive=True)
     table = {
-        "controller": Grants(put=(k.commands, k.controller_telemetry), sub=(k.detections, k.acks, k.target_set),
-                             serve=(k.target,)),
+        "controller": Grants(put=(k.commands, k.controller_telemetry),
+                             sub=(k.detections, k.detections_all, k.acks, k.target_set), serve=(k.target,)),
         "bridge": Grants(put=(k.robot_cmd_all, k.acks), sub=(k.commands, k.estop_all)),
         "fleet": Grants(put=(k.truth,), sub=(k.robot_cmd_all,)),
         "ros2": Grants(sub=(k.robot_cmd_all,)),
         "camera": Grants(put=(k.detections, k.camera_image), sub=(k.truth, k.drone_pose)),
         "drone": Grants(put=(k.drone_pose, k.estop("drone", engage=False))),
-        "recorder": Grants(sub=(f"{k.base}/controller/*", f"{k.base}/camera/*", k.acks, k.status_all, k.truth,
-                                k.drone_pose)),
+        "recorder": Grants(sub=(f"{k.base}/controller/*", f"{k.base}/camera/**", k.acks, k.status_all, k.truth,
+                                k.drone_pose, k.drone_pose_all)),
         "health-watch": Grants(sub=(k.status_all,)),
         "router": Grants(),
         "vehicle": Grants(),

@@ -12,7 +12,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from skyherd.protocol.keys import Keys
+from skyherd.protocol.keys import Keys, service_role
 from skyherd.sim.scenario import Scenario, World
 
 from skyherd.services.bridge import BridgeService
@@ -27,12 +27,43 @@ ZENOH_LESS: frozenset[str] = frozenset({"vehicle", "viewer"})  # MAVLink only, l
 
 
 def stack_services(drone: bool, recorder: bool = False, real_vehicle: bool = False,
-                   ros2: bool = False) -> tuple[str, ...]:
+                   ros2: bool = False, cameras: list[str] | None = None) -> tuple[str, ...]:
     """The processes of a stack, in start order (the recorder before anything it records);
     ``real_vehicle``: the adapter flies a vehicle at a MAVLink URL, no simulated one; ``ros2``:
-    the robots listen on ROS 2 topics, driven by the ``ros2`` adapter after the bridge."""
+    the robots listen on ROS 2 topics, driven by the ``ros2`` adapter after the bridge.
+    ``cameras``: the names of several cameras -- each gets its own ``camera-<name>``,
+    ``drone-<name>`` and ``vehicle-<name>`` (see :func:`skyherd.protocol.keys.service_role`)."""
     flying = (("drone",) if real_vehicle else DRONE_SERVICES) if drone else ()
-    return SERVICES[:1] + (("recorder",) if recorder else ()) + flying + SERVICES[1:] + (("ros2",) if ros2 else ())
+    rest = SERVICES[1:]
+    if cameras and len(cameras) > 1:
+        flying = tuple(f"{role}-{c}" for c in cameras for role in flying)
+        rest = tuple(x for name in rest for x in ([f"camera-{c}" for c in cameras] if name == "camera" else [name]))
+    return SERVICES[:1] + (("recorder",) if recorder else ()) + flying + rest + (("ros2",) if ros2 else ())
+
+
+def camera_plan(scenario: str, drone: bool, mavlink_url: str | None = None,
+                mavlink_port: int | None = None) -> tuple[list[str] | None, int | dict | None]:
+    """A stack's cameras (None: the one camera) and where each simulated vehicle talks MAVLink:
+    one UDP port, a port per camera, or None (no drone, or a real vehicle at ``mavlink_url``)."""
+    from skyherd.sim.scenario import camera_specs, load
+
+    names = [c.name for c in camera_specs(load(scenario))]
+    cameras = names if len(names) > 1 else None
+    if cameras and mavlink_url is not None:
+        raise ValueError("--mavlink flies one vehicle; a scenario with several cameras names each one's vehicle "
+                         "in its [[cameras]] entry (mavlink = URL)")
+    if not drone or mavlink_url is not None:
+        return cameras, None
+    if cameras:
+        return cameras, {c: free_udp_port() for c in cameras}
+    return cameras, mavlink_port or free_udp_port()
+
+
+def per_camera(service: str, table: dict, default=None):
+    """``table``'s entry for a per-camera service: its own name's (``camera-west``), else its
+    role's (``camera``), else ``default``."""
+    role, _ = service_role(service)
+    return table.get(service, table.get(role, default))
 
 
 @dataclass(frozen=True)
@@ -110,19 +141,36 @@ class ThreadStack:
         self.endpoint = self.endpoint or f"{scheme}/127.0.0.1:{free_port()}"
         self.world = World.from_scenario(self.scenario, self.seed)
         self.keys = Keys(self.fleet)
+        self.vehicles: dict = {}  # camera name (None: the one camera) -> its simulated vehicle
+        if self.telemetry is not None and len(self.world.cameras) > 1:
+            self.telemetry.cameras = self.world.camera_names
 
-    def _spawn_vehicle(self) -> None:
+    @property
+    def camera_names(self) -> list[str | None]:
+        """Each camera's name, or [None]: the one camera of most scenarios (plain keys and names)."""
+        return self.world.camera_names if len(self.world.cameras) > 1 else [None]
+
+    @staticmethod
+    def per_camera_name(role: str, camera: str | None) -> str:
+        return role if camera is None else f"{role}-{camera}"
+
+    def _spawn_vehicle(self, camera: str | None = None) -> int:
+        """A simulated autopilot where ``camera``'s trajectory starts; returns its MAVLink port."""
         from skyherd.protocol.mavlink_modes import FLAVOURS
         from skyherd.sim.mavlink_vehicle import SimulatedVehicle
 
-        x, y, _ = self.world.trajectory.pose(0.0)
-        self.mavlink_port = free_udp_port()
-        self.vehicle = SimulatedVehicle(f"udpout:127.0.0.1:{self.mavlink_port}", FLAVOURS[self.autopilot],
-                                        home_ned=(y, x))
+        x, y, _ = self.world.for_camera(camera).trajectory.pose(0.0)
+        port = free_udp_port()
+        vehicle = SimulatedVehicle(f"udpout:127.0.0.1:{port}", FLAVOURS[self.autopilot], home_ned=(y, x))
+        self.vehicles[camera] = vehicle
+        if camera is None:
+            self.vehicle, self.mavlink_port = vehicle, port
         stop = threading.Event()
-        thread = threading.Thread(target=self.vehicle.run, args=(stop,), name="skyherd-vehicle", daemon=True)
-        self.running["vehicle"] = _Running(stop, thread)
+        name = self.per_camera_name("vehicle", camera)
+        thread = threading.Thread(target=vehicle.run, args=(stop,), name=f"skyherd-{name}", daemon=True)
+        self.running[name] = _Running(stop, thread)
         thread.start()
+        return port
 
     def session_config(self, name: str, identity: str | None = None):
         """The Zenoh config of the service ``name`` (its certificate ``identity``, default the
@@ -139,7 +187,7 @@ class ThreadStack:
             client_file(identity or name, d, self.endpoint)
         return zenoh.Config.from_json5(text)
 
-    def _spawn(self, name: str, make) -> None:
+    def _spawn(self, name: str, make, keys: Keys | None = None) -> None:
         stop = threading.Event()
         ready = threading.Event()
         slot = _Running(stop)
@@ -147,7 +195,7 @@ class ThreadStack:
         def body() -> None:
             conf = self.session_config(name)
             tel = self.telemetry.telemetry(name) if self.telemetry is not None else None
-            with Runtime(name, self.keys, conf, telemetry=tel) as rt:
+            with Runtime(name, keys or self.keys, conf, telemetry=tel) as rt:
                 slot.runtime = rt
                 slot.service = make(rt)
                 ready.set()
@@ -175,15 +223,22 @@ class ThreadStack:
                                                         wheels=wheels))
         self._spawn("controller", lambda rt: ControllerService.from_world(rt, w, self.avoidance, self.target))
         self._spawn("fleet", lambda rt: FleetService(rt, w, self.speed))
-        if self.drone:
-            from skyherd.services.drone import DroneAdapter
+        several = len(self.camera_names) > 1
+        for cam in self.camera_names:  # one drone, vehicle and camera per flying camera
+            wc = w.for_camera(cam)
+            keys = self.keys.for_camera(cam)
+            if self.drone:
+                from skyherd.services.drone import DroneAdapter
 
-            self._spawn_vehicle()
-            self._spawn("drone", lambda rt: DroneAdapter(rt, f"udpin:127.0.0.1:{self.mavlink_port}", w.trajectory,
-                                                         sc.camera.height_m, self.autopilot,
-                                                         intrinsics=w.intrinsics, origin="home"))
-        source = make_source(self.source, sc, w, pose_from_drone=self.drone)
-        self._spawn("camera", lambda rt: CameraService(rt, source, sc.controller.rate_hz, self.jpeg_rate_hz))
+                port = self._spawn_vehicle(cam)
+                self._spawn(self.per_camera_name("drone", cam),
+                            lambda rt, port=port, wc=wc: DroneAdapter(
+                                rt, f"udpin:127.0.0.1:{port}", wc.trajectory, wc.cameras[0].height_m, self.autopilot,
+                                intrinsics=wc.intrinsics, origin="home", hold_fleet=not several), keys)
+            source = make_source(self.source, sc, wc, pose_from_drone=self.drone)
+            self._spawn(self.per_camera_name("camera", cam),
+                        lambda rt, source=source: CameraService(rt, source, sc.controller.rate_hz, self.jpeg_rate_hz),
+                        keys)
         return self
 
     def stop(self, name: str, timeout_s: float = 5.0) -> None:
@@ -193,8 +248,9 @@ class ThreadStack:
             slot.thread.join(timeout_s)
 
     def close(self) -> None:
-        for name in ("camera", "controller", "drone", "vehicle", "fleet", "bridge", "recorder", "router"):
-            self.stop(name)
+        for role in ("camera", "controller", "drone", "vehicle", "fleet", "bridge", "recorder", "router"):
+            for name in [n for n in list(self.running) if service_role(n)[0] == role]:
+                self.stop(name)
 
     def __enter__(self) -> "ThreadStack":
         return self.start()
@@ -214,10 +270,18 @@ def service_command(service: str, scenario: str, endpoint: str, fleet: str, spee
     file (``none`` for a stack that lives as long as its command, like ``skyherd run``);
     ``keep_target``: where the controller keeps a target set at run time across restarts;
     ``mavlink_url``: the drone adapter flies the real vehicle there instead (no ``vehicle``)."""
+    name = service
+    service, camera = service_role(name)
+    which = ["--camera", camera] if camera else []
+    if isinstance(mavlink_port, dict):  # several cameras: one simulated vehicle (and port) each
+        mavlink_port = mavlink_port.get(camera)
+    if isinstance(mavlink_url, dict):
+        mavlink_url = mavlink_url.get(camera)
+    own = list((extra or {}).get(service, [])) + (list((extra or {}).get(name, [])) if camera else [])
     if service == "vehicle":
         cmd = [sys.executable, "-m", "skyherd.sim.mavlink_vehicle", "--mavlink", f"udpout:127.0.0.1:{mavlink_port}",
                "--scenario", scenario, "--autopilot", autopilot]
-        return cmd + list((extra or {}).get(service, []))
+        return cmd + which + own
     python, module = sys.executable, service
     on_ros = ros2 is not None and service in ("fleet", "ros2")
     if on_ros:  # the robots on ROS 2: the fleet is ROS 2 nodes, the adapter drives them, under rclpy's interpreter
@@ -244,8 +308,8 @@ def service_command(service: str, scenario: str, endpoint: str, fleet: str, spee
     if on_ros:
         cmd += ros2.flags()
     if telemetry is not None:
-        cmd += telemetry.service_flags(service)
-    return cmd + list((extra or {}).get(service, []))
+        cmd += telemetry.service_flags(name)
+    return cmd + which + own
 
 
 class ProcessStack:
@@ -263,9 +327,9 @@ class ProcessStack:
         self.endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
         self.extra = extra or {}
         self.log_dir = log_dir
+        self.cameras, self.mavlink_port = camera_plan(scenario, drone, mavlink_url)
         self.services = stack_services(drone, telemetry is not None and telemetry.recorder, mavlink_url is not None,
-                                       ros2 is not None)
-        self.mavlink_port = free_udp_port() if drone and mavlink_url is None else None
+                                       ros2 is not None, self.cameras)
         self.autopilot = autopilot
         self.telemetry = telemetry
         self.procs: dict[str, subprocess.Popen] = {}

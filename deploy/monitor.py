@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from skyherd.protocol.keys import Keys
+from skyherd.protocol.keys import Keys, camera_of
 from skyherd.protocol.messages import CommandAck, DronePose, RobotStates, ServiceHealth
 from skyherd.sim.kinematics import pairwise_min_distance
 
@@ -31,6 +31,7 @@ class Observations:
     ack_seqs: list[int] = field(default_factory=list)
     drone_errors: list[float] = field(default_factory=list)  # |reported - setpoint| while on mission
     last_drone: DronePose | None = None
+    drones: dict[str, DronePose] = field(default_factory=dict)  # several cameras: each drone's last pose
     drone_transit_s: float = 0.0  # time the drone reported flying to its trajectory
     health: dict[str, ServiceHealth] = field(default_factory=dict)
     last_truth: RobotStates | None = None
@@ -51,9 +52,14 @@ class Monitor:
         rt.subscribe(rt.keys.acks, CommandAck, self._on_ack)
         rt.subscribe(rt.keys.status_all, ServiceHealth, self._on_health)
         rt.subscribe(rt.keys.drone_pose, DronePose, self._on_drone)
+        rt.subscribe(rt.keys.drone_pose_all, DronePose, self._on_drone)
 
-    def _on_drone(self, msg: DronePose, _key: str) -> None:
+    def _on_drone(self, msg: DronePose, key: str) -> None:
+        camera = camera_of(key)
         with self._lock:
+            if camera is not None:
+                self.obs.drones[camera] = msg
+                return
             last = self.obs.last_drone
             if last is not None and last.phase == "transit" and msg.phase == "transit":
                 self.obs.drone_transit_s += max(0.0, min((msg.stamp_ns - last.stamp_ns) * 1e-9, 1.0))
@@ -134,6 +140,9 @@ class Monitor:
                 "drone_transit_s": round(o.drone_transit_s, 2),
                 "drone_phase": o.last_drone.phase if o.last_drone is not None else None,
                 "drone_detail": o.health["drone"].detail if "drone" in o.health else None,
+                **({"drones": {c: {"phase": d.phase, "x": round(d.x, 2), "y": round(d.y, 2),
+                                   "height_m": round(d.height_m, 2)} for c, d in sorted(o.drones.items())}}
+                   if o.drones else {}),
                 "frames_commanded": len(seqs),
                 "frames_missing": frames_missing,
                 "rejected": rejected,

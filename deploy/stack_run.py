@@ -39,6 +39,9 @@ class Progress:
             return f"drone {said[:100]}", err
         if drone is not None and drone.phase != "mission":
             return f"drone {drone.phase}", err
+        away = [f"{c} {d.phase}" for c, d in sorted(o.drones.items()) if d.phase != "mission"]
+        if away and not o.ack_seqs:  # several drones: the ones not on station yet
+            return f"drones {', '.join(away)}", err
         if not o.sim_t and not o.ack_seqs:
             return "starting the services", err
         if not o.ack_seqs:

@@ -19,7 +19,8 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
-from skyherd.deploy.launcher import ZENOH_LESS, free_udp_port, service_command, stack_services
+from skyherd.protocol.keys import service_role
+from skyherd.deploy.launcher import ZENOH_LESS, camera_plan, service_command, stack_services
 
 DEFAULT_RUN_DIR = ".skyherd"
 DEFAULT_PORT = 7447
@@ -95,14 +96,14 @@ def write_config(run: RunDir, scenario: str, port: int, fleet: str, speed: float
         endpoint, scenario, fleet = site.endpoint, site.scenario, site.fleet
         services = site.local_services(host)
         drone = "drone" in services
-        site.check_certs(s for s in services if s != "vehicle")
+        site.check_certs(s for s in services if service_role(s)[0] != "vehicle")
         (run.path / "zenoh").mkdir(parents=True, exist_ok=True)
-    else:
+    cameras, mavlink_port = camera_plan(scenario, drone, mavlink_url, mavlink_port)
+    if site is None:
         services = ((("viewer",) if viewer else ())
                     + stack_services(drone, telemetry is not None and telemetry.recorder, mavlink_url is not None,
-                                     ros2 is not None)
+                                     ros2 is not None, cameras)
                     + ("health-watch",))  # last: restarts a service that runs but no longer reports
-    mavlink_port = (mavlink_port or free_udp_port()) if drone and mavlink_url is None else None
     deploy = resources.files("skyherd.deploy")
     main_tpl = (deploy / "supervisord.conf.in").read_text()
     prog_tpl = (deploy / "program.conf.in").read_text()
@@ -118,11 +119,11 @@ def write_config(run: RunDir, scenario: str, port: int, fleet: str, speed: float
             cmd = service_command(name, scenario, endpoint, fleet, speed, mavlink_port, autopilot, extra, telemetry,
                                   estop_latch=str(run.path / "estop.json"), keep_target=str(run.path / "target.json"),
                                   mavlink_url=mavlink_url, ros2=ros2)
-        if site is not None and name != "vehicle":
+        if site is not None and service_role(name)[0] != "vehicle":
             conf = run.path / "zenoh" / f"{name}.json5"
             conf.write_text(site.router_json5() if name == "router" else site.client_json5(name))
             cmd += ["--config", str(conf)]
-            if name == "camera" and site.has("drone") and "--pose-from-drone" not in cmd:
+            if service_role(name)[0] == "camera" and site.has("drone") and "--pose-from-drone" not in cmd:
                 cmd.append("--pose-from-drone")  # the drone flies on another host: its pose comes over Zenoh
         programs.append(prog_tpl.format(name=name, command=shlex.join(cmd).replace("%", "%%"),
                                         priority=priority * 10, run_dir=run.path))
@@ -132,8 +133,10 @@ def write_config(run: RunDir, scenario: str, port: int, fleet: str, speed: float
             "extra": extra or {}, "telemetry": telemetry.to_dict() if telemetry is not None else None,
             "viewer": viewer_url,
             "ros2": None if ros2 is None else {"domain_id": ros2.domain_id, "discovery": ros2.discovery},
-            "mavlink": (mavlink_url if mavlink_url is not None
-                        else None if mavlink_port is None else f"udp 127.0.0.1:{mavlink_port} ({autopilot}, simulated)")}
+            "cameras": cameras,
+            "mavlink": (mavlink_url if mavlink_url is not None else None if mavlink_port is None
+                        else ", ".join(f"{c} udp 127.0.0.1:{p}" for c, p in mavlink_port.items()) + f" ({autopilot}, simulated)"
+                        if isinstance(mavlink_port, dict) else f"udp 127.0.0.1:{mavlink_port} ({autopilot}, simulated)")}
     run.stack.write_text(json.dumps(info, indent=2))
     return info
 
@@ -292,7 +295,7 @@ def status(run_dir: str = DEFAULT_RUN_DIR, listen_s: float = 1.5) -> tuple[bool,
             "service": name, "state": p.get("statename", "MISSING"), "pid": p.get("pid") or None,
             "uptime_s": (p["now"] - p["start"]) if p.get("statename") == "RUNNING" else None,
             # the simulated autopilot speaks MAVLink only: no liveliness token to look for
-            "alive": None if name in ZENOH_LESS else name in alive,
+            "alive": None if service_role(name)[0] in ZENOH_LESS else name in alive,
             # RUNNING but no report while we listened: hung (health-watch will replace it)
             "health": h.state if h else ("silent" if p.get("statename") == "RUNNING" and name not in ZENOH_LESS
                                          else None),
@@ -334,8 +337,8 @@ def site_status(site, identity: str | None = None, listen_s: float = 1.5) -> tup
             h = health.get(name)
             rows.append({
                 "service": name, "host": host.name, "state": host.name, "pid": None, "uptime_s": None,
-                "alive": None if name in ZENOH_LESS else name in alive,
-                "health": h.state if h else (None if name in ZENOH_LESS else "silent"),
+                "alive": None if service_role(name)[0] in ZENOH_LESS else name in alive,
+                "health": h.state if h else (None if service_role(name)[0] in ZENOH_LESS else "silent"),
                 "detail": h.detail if h else "", "rates": dict(h.rates) if h else {},
                 "counters": dict(h.counters) if h else {},
             })

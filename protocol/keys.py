@@ -21,12 +21,25 @@ def _check(name: str, what: str) -> str:
 
 @dataclass(frozen=True)
 class Keys:
-    """The key expressions of one fleet."""
+    """The key expressions of one fleet. ``camera``: one of several flying cameras -- its
+    detections, image and drone pose get keys of their own (``camera/<name>/detections``,
+    ``camera/<name>/image``, ``drone/<name>/pose``); None, the one camera of most stacks."""
 
     fleet: str = "default"
+    camera: str | None = None
 
     def __post_init__(self) -> None:
         _check(self.fleet, "fleet name")
+        if self.camera is not None:
+            _check(self.camera, "camera name")
+
+    def for_camera(self, camera: str | None) -> "Keys":
+        """The same fleet's keys as camera ``camera`` (None: the single camera's) sees them."""
+        return Keys(self.fleet, camera)
+
+    @property
+    def _cam(self) -> str:
+        return "" if self.camera is None else f"/{self.camera}"
 
     @staticmethod
     def valid_name(name: str) -> bool:
@@ -41,7 +54,12 @@ class Keys:
     @property
     def detections(self) -> str:
         """camera/vision -> controller: :class:`~skyherd.protocol.messages.Detections`."""
-        return f"{self.base}/camera/detections"
+        return f"{self.base}/camera{self._cam}/detections"
+
+    @property
+    def detections_all(self) -> str:
+        """Every named camera's detections (a single camera's ``camera/detections`` is not among them)."""
+        return f"{self.base}/camera/*/detections"
 
     @property
     def commands(self) -> str:
@@ -75,7 +93,12 @@ class Keys:
     # --- world and telemetry ----------------------------------------------------------------
     @property
     def drone_pose(self) -> str:
-        return f"{self.base}/drone/pose"
+        return f"{self.base}/drone{self._cam}/pose"
+
+    @property
+    def drone_pose_all(self) -> str:
+        """Every named camera's drone pose."""
+        return f"{self.base}/drone/*/pose"
 
     @property
     def truth(self) -> str:
@@ -89,7 +112,7 @@ class Keys:
     @property
     def camera_image(self) -> str:
         """camera -> observers: :class:`~skyherd.protocol.messages.Image`, JPEG, at a display rate."""
-        return f"{self.base}/camera/image"
+        return f"{self.base}/camera{self._cam}/image"
 
     @property
     def target(self) -> str:
@@ -116,6 +139,25 @@ class Keys:
     @property
     def status_all(self) -> str:
         return f"{self.base}/status/*"
+
+
+def camera_of(key: str) -> str | None:
+    """The camera name in a ``.../camera/<name>/detections`` (or ``/image``) or
+    ``.../drone/<name>/pose`` key, None for a single camera's key or another key."""
+    m = re.search(r"/(?:camera/([A-Za-z0-9_\-]+)/(?:detections|image)|drone/([A-Za-z0-9_\-]+)/pose)$", key)
+    return (m.group(1) or m.group(2)) if m else None
+
+
+def service_role(service: str) -> tuple[str, str | None]:
+    """``camera-west`` -> ``("camera", "west")``: the per-camera services of a stack with several
+    cameras are named ``camera-<name>``, ``drone-<name>`` and ``vehicle-<name>``."""
+    role, sep, camera = service.partition("-")
+    if sep and role in PER_CAMERA and camera:
+        return role, camera
+    return service, None
+
+
+PER_CAMERA: tuple[str, ...] = ("camera", "drone", "vehicle")  # one each per flying camera
 
 
 def estop_of(key: str) -> tuple[str, bool] | None:

@@ -164,6 +164,7 @@ class ControllerTelemetry(_Msg, tag=_tag("ControllerTelemetry")):
     goals_y: Floats
     pairwise: Annotated[list[tuple[float, float, float, float]],
                         msgspec.Meta(max_length=MAX_ROBOTS)] = []  # only for small fleets
+    camera: Name | None = None  # several cameras: the one whose image the goals are in
 
 
 class ServiceHealth(_Msg, tag=_tag("ServiceHealth")):

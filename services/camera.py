@@ -24,14 +24,13 @@ from typing import Protocol
 
 import numpy as np
 
-from skyherd.protocol.keys import Keys
 from skyherd.protocol.messages import Detections, DronePose, FrameHeader, Image, RobotStates
 from skyherd.sim.camera import CameraPose
 from skyherd.sim.detection import detect, frame_dropped
-from skyherd.sim.scenario import World, load
+from skyherd.sim.scenario import World, camera_specs, load
 
 from .telemetry import Telemetry, log_camera_model, log_detections, log_image
-from .runtime import Runtime, add_common_args, log, serve, setup_logging, zenoh_config
+from .runtime import Runtime, add_camera_arg, add_common_args, log, one_camera, serve, setup_logging, zenoh_config
 from .simulation import frame_motion
 
 
@@ -56,7 +55,11 @@ class ProjectionSource:
     def __init__(self, world: World, seed: int | None = None, report_motion: bool = False,
                  pose_from_drone: bool = False, pose_max_age_s: float = 0.5):
         self.world = world
-        self.rng = np.random.default_rng(world.scenario.seed + 2 if seed is None else seed)
+        if seed is None:  # each camera its own noise (the first keeps the seed it always had)
+            first = world.cameras[0].name if world.cameras else "cam0"
+            others = [c.name for c in camera_specs(world.scenario)]
+            seed = world.scenario.seed + 2 + 7919 * (others.index(first) if first in others else 0)
+        self.rng = np.random.default_rng(seed)
         self.report_motion = report_motion
         self.pose_from_drone = pose_from_drone
         self.pose_max_age_s = pose_max_age_s
@@ -339,7 +342,7 @@ class JpegStream:
                                 height_m=height_m)
                     self._pub.put(img)
                     self.rt.counters["jpeg_frames"] += 1
-                    self.rt.telemetry.submit(log_image, img)
+                    self.rt.telemetry.submit(log_image, img, self.rt.keys.camera)
             except Exception:  # telemetry must never take the camera down
                 self.rt.counters["jpeg_errors"] += 1
                 log.exception("camera: could not publish a JPEG frame")
@@ -364,7 +367,7 @@ class CameraService:
         self._jpeg = JpegStream(rt, every) if every and getattr(source, "pixels", False) else None
         camera = self._camera_model()
         if camera is not None:
-            rt.telemetry.submit(log_camera_model, camera.K, camera.width, camera.height)
+            rt.telemetry.submit(log_camera_model, camera.K, camera.width, camera.height, rt.keys.camera)
         if isinstance(source, ProjectionSource):
             rt.subscribe(rt.keys.truth, RobotStates, source.on_truth)
             if source.pose_from_drone:
@@ -432,7 +435,7 @@ class CameraService:
                     self.rt.counters["frames"] += 1
                     self._count_markers()
                     if self.rt.telemetry.wants(det.header.seq):
-                        self.rt.telemetry.submit(log_detections, det)
+                        self.rt.telemetry.submit(log_detections, det, self.rt.keys.camera)
                     if self._jpeg is not None and self.source.frame is not None:
                         self._jpeg.offer(self.source.frame, det.header, det.height_m)
                     pose = getattr(self.source, "pose", None)
@@ -528,6 +531,7 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     parser.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
     parser.add_argument("--pose-from-drone", action="store_true",
                         help="take the camera pose from the drone adapter (MAVLink) instead of flying the trajectory")
+    add_camera_arg(parser)
     from .ros2_env import add_ros_args
 
     add_ros_args(parser)
@@ -538,7 +542,8 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
     args = args or build_parser().parse_args(argv)
     setup_logging(args.log_level)
     sc = load(args.scenario)
-    world = World.from_scenario(sc, args.seed)
+    world, keys, name = one_camera(World.from_scenario(sc, args.seed), args.camera, "camera", args.fleet,
+                                   "skyherd camera")
     if args.source.startswith("ros2:"):
         from .ros2_env import apply_discovery, require_ros2
 
@@ -554,8 +559,8 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
     jpeg = sc.vision.jpeg_rate_hz if args.jpeg_rate is None else args.jpeg_rate
 
     def run(stop: threading.Event) -> None:
-        telemetry = Telemetry.from_args("camera", args)
-        with Runtime("camera", Keys(args.fleet), zenoh_config(args), telemetry=telemetry) as rt:
+        telemetry = Telemetry.from_args(name, args)
+        with Runtime(name, keys, zenoh_config(args), telemetry=telemetry) as rt:
             CameraService(rt, source, args.rate or sc.controller.rate_hz, jpeg).run(stop)
 
     return serve(run)

@@ -27,6 +27,7 @@ from skyherd.protocol.messages import (Codec, CommandAck, CommandBatch, Controll
 from skyherd.sim.scenario import World, load
 
 from .core.formation import FormationController
+from .core.multicam import MultiCameraController
 from .core.gating import DetectionGate, GateParams
 from .core.homography import as_real, pairwise_homographies
 from .core.latency import LatencyEstimate
@@ -40,19 +41,76 @@ SEQ_RESTART_GAP: int = 300  # frames; a larger step back in sequence means the c
 RESYNC_FRAMES: int = 5  # this many frames in order behind the last one: the last one was bogus
 
 
+class FrameOrder:
+    """One camera's frame sequence: late frames are dropped; a camera that restarted, or a
+    steady stream from behind one bogus frame numbered ahead, starts the count again."""
+
+    def __init__(self) -> None:
+        self.last_seq = -1
+        self._behind, self._behind_seq = 0, None  # frames in order behind last_seq, the last of them
+        self.restarted = False  # the last admitted frame started the count again
+
+    def admit(self, seq: int, key: str, rt: Runtime) -> bool:
+        """Whether frame ``seq`` is to be used (a refusal is counted and logged on ``rt``)."""
+        self.restarted = False
+        if seq <= self.last_seq:
+            # Behind the last frame: late (drop it), unless frame after frame keeps coming
+            # in order from behind -- then that is the real stream, and the last frame was a
+            # bogus one numbered ahead of it (issue 11 M3: one frame at +299 locked out the
+            # next 298 real ones, 10 s without commands). RESYNC_FRAMES of them resynchronise.
+            self._behind = self._behind + 1 if self._behind_seq is not None and seq > self._behind_seq else 1
+            self._behind_seq = seq
+            if self.last_seq - seq <= SEQ_RESTART_GAP and self._behind < RESYNC_FRAMES:
+                rt.reject(key, f"frame {seq} arrived after frame {self.last_seq}", "stale")
+                return False
+            # A big step back is a restarted camera; a steady stream behind, a resync: start
+            # counting again from here.
+            reason = "seq_restarts" if self.last_seq - seq > SEQ_RESTART_GAP else "seq_resyncs"
+            rt.reject(key, f"frame sequence {'restarted' if reason == 'seq_restarts' else 'resynchronised'} "
+                           f"at {seq} (was {self.last_seq})", reason)
+            self.restarted = True
+        self._behind, self._behind_seq = 0, None
+        self.last_seq = seq
+        return True
+
+
+FEED_MAX_AGE_S: float = 0.25  # a camera whose last frame is older sees nothing (its robots may be held)
+
+
+class CameraFeed:
+    """One of several cameras: its frame order, its own outlier gate, its latest gated frame."""
+
+    def __init__(self, name: str, n: int, gate: GateParams):
+        self.name = name
+        self.order = FrameOrder()
+        self.gate = DetectionGate(n, gate)
+        self.last_time: float | None = None  # the camera's frame_time_s of its last frame
+        self.arrived: float | None = None  # monotonic arrival of its last frame
+        self.points = np.full((n, 2), np.nan)
+        self.heading: np.ndarray | None = None
+        self.height_m = 1.0
+        self.lost_logged = False
+
+    def young(self, now: float, max_age_s: float) -> bool:
+        return self.arrived is not None and now - self.arrived <= max_age_s
+
+
 class ControllerService:
     name = "controller"
 
     def __init__(self, rt: Runtime, target: Target, params, telemetry_every: int = 1, gate: GateParams | None = None,
-                 fleet_ids=None):
+                 fleet_ids=None, cameras: list[str] | None = None):
         self.rt = rt
+        # Several cameras: each has its own detections key and feed; the views are fused
+        # (services/core/multicam.py) at every frame any of them delivers.
+        self.cameras = list(cameras) if cameras and len(cameras) > 1 else None
         self.params = params
         self.gate_params = gate or GateParams(v_max=params.gains.v_max)
         self.fleet_ids = None if fleet_ids is None else frozenset(int(i) for i in fleet_ids)
         self.telemetry_every = telemetry_every
         self.keep_target: str | None = None  # where a target set at run time is kept across restarts
-        self._last_seq = -1
-        self._behind, self._behind_seq = 0, None  # frames in order behind _last_seq, the last of them
+        self._order = FrameOrder()
+        self._batch_seq = 0  # several cameras: batches numbered here, across target changes too
         self._last_time: float | None = None
         self._fits_view = True  # last said: the placed target fits the camera's view
         self._lock = threading.Lock()
@@ -61,7 +119,12 @@ class ControllerService:
         self._cmd = rt.publisher(rt.keys.commands, CommandBatch)
         self._tel = rt.publisher(rt.keys.controller_telemetry, ControllerTelemetry)
         self._target_codec = Codec(Target)
-        rt.subscribe(rt.keys.detections, Detections, self.on_detections)
+        if self.cameras is None:
+            rt.subscribe(rt.keys.detections, Detections, self.on_detections)
+        else:
+            for c, name in enumerate(self.cameras):
+                rt.subscribe(rt.keys.for_camera(name).detections, Detections,
+                             lambda det, key, c=c: self.on_camera_detections(c, det, key))
         rt.subscribe(rt.keys.target_set, Target, self.on_target)
         rt.subscribe(rt.keys.acks, CommandAck, self._on_ack)
         self._queryable = rt.session.declare_queryable(rt.keys.target, self._on_target_query)
@@ -77,6 +140,10 @@ class ControllerService:
         points = np.column_stack([target.x, target.y])
         self.ctl = FormationController(points, target.height_m, self.params)
         self.gate = DetectionGate(len(self.ids), self.gate_params)
+        if self.cameras is not None:
+            self.multi = MultiCameraController(points, target.height_m, self.params, len(self.cameras))
+            self.feeds = [CameraFeed(name, len(self.ids), self.gate_params) for name in self.cameras]
+            self._last_tick: float | None = None
         self.rt.telemetry.submit(log_series_names, self.ids)
 
     def check_target(self, target: Target) -> None:
@@ -124,7 +191,7 @@ class ControllerService:
     def from_world(cls, rt: Runtime, world: World, avoidance: bool | None = None,
                    target: Target | None = None) -> "ControllerService":
         svc = cls(rt, target or cls.scenario_target(world), controller_params(world.scenario, avoidance),
-                  gate=gate_params(world.scenario), fleet_ids=range(world.n))
+                  gate=gate_params(world.scenario), fleet_ids=range(world.n), cameras=world.camera_names)
         svc.check_target(svc.target)
         return svc
 
@@ -132,26 +199,11 @@ class ControllerService:
         t0 = self.rt.arrived_ns()
         arrival_wall_ns = time.time_ns() if self.rt.telemetry.enabled else 0  # for inline telemetry only
         with self._lock:  # one frame at a time, in order
-            seq = det.header.seq
-            if seq <= self._last_seq:
-                # Behind the last frame: late (drop it), unless frame after frame keeps coming
-                # in order from behind -- then that is the real stream, and the last frame was a
-                # bogus one numbered ahead of it (issue 11 M3: one frame at +299 locked out the
-                # next 298 real ones, 10 s without commands). RESYNC_FRAMES of them resynchronise.
-                self._behind = self._behind + 1 if self._behind_seq is not None and seq > self._behind_seq else 1
-                self._behind_seq = seq
-                if self._last_seq - seq <= SEQ_RESTART_GAP and self._behind < RESYNC_FRAMES:
-                    self.rt.reject(key, f"frame {seq} arrived after frame {self._last_seq}", "stale")
-                    return
-                # A big step back is a restarted camera; a steady stream behind, a resync: start
-                # counting again from here.
-                reason = "seq_restarts" if self._last_seq - seq > SEQ_RESTART_GAP else "seq_resyncs"
-                self.rt.reject(key, f"frame sequence {'restarted' if reason == 'seq_restarts' else 'resynchronised'} "
-                                    f"at {seq} (was {self._last_seq})", reason)
+            if not self._order.admit(det.header.seq, key, self.rt):
+                return
+            if self._order.restarted:
                 self._last_time = None
                 self.gate.reset()
-            self._behind, self._behind_seq = 0, None
-            self._last_seq = det.header.seq
             points, heading = self._by_target_index(det, key)
             dt = 0.0 if self._last_time is None else max(det.header.frame_time_s - self._last_time, 0.0)
             self._last_time = det.header.frame_time_s
@@ -190,6 +242,80 @@ class ControllerService:
                                              self._ids_array, res.v, res.omega, res.goals,
                                              (arrival_wall_ns - hdr.stamp_ns) * 1e-6,
                                              (header.compute_ns - hdr.compute_ns) * 1e-6)
+
+    def on_camera_detections(self, c: int, det: Detections, key: str) -> None:
+        """A frame from camera ``c`` of several: gate it on its own, then command every robot
+        from every camera's latest frame (those older than FEED_MAX_AGE_S see nothing: a lost
+        drone's robots are held, the others drive on)."""
+        t0 = self.rt.arrived_ns()
+        with self._lock:
+            feed = self.feeds[c]
+            if not feed.order.admit(det.header.seq, key, self.rt):
+                return
+            if feed.order.restarted:
+                feed.last_time = None
+                feed.gate.reset()
+            points, heading = self._by_target_index(det, key)
+            hdr = det.header
+            dt_c = 0.0 if feed.last_time is None else max(hdr.frame_time_s - feed.last_time, 0.0)
+            feed.last_time = hdr.frame_time_s
+            g = feed.gate.filter(points, det.height_m, dt_c, heading, view=det.view)
+            if g.rejected.any():
+                self.rt.counters["outliers_rejected"] += int(g.rejected.sum())
+            if g.coasted.any():
+                self.rt.counters["coasted"] += int(g.coasted.sum())
+            now = time.monotonic()
+            feed.points, feed.heading, feed.height_m, feed.arrived = g.points, g.heading, det.height_m, now
+            young = [f.young(now, FEED_MAX_AGE_S) for f in self.feeds]
+            n = len(self.ids)
+            pts = [f.points if ok else np.full((n, 2), np.nan) for f, ok in zip(self.feeds, young)]
+            heads = [f.heading if ok else None for f, ok in zip(self.feeds, young)]
+            motions = [g.motion if k == c else None for k in range(len(self.feeds))]
+            dt = 0.0 if self._last_tick is None else now - self._last_tick
+            self._last_tick = now
+            latency = self.latency.frame(hdr.stamp_ns, hdr.frame_time_s, time.time_ns())
+            res = self.multi.tick(pts, [f.height_m for f in self.feeds], heads, dt, motions, latency_s=latency,
+                                  fresh=[k == c for k in range(len(self.feeds))])
+            self._feed_health(young, res)
+            # Batches are numbered here: the cameras' frame numbers are theirs and overlap.
+            self._batch_seq += 1
+            seq = self._batch_seq
+            header = FrameHeader(seq=seq, stamp_ns=hdr.stamp_ns, frame_time_s=hdr.frame_time_s,
+                                 compute_ns=hdr.compute_ns)
+            batch = CommandBatch(header=header, ids=self.ids, v=res.v.tolist(), omega=res.omega.tolist(),
+                                 status=res.status.tolist())
+            header.compute_ns += time.perf_counter_ns() - t0
+            self._cmd.put(batch)
+            self.latency.sent(seq, time.time_ns())
+            self.rt.counters["batches"] += 1
+            main = res.results.get(self.multi.main) if self.multi.main is not None else None
+            if main is not None and seq % self.telemetry_every == 0:
+                Ad, td = main.desired
+                goals = as_real(res.goals[c])
+                tel = ControllerTelemetry(header=header, hd=(float(Ad.real), float(-Ad.imag), float(td.real),
+                                                             float(td.imag)), scale=float(main.scale),
+                                          goals_x=goals[:, 0].tolist(), goals_y=goals[:, 1].tolist(),
+                                          camera=self.cameras[c])
+                self._tel.put(tel)
+
+    def _feed_health(self, young: list[bool], res) -> None:
+        """Health says which cameras deliver and how many robots none sees; a camera going
+        silent or coming back is logged once."""
+        for f, ok in zip(self.feeds, young):
+            if not ok and f.arrived is not None and not f.lost_logged:
+                log.warning("controller: camera %s has sent no frame for %.0f ms: the robots only it saw are held",
+                            f.name, 1e3 * FEED_MAX_AGE_S)
+                f.lost_logged = True
+            elif ok and f.lost_logged:
+                log.info("controller: camera %s delivers again", f.name)
+                f.lost_logged = False
+        unseen = int(np.count_nonzero(res.unseen))
+        parts = len([r for r in res.results])
+        self.rt.counters["robots_unseen"] = unseen
+        silent = [f.name for f, ok in zip(self.feeds, young) if not ok]
+        self.rt.detail = (f"cameras {', '.join(self.cameras)}: " + (f"silent {', '.join(silent)}; " if silent else "")
+                          + f"{unseen} robots seen by none, views in {parts} part(s)")
+        self.rt.degraded = bool(silent)
 
     def _by_target_index(self, det: Detections, key: str) -> tuple[np.ndarray, np.ndarray]:
         """Detections scattered into target order (NaN rows for robots not seen); ids that are not

@@ -28,7 +28,6 @@ os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported: MAVLink
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mav  # noqa: E402
 
-from skyherd.protocol.keys import Keys  # noqa: E402
 from skyherd.protocol.mavlink_modes import FLAVOURS, MAV_MODE_FLAG_SAFETY_ARMED, Flavour, flavour_of  # noqa: E402
 from skyherd.protocol.messages import DronePose, EStop  # noqa: E402
 from skyherd.sim.mavlink_vehicle import load_signing_key  # noqa: E402
@@ -38,7 +37,7 @@ from skyherd.sim.trajectory import Trajectory  # noqa: E402
 from .telemetry import Telemetry, log_drone
 
 TELEMETRY_EVERY: int = 5  # poses go out at 50 Hz; the world view needs 10
-from .runtime import Runtime, add_common_args, log, serve, setup_logging, zenoh_config  # noqa: E402
+from .runtime import Runtime, add_camera_arg, add_common_args, log, one_camera, serve, setup_logging, zenoh_config  # noqa: E402
 
 COMPANION_COMPONENT = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
 AUTOPILOT_COMPONENT = 1  # MAV_COMP_ID_AUTOPILOT1: the only component whose mode counts
@@ -93,8 +92,11 @@ class DroneAdapter:
                  autopilot: str = "auto", target_system: int = 1, signing_key: bytes | None = None,
                  on_exit: str = "hold", lost_after_s: float = LOST_AFTER_S, source_system: int | None = None,
                  intrinsics=None, origin="takeoff", transit_speed_mps: float = 2.0,
-                 ready_timeout_s: float = READY_TIMEOUT_S):
+                 ready_timeout_s: float = READY_TIMEOUT_S, hold_fleet: bool = True):
         self.rt = rt
+        # One camera: a lost vehicle holds every robot (no frames come). One of several: only
+        # its camera goes silent, and the controller holds just the robots no other camera sees.
+        self.hold_fleet = hold_fleet
         self.intrinsics = intrinsics  # only to draw the camera's field of view in telemetry
         self._poses = 0
         self.trajectory = trajectory
@@ -326,7 +328,7 @@ class DroneAdapter:
             self._pose_pub.put(pose)
             self._poses += 1
             if self.rt is not None and self._poses % TELEMETRY_EVERY == 0:
-                self.rt.telemetry.submit(log_drone, pose, self.intrinsics)
+                self.rt.telemetry.submit(log_drone, pose, self.intrinsics, self.rt.keys.camera)
 
     # ------------------------------------------------------------------ commands
     def command(self, command: int, *params: float, timeout_s: float = 1.0, tries: int = 3) -> int | None:
@@ -386,6 +388,10 @@ class DroneAdapter:
             self.rt.degraded = phase in ("lost", "connecting", "failed", "paused")
 
     def _estop(self, engaged: bool, why: str) -> None:
+        if not self.hold_fleet:
+            log.warning("drone: %s: %s (the other cameras' robots drive on)",
+                        "camera offline" if engaged else "camera back", why)
+            return
         if self._estop_pubs is not None:
             for _ in range(3):
                 self._estop_pubs[engaged].put(EStop(engaged=engaged, source="drone", stamp_ns=time.time_ns()))
@@ -604,6 +610,7 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
                         help="what the vehicle does when the adapter stops: hold where it is with no pilot (ArduPilot "
                              "BRAKE, PX4 Hold; the default), loiter (ArduPilot LOITER: needs a pilot on the throttle, "
                              "without one it sinks and lands) or land")
+    add_camera_arg(parser)
     return parser
 
 
@@ -611,17 +618,19 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
     args = args or build_parser().parse_args(argv)
     setup_logging(args.log_level)
     sc = load(args.scenario)
-    world = World.from_scenario(sc)
+    world, keys, name = one_camera(World.from_scenario(sc), args.camera, "drone", args.fleet, "skyherd drone")
+    rig = world.cameras[0]
     key = load_signing_key(args.signing_key) if args.signing_key else None
-    origin = parse_origin(args.origin) if args.origin else sc.trajectory.origin
+    origin = parse_origin(args.origin) if args.origin else rig.spec.trajectory.origin
 
     def run(stop: threading.Event) -> None:
-        telemetry = Telemetry.from_args("drone", args)
-        with Runtime("drone", Keys(args.fleet), zenoh_config(args), telemetry=telemetry) as rt:
-            DroneAdapter(rt, args.mavlink, world.trajectory, sc.camera.height_m, args.autopilot,
+        telemetry = Telemetry.from_args(name, args)
+        with Runtime(name, keys, zenoh_config(args), telemetry=telemetry) as rt:
+            DroneAdapter(rt, args.mavlink, world.trajectory, rig.height_m, args.autopilot,
                          args.target_system, key, args.on_exit, source_system=args.source_system,
                          intrinsics=world.intrinsics, origin=origin,
-                         transit_speed_mps=sc.trajectory.transit_speed_mps, ready_timeout_s=args.ready_timeout).run(stop)
+                         transit_speed_mps=rig.spec.trajectory.transit_speed_mps, ready_timeout_s=args.ready_timeout,
+                         hold_fleet=len(world.cameras) == 1).run(stop)
 
     return serve(run)
 

@@ -19,7 +19,7 @@ import threading
 import time
 from pathlib import Path
 
-from skyherd.protocol.keys import Keys
+from skyherd.protocol.keys import Keys, service_role
 from skyherd.protocol.messages import ServiceHealth
 
 from .runtime import Runtime, add_common_args, log, serve, setup_logging, zenoh_config
@@ -58,7 +58,7 @@ class HealthWatch:
         out = []
         for p in procs:
             name = p["name"]
-            if name in WATCHED_EXCEPT or p.get("statename") != "RUNNING":
+            if service_role(name)[0] in WATCHED_EXCEPT or p.get("statename") != "RUNNING":
                 continue
             if p["now"] - p["start"] < self.grace_s:  # just (re)started: give it time to report
                 continue

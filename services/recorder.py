@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from skyherd.protocol.keys import Keys
+from skyherd.protocol.keys import Keys, service_role
 from skyherd.protocol.messages import CommandAck, CommandBatch, ControllerTelemetry, Detections, Image, ServiceHealth
 from skyherd.sim.scenario import World, load
 
@@ -36,25 +36,29 @@ class RecorderService:
         """``camera``: the camera's CameraModel, to draw overlays with (default: the scenario's)."""
         self.rt = rt
         tel = rt.telemetry
-        if camera is None:
-            intr = world.intrinsics
-            tel.submit(log_camera_model, intr.K, intr.width, intr.height)
-        else:
-            tel.submit(log_camera_model, camera.K, camera.width, camera.height)
+        names = world.camera_names if len(world.cameras) > 1 else [None]
+        for rig, name in zip(world.cameras, names):
+            if camera is None:
+                intr = rig.intrinsics
+                tel.submit(log_camera_model, intr.K, intr.width, intr.height, name)
+            else:
+                tel.submit(log_camera_model, camera.K, camera.width, camera.height, name)
         self._named: tuple | None = None
         self._batches: dict[int, CommandBatch] = {}  # halves of a frame waiting for the other
         self._tels: dict[int, ControllerTelemetry] = {}
         self._lock = threading.Lock()
-        rt.subscribe(rt.keys.detections, Detections, self.on_detections)
-        rt.subscribe(rt.keys.camera_image, Image, lambda m, _k: tel.submit(log_image, m))
+        for name in names:  # each camera its own keys and image view
+            k = rt.keys.for_camera(name)
+            rt.subscribe(k.detections, Detections, lambda det, _k, c=name: self.on_detections(det, c))
+            rt.subscribe(k.camera_image, Image, lambda m, _k, c=name: tel.submit(log_image, m, c))
         rt.subscribe(rt.keys.commands, CommandBatch, self.on_batch)
         rt.subscribe(rt.keys.controller_telemetry, ControllerTelemetry, self.on_controller)
         rt.subscribe(rt.keys.acks, CommandAck, self.on_ack)
         rt.subscribe(rt.keys.status_all, ServiceHealth, self.on_health)
 
-    def on_detections(self, det: Detections, _key: str) -> None:
+    def on_detections(self, det: Detections, camera: str | None = None) -> None:
         if self.rt.telemetry.wants(det.header.seq):
-            self.rt.telemetry.submit(log_detections, det)
+            self.rt.telemetry.submit(log_detections, det, camera)
 
     def on_batch(self, batch: CommandBatch, _key: str) -> None:
         if self.rt.telemetry.wants(batch.header.seq):
@@ -99,14 +103,14 @@ class RecorderService:
         arrival_ms = (time.time_ns() - tel.header.stamp_ns) * 1e-6
         self.rt.telemetry.submit(log_controller, seq, tel.header.frame_time_s, tel.hd, pairwise, np.asarray(batch.ids),
                                  np.asarray(batch.v), np.asarray(batch.omega), goals, arrival_ms,
-                                 tel.header.compute_ns * 1e-6)
+                                 tel.header.compute_ns * 1e-6, tel.camera)
 
     def on_ack(self, ack: CommandAck, _key: str) -> None:
         if self.rt.telemetry.wants(ack.header.seq):
             self.rt.telemetry.submit(log_ack, ack)
 
     def on_health(self, health: ServiceHealth, _key: str) -> None:
-        if health.service in CONTROL_SERVICES:  # the others log their own
+        if service_role(health.service)[0] in CONTROL_SERVICES:  # the others log their own
             self.rt.telemetry.submit(log_health, health)
 
     def run(self, stop: threading.Event) -> None:

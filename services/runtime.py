@@ -58,6 +58,27 @@ def add_common_args(parser: argparse.ArgumentParser, scenario: bool = True) -> N
     add_telemetry_args(parser)
 
 
+def add_camera_arg(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--camera", default=None, metavar="NAME",
+                        help="which of the scenario's [[cameras]] this process is (required when it has several)")
+
+
+def one_camera(world, name: str | None, role: str, fleet: str, prog: str):
+    """``(world as camera name sees it, its keys, the service name)`` for a per-camera process
+    (camera, drone, vehicle). A scenario with one camera keeps the plain keys and names."""
+    names = world.camera_names
+    if len(names) <= 1:
+        if name is not None and names and name != names[0]:
+            raise SystemExit(f"{prog}: --camera {name}: the scenario's one camera is {names[0]}")
+        return world, Keys(fleet), role
+    if name is None:
+        raise SystemExit(f"{prog}: the scenario has {len(names)} cameras ({', '.join(names)}): "
+                         f"say which this is with --camera NAME")
+    if name not in names:
+        raise SystemExit(f"{prog}: --camera {name}: no such camera; the scenario's are {', '.join(names)}")
+    return world.for_camera(name), Keys(fleet, camera=name), f"{role}-{name}"
+
+
 # Half-open connections (TCP accepted, no Zenoh handshake) hold one of Zenoh's 100 pending slots
 # for 10 s each by default: 100 of them locked every new session out, a restarted controller
 # failed with "Unable to connect" (issue 12, M10). A second to finish the handshake is plenty on

@@ -185,7 +185,8 @@ class Telemetry:
     """One service's Rerun stream; disabled (and free) without a sink."""
 
     def __init__(self, service: str, connect: str | None = None, save: str | None = None,
-                 recording_id: str | None = None, queue_size: int = QUEUE_SIZE, flush_s: float = FLUSH_S):
+                 recording_id: str | None = None, queue_size: int = QUEUE_SIZE, flush_s: float = FLUSH_S,
+                 cameras: list[str] | None = None):
         self.service = service
         self.enabled = bool(connect or save)
         self.counters: Counter = Counter()
@@ -206,7 +207,7 @@ class Telemetry:
             os.makedirs(os.path.dirname(os.path.abspath(save)), exist_ok=True)
             sinks.append(rr.FileSink(save))
         self.rec.set_sinks(*sinks)
-        self.rec.send_blueprint(default_blueprint(), make_active=True, make_default=True)
+        self.rec.send_blueprint(default_blueprint(cameras), make_active=True, make_default=True)
         self.rows = Rows(self.rec, flush_s)
         log_ground_static(self.rows)
         self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
@@ -215,8 +216,11 @@ class Telemetry:
 
     @classmethod
     def from_args(cls, service: str, args: argparse.Namespace) -> "Telemetry":
-        return cls(service, getattr(args, "rerun_connect", None), getattr(args, "rerun_save", None),
-                   getattr(args, "recording_id", None))
+        connect, save = getattr(args, "rerun_connect", None), getattr(args, "rerun_save", None)
+        cameras = None
+        if (connect or save) and getattr(args, "scenario", None):
+            cameras = scenario_cameras(args.scenario)
+        return cls(service, connect, save, getattr(args, "recording_id", None), cameras=cameras)
 
     def wants(self, seq: int) -> bool:
         """Whether frame ``seq`` is one telemetry records (every SERIES_EVERY-th): checking
@@ -282,17 +286,42 @@ class Telemetry:
 
 
 # -- the layout ---------------------------------------------------------------------------------
-def default_blueprint():
-    """Camera view and world top view on the left; the homography entries, v and omega in the
-    middle (Figs. 5-6: H^d thick against the pairwise homographies); distance, latency, health."""
+def scenario_cameras(scenario: str) -> list[str] | None:
+    """The camera names of a scenario with several (None with one, or when it does not load)."""
+    try:
+        from skyherd.sim.scenario import camera_specs, load
+
+        names = [c.name for c in camera_specs(load(scenario))]
+    except Exception:  # telemetry never stops a service: the plain layout will do
+        return None
+    return names if len(names) > 1 else None
+
+
+def camera_root(camera: str | None) -> str:
+    """Where a camera's image, detections and goals live: ``camera``, or ``camera/<name>`` for one of several."""
+    return "camera" if camera is None else f"camera/{camera}"
+
+
+def default_blueprint(cameras: list[str] | None = None):
+    """Camera view(s) and world top view on the left; the homography entries, v and omega in the
+    middle (Figs. 5-6: H^d thick against the pairwise homographies); distance, latency, health.
+    ``cameras``: several cameras, one image view each, side by side; the world view shows every
+    drone and its footprint."""
     import rerun.blueprint as rrb
 
+    if cameras:
+        views = rrb.Horizontal(*(rrb.Spatial2DView(name=f"{c}: detections and goals p^d", origin=camera_root(c))
+                                 for c in cameras))
+        world_name = "world: paths, the drones and their views, target"
+    else:
+        views = rrb.Spatial2DView(name="camera: detections and goals p^d", origin="camera")
+        world_name = "world: paths, drone and its view, target"
     # Every view of space shows the latest of each entity: the paths carry the history.
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
-                rrb.Spatial2DView(name="camera: detections and goals p^d", origin="camera"),
-                rrb.Spatial2DView(name="world: paths, drone and its view, target", origin="world"),
+                views,
+                rrb.Spatial2DView(name=world_name, origin="world"),
             ),
             rrb.Vertical(
                 rrb.TimeSeriesView(name="H^d: h11 h12 h13 h23", origin="homography/hd"),
@@ -325,40 +354,43 @@ def log_ground_static(out: Rows) -> None:
     out.rec.log("world/ground", rr.Transform3D(mat3x3=np.diag([1.0, -1.0, 1.0])), static=True)
 
 
-def log_camera_model(out: Rows, K: np.ndarray, width: int, height: int) -> None:
+def log_camera_model(out: Rows, K: np.ndarray, width: int, height: int, camera: str | None = None) -> None:
     """Static: calibrated coordinates -> pixels, so overlays sit on the image (lens distortion is
     not drawn: overlays drift by it towards the corners)."""
     import rerun as rr
 
-    out.rec.log("camera/calibrated", rr.Transform3D(translation=[K[0, 2], K[1, 2], 0.0],
-                                                    mat3x3=np.diag([K[0, 0], K[1, 1], 1.0])), static=True)
-    out.rec.log("camera/frame", rr.LineStrips2D([[[0, 0], [width, 0], [width, height], [0, height], [0, 0]]],
+    root = camera_root(camera)
+    out.rec.log(f"{root}/calibrated", rr.Transform3D(translation=[K[0, 2], K[1, 2], 0.0],
+                                                     mat3x3=np.diag([K[0, 0], K[1, 1], 1.0])), static=True)
+    out.rec.log(f"{root}/frame", rr.LineStrips2D([[[0, 0], [width, 0], [width, height], [0, height], [0, 0]]],
                                                 colors=[[90, 90, 90]]), static=True)
 
 
-def log_detections(out: Rows, det) -> None:
+def log_detections(out: Rows, det, camera: str | None = None) -> None:
     """Every SERIES_EVERY-th frame: the detector's time; every OVERLAY_EVERY-th: what it found."""
     seq, t = det.header.seq, det.header.frame_time_s
     if seq % SERIES_EVERY == 0:
-        out.scalars("latency/camera_detect_ms", det.header.compute_ns * 1e-6, seq, t)
+        out.scalars("latency/camera_detect_ms" if camera is None else f"latency/camera_detect_ms/{camera}",
+                    det.header.compute_ns * 1e-6, seq, t)
     if seq % OVERLAY_EVERY == 0:
         pts = np.column_stack([det.x, det.y]) if det.ids else np.zeros((0, 2))
-        out.points("camera/calibrated/detections", pts, seq, t, labels=[str(i) for i in det.ids],
+        out.points(f"{camera_root(camera)}/calibrated/detections", pts, seq, t, labels=[str(i) for i in det.ids],
                    colors=_colours(det.ids), radii=0.006)
 
 
-def log_image(out: Rows, img) -> None:
+def log_image(out: Rows, img, camera: str | None = None) -> None:
     import rerun as rr
 
     out.rec.reset_time()
     out.rec.set_time("frame", sequence=int(img.header.seq))
     out.rec.set_time("sim_time", duration=float(img.header.frame_time_s))
-    out.rec.log("camera/image", rr.EncodedImage(contents=img.data, media_type=f"image/{img.encoding}",
+    out.rec.log(f"{camera_root(camera)}/image", rr.EncodedImage(contents=img.data, media_type=f"image/{img.encoding}",
                                                 draw_order=-10.0))
 
 
 def log_controller(out: Rows, seq: int, t: float, hd, pairwise: np.ndarray | None, ids: np.ndarray, v: np.ndarray,
-                   omega: np.ndarray, goals: np.ndarray, arrival_ms: float, compute_ms: float) -> None:
+                   omega: np.ndarray, goals: np.ndarray, arrival_ms: float, compute_ms: float,
+                   camera: str | None = None) -> None:
     """H^d, the pairwise homographies (M, 4), v and omega per robot, the goals p^d (N, 2)
     (calibrated image points), the controller's two latencies."""
     if seq % SERIES_EVERY == 0:
@@ -371,7 +403,7 @@ def log_controller(out: Rows, seq: int, t: float, hd, pairwise: np.ndarray | Non
         out.scalars("latency/controller", (arrival_ms, compute_ms), seq, t)
     if seq % OVERLAY_EVERY == 0:
         ok = np.isfinite(goals).all(axis=1)
-        out.points("camera/calibrated/goals", goals[ok], seq, t, labels=[f"p^d {i}" for i in ids[ok]],
+        out.points(f"{camera_root(camera)}/calibrated/goals", goals[ok], seq, t, labels=[f"p^d {i}" for i in ids[ok]],
                    colors=_colours(ids[ok]), radii=0.004)
 
 
@@ -425,19 +457,21 @@ def log_truth(out: Rows, states, target_shape_m: np.ndarray, radius_m: float) ->
         out.scalars("metrics/min_distance_m", pairwise_min_distance(xy), t=t)
 
 
-def log_drone(out: Rows, pose, intr) -> None:
+def log_drone(out: Rows, pose, intr, camera: str | None = None) -> None:
     """The camera drone: where it is, its setpoint, and the ground its camera sees. Its mission
-    clock is its own, so it is on log_time only."""
+    clock is its own, so it is on log_time only. ``camera``: one of several drones (``world/ground/drone-<name>``)."""
     from skyherd.sim.camera import CameraPose, footprint_in_view
 
-    out.points("world/ground/drone", [[pose.x, pose.y]], labels=[f"drone ({pose.phase}, {pose.height_m:.1f} m)"],
+    root = "world/ground/drone" if camera is None else f"world/ground/drone-{camera}"
+    label = "drone" if camera is None else f"drone {camera}"
+    out.points(root, [[pose.x, pose.y]], labels=[f"{label} ({pose.phase}, {pose.height_m:.1f} m)"],
                colors=[255, 255, 255], radii=0.3)
-    out.trail("world/ground/drone/path", [0], [[pose.x, pose.y]], [255, 255, 255])
+    out.trail(f"{root}/path", [0], [[pose.x, pose.y]], [255, 255, 255])
     if intr is not None and pose.height_m > 0:
         fov = footprint_in_view(intr, CameraPose(pose.x, pose.y, pose.yaw, pose.height_m))
-        out.strip("world/ground/drone/fov", np.vstack([fov, fov[:1]]))
+        out.strip(f"{root}/fov", np.vstack([fov, fov[:1]]))
     if pose.setpoint is not None:
-        out.points("world/ground/drone/setpoint", [pose.setpoint[:2]], colors=[255, 165, 0], radii=0.15)
+        out.points(f"{root}/setpoint", [pose.setpoint[:2]], colors=[255, 165, 0], radii=0.15)
 
 
 def log_health(out: Rows, health) -> None:
@@ -469,6 +503,7 @@ class TelemetryPlan:
         self.save_to = save_to
         self.save_dir = save_dir
         self.inline = inline  # the control processes log themselves instead of the recorder
+        self.cameras: list[str] | None = None  # several cameras: one image view each (threads; processes read the scenario)
 
     @property
     def recorder(self) -> bool:
@@ -476,7 +511,9 @@ class TelemetryPlan:
         return self.enabled and not self.inline
 
     def logs_itself(self, service: str) -> bool:
-        return self.enabled and (self.inline or service not in CONTROL_SERVICES)
+        from skyherd.protocol.keys import service_role
+
+        return self.enabled and (self.inline or service_role(service)[0] not in CONTROL_SERVICES)
 
     @property
     def enabled(self) -> bool:
@@ -497,7 +534,7 @@ class TelemetryPlan:
         if not self.logs_itself(service):
             return Telemetry(service)  # disabled
         save = os.path.join(self.save_dir, f"{service}.rrd") if self.save_dir else None
-        return Telemetry(service, self.connect, save, self.recording_id)
+        return Telemetry(service, self.connect, save, self.recording_id, cameras=self.cameras)
 
     def to_dict(self) -> dict:
         return {"recording_id": self.recording_id, "connect": self.connect, "save_to": self.save_to,

@@ -352,6 +352,8 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
                         help="where it stands at start, world metres (x east, y north); default 0,0")
     parser.add_argument("--scenario", default=None,
                         help="start where this scenario's trajectory starts (overrides --home)")
+    parser.add_argument("--camera", default=None, metavar="NAME",
+                        help="with --scenario: where that one of its [[cameras]] starts (default: the first)")
     parser.add_argument("--log-level", default="INFO")
     return parser
 
@@ -367,7 +369,10 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
     if args.scenario:
         from skyherd.sim.scenario import World, load
 
-        x, y, _ = World.from_scenario(load(args.scenario)).trajectory.pose(0.0)
+        try:
+            x, y, _ = World.from_scenario(load(args.scenario)).for_camera(args.camera).trajectory.pose(0.0)
+        except ValueError as exc:  # ScenarioError: no such camera
+            raise SystemExit(f"skyherd vehicle: {exc}") from None
     vehicle = SimulatedVehicle(args.mavlink, FLAVOURS[args.autopilot], args.sysid, args.setpoint_timeout,
                                args.companion_timeout, key, home_ned=(y, x))
     stop = threading.Event()

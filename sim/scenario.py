@@ -535,7 +535,25 @@ class World:
 
     def camera_pose(self, t: float) -> CameraPose:
         x, y, yaw = self.trajectory.pose(t)
-        return CameraPose(x, y, yaw, self.scenario.camera.height_m)
+        return CameraPose(x, y, yaw, self.cameras[0].height_m if self.cameras else self.scenario.camera.height_m)
+
+    @property
+    def camera_names(self) -> list[str]:
+        return [r.name for r in self.cameras]
+
+    def for_camera(self, name: str | None) -> "World":
+        """This world as camera ``name`` sees it: its lens, path and height first (``intrinsics``,
+        ``trajectory``, ``camera_pose``). None: the world as it is (its first camera)."""
+        if name is None:
+            return self
+        rig = next((r for r in self.cameras if r.name == name), None)
+        if rig is None:
+            raise ScenarioError(f"scenario {self.scenario.name}: no camera {name!r}; its cameras: "
+                                f"{', '.join(self.camera_names)}")
+        import dataclasses
+
+        others = tuple(r for r in self.cameras if r is not rig)
+        return dataclasses.replace(self, intrinsics=rig.intrinsics, trajectory=rig.trajectory, cameras=(rig, *others))
 
     @classmethod
     def from_scenario(cls, sc: Scenario, seed: int | None = None) -> "World":

@@ -36,7 +36,7 @@ def test_simulate_plot_writes_a_png(tmp_path):
 
 def test_bad_scenario_gets_a_clear_error_and_exit_2(tmp_path):
     proc = run("simulate", "nope", check=False)
-    assert proc.returncode == 2 and "built-in ones are fig5, fig6, square20" in proc.stderr
+    assert proc.returncode == 2 and "built-in ones are fig5, fig6, relay, square20, wide40" in proc.stderr
     bad = tmp_path / "bad.toml"
     bad.write_text('name = "x"\n[robots]\nposes = [[0.0, 0.0, 0.0], [1.0, 1.0, 0.0]]\nfooprint = 1\n')
     proc = run("simulate", str(bad), check=False)

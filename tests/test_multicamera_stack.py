@@ -1,0 +1,47 @@
+"""Several flying cameras in the live stack: every service a thread with its own Zenoh session, one
+simulated MAVLink vehicle + drone adapter + camera per camera, a real embedded router."""
+
+import numpy as np
+
+from skyherd.deploy.launcher import ThreadStack
+from skyherd.deploy.monitor import observe
+from skyherd.sim.scenario import load
+
+def test_losing_one_drone_holds_only_the_robots_no_other_camera_sees():
+    stack = ThreadStack(load("relay"), speed=2.0, drone=True).start()
+    rt, mon = observe(stack.endpoint, stack.fleet, stack.world.target_shape_m)
+    ctl = stack.running["controller"]
+    try:
+        services = set(stack.running)
+        assert {"camera-left", "camera-middle", "camera-right", "drone-left", "drone-middle", "drone-right",
+                "vehicle-left", "vehicle-middle", "vehicle-right"} <= services
+        # The team spreads from the middle view into the outer ones: wait until some robots are
+        # out where only the left camera sees them, still driving.
+        def left_only(o):
+            x = np.asarray(o.last_truth.x) if o.last_truth is not None else np.zeros(0)
+            return np.flatnonzero(x < -14.2 - 0.5)
+
+        assert mon.wait_for(lambda o: len(left_only(o)) >= 2 and o.error and o.error[-1] > 1.0, 60), \
+            f"the robots never spread into the left view: {ctl.runtime.detail}"
+        with mon._lock:
+            held = left_only(mon.obs)
+        stack.vehicles["left"].go_silent(60.0)  # its link goes dead: the adapter loses it
+        assert mon.wait_for(lambda o: "silent left" in ctl.runtime.detail, 8), ctl.runtime.detail
+        with mon._lock:
+            t_lost = mon.obs.last_truth
+        x0, y0 = np.asarray(t_lost.x), np.asarray(t_lost.y)
+        assert mon.wait_for(lambda o: o.last_truth.sim_time_s > t_lost.sim_time_s + 6.0, 15)
+        with mon._lock:
+            t_after = mon.obs.last_truth
+        report = mon.report(0.1)
+        moved = np.hypot(np.asarray(t_after.x) - x0, np.asarray(t_after.y) - y0)
+        # Robots only the lost camera saw stand still; the right half, seen by the others, drives on.
+        assert moved[held].max() < 0.05, (held, moved)
+        right = np.arange(10, 15)
+        assert moved[right].max() > 1.0, moved
+        assert ctl.runtime.counters["robots_unseen"] >= len(held)
+        assert report["min_distance_m"] > stack.scenario.avoidance.safety_radius_m
+        assert ctl.runtime.degraded
+    finally:
+        rt.close()
+        stack.close()
