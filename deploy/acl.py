@@ -17,8 +17,9 @@ fleet             ``sim/truth``                                       ``robot/*/
 ros2              --                                                  ``robot/*/cmd``
 camera            ``camera/detections``, ``camera/image``             ``sim/truth``, ``drone/pose``
 camera-<c>        ``camera/<c>/detections``, ``camera/<c>/image``     ``sim/truth``, ``drone/<c>/pose``
-drone             ``drone/pose``, ``bridge/estop/drone/*``            --
-drone-<c>         ``drone/<c>/pose``                                  --
+drone             ``drone/pose``, ``bridge/estop/drone/*``            ``camera/detections``,
+                                                                      ``camera/*/detections`` (keep_in_view)
+drone-<c>         ``drone/<c>/pose``                                  the same
 recorder          --                                                  ``controller/*``, ``camera/**``,
                                                                       ``bridge/ack``, ``status/*``, ``sim/truth``,
                                                                       ``drone/pose``, ``drone/*/pose``
@@ -86,7 +87,8 @@ def grants(name: str, keys: Keys, operator: bool = False) -> Grants:
         "fleet": Grants(put=(k.truth,), sub=(k.robot_cmd_all,)),
         "ros2": Grants(sub=(k.robot_cmd_all,)),
         "camera": Grants(put=(k.detections, k.camera_image), sub=(k.truth, k.drone_pose)),
-        "drone": Grants(put=(k.drone_pose, k.estop("drone", engage=False))),
+        # (it reads the detections for keep_in_view: which robots it answers for, which tie the views)
+        "drone": Grants(put=(k.drone_pose, k.estop("drone", engage=False)), sub=(k.detections, k.detections_all)),
         "recorder": Grants(sub=(f"{k.base}/controller/*", f"{k.base}/camera/**", k.acks, k.status_all, k.truth,
                                 k.drone_pose, k.drone_pose_all)),
         "health-watch": Grants(sub=(k.status_all,)),

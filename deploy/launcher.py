@@ -228,13 +228,14 @@ class ThreadStack:
             wc = w.for_camera(cam)
             keys = self.keys.for_camera(cam)
             if self.drone:
-                from skyherd.services.drone import DroneAdapter
+                from skyherd.services.drone import DroneAdapter, keep_in_view
 
                 port = self._spawn_vehicle(cam)
                 self._spawn(self.per_camera_name("drone", cam),
                             lambda rt, port=port, wc=wc: DroneAdapter(
                                 rt, f"udpin:127.0.0.1:{port}", wc.trajectory, wc.cameras[0].height_m, self.autopilot,
-                                intrinsics=wc.intrinsics, origin="home", hold_fleet=not several), keys)
+                                intrinsics=wc.intrinsics, origin="home", hold_fleet=not several,
+                                keep=keep_in_view(rt, wc, wc.cameras[0])), keys)
             source = make_source(self.source, sc, wc, pose_from_drone=self.drone)
             self._spawn(self.per_camera_name("camera", cam),
                         lambda rt, source=source: CameraService(rt, source, sc.controller.rate_hz, self.jpeg_rate_hz),

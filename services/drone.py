@@ -23,15 +23,17 @@ import threading
 import time
 from collections import deque
 
+import numpy as np
+
 os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported: MAVLink 2 (signing)
 
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mav  # noqa: E402
 
 from skyherd.protocol.mavlink_modes import FLAVOURS, MAV_MODE_FLAG_SAFETY_ARMED, Flavour, flavour_of  # noqa: E402
-from skyherd.protocol.messages import DronePose, EStop  # noqa: E402
+from skyherd.protocol.messages import Detections, DronePose, EStop  # noqa: E402
 from skyherd.sim.mavlink_vehicle import load_signing_key  # noqa: E402
-from skyherd.sim.scenario import World, load  # noqa: E402
+from skyherd.sim.scenario import World, camera_specs, load  # noqa: E402
 from skyherd.sim.trajectory import Trajectory  # noqa: E402
 
 from .telemetry import Telemetry, log_drone
@@ -85,6 +87,57 @@ def open_link(connection: str, source_system: int, signing_key: bytes | None = N
     return conn
 
 
+class KeepInView:
+    """``trajectory.keep_in_view`` on a real flight: every camera's latest detections (this
+    drone's own and the others', to know which robots it answers for and which tie its view to
+    theirs, :class:`~.core.multicam.Responsibility`), stepped at the setpoint rate into an offset
+    and a height (:class:`~.core.viewkeeping.ViewKeeper`)."""
+
+    MAX_AGE_S = 0.5  # older detections count as not seen
+
+    def __init__(self, rt: Runtime, me: str | None, cameras: list[str | None], robots: int, params):
+        from .core.multicam import Responsibility
+        from .core.viewkeeping import ViewKeeper
+
+        self.me = cameras.index(me)
+        self.n = robots
+        self.keeper = ViewKeeper(params)
+        self._points = [np.full(robots, complex("nan")) for _ in cameras]
+        self._at = [-math.inf] * len(cameras)
+        self._boxes: list = [None] * len(cameras)
+        self._duty = None
+        self._make_duty = Responsibility
+        self._lock = threading.Lock()
+        for c, name in enumerate(cameras):
+            rt.subscribe(rt.keys.for_camera(name).detections, Detections, lambda det, _k, c=c: self._on(c, det))
+
+    def _on(self, c: int, det: Detections) -> None:
+        z = np.full(self.n, complex("nan"))
+        ids = np.asarray(det.ids, dtype=np.int64)
+        ok = (ids >= 0) & (ids < self.n)
+        z[ids[ok]] = np.asarray(det.x)[ok] + 1j * np.asarray(det.y)[ok]
+        with self._lock:
+            self._points[c], self._at[c] = z, time.monotonic()
+            if det.view is not None:
+                self._boxes[c] = tuple(det.view)
+
+    def step(self, yaw: float, dt: float) -> None:
+        with self._lock:
+            now = time.monotonic()
+            pts = [p if now - at <= self.MAX_AGE_S else np.full(self.n, complex("nan"))
+                   for p, at in zip(self._points, self._at)]
+            mine = self._boxes[self.me]
+            if mine is None:
+                return  # no frame of ours yet: nothing to keep
+            boxes = [b or mine for b in self._boxes]  # (a camera not heard from sees nothing anyway)
+            if self._duty is None:
+                self._duty = self._make_duty(self.n, boxes)
+            self._duty.boxes = boxes
+            self._duty.update(pts, dt)
+            kept = self._duty.kept(pts, self.me)
+            self.keeper.follow(np.where(kept, pts[self.me], complex("nan")), boxes[self.me], yaw, dt)
+
+
 class DroneAdapter:
     name = "drone"
 
@@ -92,8 +145,10 @@ class DroneAdapter:
                  autopilot: str = "auto", target_system: int = 1, signing_key: bytes | None = None,
                  on_exit: str = "hold", lost_after_s: float = LOST_AFTER_S, source_system: int | None = None,
                  intrinsics=None, origin="takeoff", transit_speed_mps: float = 2.0,
-                 ready_timeout_s: float = READY_TIMEOUT_S, hold_fleet: bool = True):
+                 ready_timeout_s: float = READY_TIMEOUT_S, hold_fleet: bool = True,
+                 keep: KeepInView | None = None):
         self.rt = rt
+        self.keep = keep  # keep_in_view: its offset and height go on top of the trajectory
         # One camera: a lost vehicle holds every robot (no frames come). One of several: only
         # its camera goes silent, and the controller holds just the robots no other camera sees.
         self.hold_fleet = hold_fleet
@@ -366,11 +421,16 @@ class DroneAdapter:
             self.offset = (x - x0, y - y0)
             log.info("drone: trajectory anchored at the take-off point (local %.1f m east, %.1f m north)", x, y)
 
-    def _trajectory_setpoint(self, t: float):
+    def _trajectory_setpoint(self, t: float, dt: float = 0.0):
         x, y, yaw = self.trajectory.pose(t)
         x2, y2, _ = self.trajectory.pose(t + 0.05)
         ox, oy = self.offset or (0.0, 0.0)
-        n, e, d = world_to_ned(x + ox, y + oy, self.height_m)
+        height = self.height_m
+        if self.keep is not None and dt > 0:
+            self.keep.step(yaw, dt)
+        if self.keep is not None:
+            ox, oy, height = ox + self.keep.keeper.dx, oy + self.keep.keeper.dy, self.keep.keeper.height
+        n, e, d = world_to_ned(x + ox, y + oy, height)
         vn, ve = (y2 - y) / 0.05, (x2 - x) / 0.05
         return (n, e, d, vn, ve, 0.0, -yaw)
 
@@ -533,8 +593,8 @@ class DroneAdapter:
                     continue
                 now = time.monotonic()
                 self.mission_t += now - last
+                self.setpoint = self._trajectory_setpoint(self.mission_t, now - last)
                 last = now
-                self.setpoint = self._trajectory_setpoint(self.mission_t)
                 stop.wait(1.0 / SETPOINT_HZ)
         finally:
             self._finish()
@@ -575,6 +635,18 @@ class DroneAdapter:
     def tracking_rms(self) -> float | None:
         e = self.tracking_errors
         return math.sqrt(sum(x * x for x in e) / len(e)) if e else None
+
+
+def keep_in_view(rt: Runtime, world, rig) -> KeepInView | None:
+    """The drone's KeepInView when its camera's trajectory asks for it (``world`` as this camera
+    sees it: :meth:`~skyherd.sim.scenario.World.for_camera`)."""
+    if not rig.spec.trajectory.keep_in_view:
+        return None
+    from .simulation import keep_params
+
+    names = [c.name for c in camera_specs(world.scenario)] if len(world.cameras) > 1 else [None]
+    me = rig.name if len(world.cameras) > 1 else None
+    return KeepInView(rt, me, names, world.n, keep_params(rig))
 
 
 def parse_origin(text: str):
@@ -626,11 +698,12 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
     def run(stop: threading.Event) -> None:
         telemetry = Telemetry.from_args(name, args)
         with Runtime(name, keys, zenoh_config(args), telemetry=telemetry) as rt:
+            keep = keep_in_view(rt, world, rig)
             DroneAdapter(rt, args.mavlink, world.trajectory, rig.height_m, args.autopilot,
                          args.target_system, key, args.on_exit, source_system=args.source_system,
                          intrinsics=world.intrinsics, origin=origin,
                          transit_speed_mps=rig.spec.trajectory.transit_speed_mps, ready_timeout_s=args.ready_timeout,
-                         hold_fleet=len(world.cameras) == 1).run(stop)
+                         hold_fleet=len(world.cameras) == 1, keep=keep).run(stop)
 
     return serve(run)
 

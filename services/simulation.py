@@ -26,7 +26,7 @@ from .core.formation import ControllerParams, DeadlockParams, FormationControlle
 from .core.safety import Limits, SafetyParams
 from .core.gating import DetectionGate, GateParams
 from .core.multicam import MultiCameraController, Responsibility
-from .core.viewkeeping import KeepParams, correction, image_to_world
+from .core.viewkeeping import KeepParams, ViewKeeper
 from .core.homography import (as_complex, as_real, fit_similarity_c, pairwise_homographies, rigid_alignment_rms,
                               rigid_placement)
 
@@ -323,26 +323,26 @@ class Flight:
     def __init__(self, rig: CameraRig):
         self.rig = rig
         tr = rig.spec.trajectory
-        self.keep = (KeepParams(margin=tr.view_margin, max_speed=tr.keep_speed_mps,
-                                max_height=max(tr.max_height_m or rig.height_m, rig.height_m),
-                                nominal_height=rig.height_m) if tr.keep_in_view else None)
-        self.dx = self.dy = 0.0
-        self.height = rig.height_m
+        self.keep = ViewKeeper(keep_params(rig)) if tr.keep_in_view else None
         self.box = rig.intrinsics.view_box()
 
     def pose(self, t: float) -> CameraPose:
         x, y, yaw = self.rig.trajectory.pose(t)
-        return CameraPose(x + self.dx, y + self.dy, yaw, self.height)
+        if self.keep is None:
+            return CameraPose(x, y, yaw, self.rig.height_m)
+        return CameraPose(x + self.keep.dx, y + self.keep.dy, yaw, self.keep.height)
 
     def follow(self, points: np.ndarray, yaw: float, dt: float) -> None:
-        """Shift and climb for the responsible robots at calibrated ``points`` (M,) complex."""
-        if self.keep is None:
-            return
-        c = correction(points, self.box, self.height, self.keep)
-        wx, wy = image_to_world(c.vx, c.vy, yaw)
-        self.dx += wx * dt
-        self.dy += wy * dt
-        self.height = min(max(self.height + c.climb * dt, 1.0), self.keep.max_height)
+        """Shift and climb for the robots it keeps in view, at calibrated ``points`` (M,) complex."""
+        if self.keep is not None:
+            self.keep.follow(points, self.box, yaw, dt)
+
+
+def keep_params(rig: CameraRig) -> KeepParams:
+    """A camera's ``keep_in_view`` settings (its trajectory table) as the law's parameters."""
+    tr = rig.spec.trajectory
+    return KeepParams(margin=tr.view_margin, max_speed=tr.keep_speed_mps,
+                      max_height=max(tr.max_height_m or rig.height_m, rig.height_m), nominal_height=rig.height_m)
 
 
 def in_some_view(pose: np.ndarray, flights: list[Flight], cams: list[CameraPose], margin_px: float) -> np.ndarray:

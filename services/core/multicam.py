@@ -249,17 +249,25 @@ class Responsibility:
         self.answer = out
         return out
 
-    def kept(self, points: list[np.ndarray], c: int) -> np.ndarray:
+    def kept(self, points: list[np.ndarray], c: int, ties: int = 4) -> np.ndarray:
         """(N,) mask of the robots camera ``c`` keeps in view (``keep_in_view``): those it answers
-        for, and those it sees together with another camera. The shared ones are what ties the
-        views (the convergence condition): a drone following only its own robots would drift
-        until its view no longer overlaps its neighbour's."""
-        mine = np.isfinite(points[c])
+        for, and the ``ties`` it sees together with another camera deepest inside its own image.
+        The shared ones tie the views (the convergence condition): a drone following only its own
+        robots drifts until its view no longer overlaps its neighbour's. Only the deepest few:
+        keeping every shared robot would pull it towards the other camera, which shares more
+        robots the nearer it gets, until both sit over the middle."""
+        z = points[c]
+        mine = np.isfinite(z)
         others = np.zeros_like(mine)
-        for k, z in enumerate(points):
+        for k, zk in enumerate(points):
             if k != c:
-                others |= np.isfinite(z)
-        return mine & ((self.answer == c) | others)
+                others |= np.isfinite(zk)
+        shared = np.flatnonzero(mine & others)
+        tie = np.zeros_like(mine)
+        if shared.size:
+            depth = depth_in_view(z[shared], self.boxes[c])
+            tie[shared[np.argsort(-depth)[:ties]]] = True
+        return mine & ((self.answer == c) | tie)
 
 
 @dataclass

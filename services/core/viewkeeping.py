@@ -89,3 +89,24 @@ def image_to_world(vx: float, vy: float, yaw: float) -> tuple[float, float]:
     image +y along ``(sin yaw, -cos yaw)`` (the image is the ground seen mirrored)."""
     c, s = math.cos(yaw), math.sin(yaw)
     return vx * c + vy * s, vx * s - vy * c
+
+
+class ViewKeeper:
+    """One drone's correction, integrated: a planar offset from its planned path (world metres)
+    and its height, stepped with :meth:`follow` once per frame or setpoint."""
+
+    def __init__(self, params: KeepParams):
+        self.params = params
+        self.dx = self.dy = 0.0
+        self.height = params.nominal_height
+        self.fits = True
+
+    def follow(self, points: np.ndarray, box: Box, yaw: float, dt: float) -> None:
+        """Step by ``dt`` for the robots it keeps, at calibrated ``points`` (M,) complex, in an
+        image of extent ``box`` with its +x axis at world angle ``yaw``."""
+        c = correction(points, box, self.height, self.params)
+        wx, wy = image_to_world(c.vx, c.vy, yaw)
+        self.dx += wx * dt
+        self.dy += wy * dt
+        self.height = min(max(self.height + c.climb * dt, 1.0), self.params.max_height)
+        self.fits = c.fits

@@ -144,3 +144,20 @@ def test_links_carried_by_the_cameras_own_motion_when_no_robot_is_shared():
     for _ in range(40):
         out = mctl.tick(pts(z2), [20.0, 22.0], None, 1 / 30, [(1 + 0j, 0j), (1 + 0j, 0j)])
     assert len(out.mosaic.components) == 2
+
+
+def test_a_drone_keeps_its_own_robots_and_only_the_deepest_shared_ones():
+    # Camera 0 spans x in [-1, 1], camera 1 (in its own image) too; they share robots 2..7.
+    n = 8
+    a = np.array([-0.8, -0.6, 0.1, 0.3, 0.5, 0.7, 0.9, 0.95]) + 0j
+    b = np.array([np.nan, np.nan, -0.9, -0.7, -0.5, -0.3, -0.1, -0.05]) + 0j
+    duty = Responsibility(n, [(-1, 1, -1, 1)] * 2)
+    duty.update([a, b], 0.03)
+    kept = duty.kept([a, b], 0, ties=2)
+    answered = duty.answer == 0
+    assert kept[answered].all()
+    tie = kept & ~answered
+    # Of the shared robots it does not answer for, only the two nearest its centre: the ones at
+    # its edge would drag it towards the other camera.
+    assert np.flatnonzero(tie).tolist() == [i for i in np.argsort(np.abs(a.real)) if not answered[i]][:2]
+    assert not kept[7]
