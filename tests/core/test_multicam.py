@@ -153,11 +153,9 @@ def test_a_drone_keeps_its_own_robots_and_only_the_deepest_shared_ones():
     b = np.array([np.nan, np.nan, -0.9, -0.7, -0.5, -0.3, -0.1, -0.05]) + 0j
     duty = Responsibility(n, [(-1, 1, -1, 1)] * 2)
     duty.update([a, b], 0.03)
-    kept = duty.kept([a, b], 0, ties=2)
+    kept = duty.kept([a, b], 0, ties=4)
     answered = duty.answer == 0
-    assert kept[answered].all()
-    tie = kept & ~answered
-    # Of the shared robots it does not answer for, only the two nearest its centre: the ones at
-    # its edge would drag it towards the other camera.
-    assert np.flatnonzero(tie).tolist() == [i for i in np.argsort(np.abs(a.real)) if not answered[i]][:2]
-    assert not kept[7]
+    assert np.flatnonzero(answered).tolist() == [0, 1, 2, 3, 4]  # deepest in its image (4: a tie, kept)
+    # Of the shared robots (2..7) the four deepest in its image tie the views: 2..5. The ones at its
+    # edge (6, 7) would drag it towards the other camera.
+    assert np.flatnonzero(kept).tolist() == [0, 1, 2, 3, 4, 5]
