@@ -27,36 +27,59 @@ ZENOH_LESS: frozenset[str] = frozenset({"vehicle", "viewer"})  # MAVLink only, l
 
 
 def stack_services(drone: bool, recorder: bool = False, real_vehicle: bool = False,
-                   ros2: bool = False, cameras: list[str] | None = None) -> tuple[str, ...]:
+                   ros2: bool = False, cameras: list[str] | None = None, real_cameras=frozenset()) -> tuple[str, ...]:
     """The processes of a stack, in start order (the recorder before anything it records);
     ``real_vehicle``: the adapter flies a vehicle at a MAVLink URL, no simulated one; ``ros2``:
     the robots listen on ROS 2 topics, driven by the ``ros2`` adapter after the bridge.
     ``cameras``: the names of several cameras -- each gets its own ``camera-<name>``,
-    ``drone-<name>`` and ``vehicle-<name>`` (see :func:`skyherd.protocol.keys.service_role`)."""
+    ``drone-<name>`` and ``vehicle-<name>`` (see :func:`skyherd.protocol.keys.service_role`);
+    ``real_cameras``: those of them whose drone flies a real vehicle (no simulated one)."""
     flying = (("drone",) if real_vehicle else DRONE_SERVICES) if drone else ()
     rest = SERVICES[1:]
     if cameras and len(cameras) > 1:
-        flying = tuple(f"{role}-{c}" for c in cameras for role in flying)
+        flying = tuple(f"{role}-{c}" for c in cameras for role in flying
+                       if not (role == "vehicle" and c in real_cameras))
         rest = tuple(x for name in rest for x in ([f"camera-{c}" for c in cameras] if name == "camera" else [name]))
     return SERVICES[:1] + (("recorder",) if recorder else ()) + flying + rest + (("ros2",) if ros2 else ())
 
 
+class PlanError(ValueError):
+    """A stack that cannot be put together as asked (the message says why, for the user)."""
+
+
+@dataclass(frozen=True)
+class CameraPlan:
+    """A stack's cameras (``names`` None: the one camera, plain names and keys) and how each
+    drone talks MAVLink: ``ports``, the simulated vehicles' UDP ports (one, or one per camera),
+    ``urls``, real vehicles (the ``--mavlink`` URL, or per camera its [[cameras]] ``mavlink``)."""
+
+    names: list[str] | None
+    ports: int | dict | None
+    urls: str | dict | None
+
+    @property
+    def real_cameras(self) -> frozenset:
+        return frozenset(self.urls) if isinstance(self.urls, dict) else frozenset()
+
+
 def camera_plan(scenario: str, drone: bool, mavlink_url: str | None = None,
-                mavlink_port: int | None = None) -> tuple[list[str] | None, int | dict | None]:
-    """A stack's cameras (None: the one camera) and where each simulated vehicle talks MAVLink:
-    one UDP port, a port per camera, or None (no drone, or a real vehicle at ``mavlink_url``)."""
+                mavlink_port: int | None = None) -> CameraPlan:
+    """How the cameras of ``scenario`` fly (see :class:`CameraPlan`); PlanError for ``--mavlink``
+    with several cameras (which vehicle would it be?)."""
     from skyherd.sim.scenario import camera_specs, load
 
-    names = [c.name for c in camera_specs(load(scenario))]
-    cameras = names if len(names) > 1 else None
-    if cameras and mavlink_url is not None:
-        raise ValueError("--mavlink flies one vehicle; a scenario with several cameras names each one's vehicle "
-                         "in its [[cameras]] entry (mavlink = URL)")
-    if not drone or mavlink_url is not None:
-        return cameras, None
-    if cameras:
-        return cameras, {c: free_udp_port() for c in cameras}
-    return cameras, mavlink_port or free_udp_port()
+    specs = camera_specs(load(scenario))
+    if len(specs) <= 1:
+        port = (mavlink_port or free_udp_port()) if drone and mavlink_url is None else None
+        return CameraPlan(None, port, mavlink_url)
+    names = [c.name for c in specs]
+    if mavlink_url is not None:
+        raise PlanError("--mavlink flies one vehicle; a scenario with several cameras names each one's vehicle "
+                         "in its [[cameras]] entry (mavlink = \"URL\")")
+    if not drone:
+        return CameraPlan(names, None, None)
+    urls = {c.name: c.mavlink for c in specs if c.mavlink}
+    return CameraPlan(names, {c: free_udp_port() for c in names if c not in urls}, urls or None)
 
 
 def per_camera(service: str, table: dict, default=None):
@@ -274,10 +297,10 @@ def service_command(service: str, scenario: str, endpoint: str, fleet: str, spee
     name = service
     service, camera = service_role(name)
     which = ["--camera", camera] if camera else []
-    if isinstance(mavlink_port, dict):  # several cameras: one simulated vehicle (and port) each
-        mavlink_port = mavlink_port.get(camera)
-    if isinstance(mavlink_url, dict):
+    if isinstance(mavlink_url, dict):  # several cameras: a real vehicle for some
         mavlink_url = mavlink_url.get(camera)
+    if isinstance(mavlink_port, dict):  # ... one simulated vehicle (and port) for each of the others
+        mavlink_port = None if mavlink_url is not None else mavlink_port.get(camera)
     own = list((extra or {}).get(service, [])) + (list((extra or {}).get(name, [])) if camera else [])
     if service == "vehicle":
         cmd = [sys.executable, "-m", "skyherd.sim.mavlink_vehicle", "--mavlink", f"udpout:127.0.0.1:{mavlink_port}",
@@ -328,9 +351,10 @@ class ProcessStack:
         self.endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
         self.extra = extra or {}
         self.log_dir = log_dir
-        self.cameras, self.mavlink_port = camera_plan(scenario, drone, mavlink_url)
+        plan = camera_plan(scenario, drone, mavlink_url)
+        self.cameras, self.mavlink_port, self.mavlink_url = plan.names, plan.ports, plan.urls
         self.services = stack_services(drone, telemetry is not None and telemetry.recorder, mavlink_url is not None,
-                                       ros2 is not None, self.cameras)
+                                       ros2 is not None, self.cameras, plan.real_cameras)
         self.autopilot = autopilot
         self.telemetry = telemetry
         self.procs: dict[str, subprocess.Popen] = {}

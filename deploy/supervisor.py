@@ -98,11 +98,12 @@ def write_config(run: RunDir, scenario: str, port: int, fleet: str, speed: float
         drone = "drone" in services
         site.check_certs(s for s in services if service_role(s)[0] != "vehicle")
         (run.path / "zenoh").mkdir(parents=True, exist_ok=True)
-    cameras, mavlink_port = camera_plan(scenario, drone, mavlink_url, mavlink_port)
+    plan = camera_plan(scenario, drone, mavlink_url, mavlink_port)
+    cameras, mavlink_port, mavlink_url = plan.names, plan.ports, plan.urls
     if site is None:
         services = ((("viewer",) if viewer else ())
-                    + stack_services(drone, telemetry is not None and telemetry.recorder, mavlink_url is not None,
-                                     ros2 is not None, cameras)
+                    + stack_services(drone, telemetry is not None and telemetry.recorder, mavlink_url is not None
+                                     and not cameras, ros2 is not None, cameras, plan.real_cameras)
                     + ("health-watch",))  # last: restarts a service that runs but no longer reports
     deploy = resources.files("skyherd.deploy")
     main_tpl = (deploy / "supervisord.conf.in").read_text()
@@ -134,7 +135,7 @@ def write_config(run: RunDir, scenario: str, port: int, fleet: str, speed: float
             "viewer": viewer_url,
             "ros2": None if ros2 is None else {"domain_id": ros2.domain_id, "discovery": ros2.discovery},
             "cameras": cameras,
-            "mavlink": (mavlink_url if mavlink_url is not None else None if mavlink_port is None
+            "mavlink": (mavlink_url if isinstance(mavlink_url, str) else None if mavlink_port is None
                         else ", ".join(f"{c} udp 127.0.0.1:{p}" for c, p in mavlink_port.items()) + f" ({autopilot}, simulated)"
                         if isinstance(mavlink_port, dict) else f"udp 127.0.0.1:{mavlink_port} ({autopilot}, simulated)")}
     run.stack.write_text(json.dumps(info, indent=2))
@@ -297,7 +298,7 @@ def status(run_dir: str = DEFAULT_RUN_DIR, listen_s: float = 1.5) -> tuple[bool,
             # the simulated autopilot speaks MAVLink only: no liveliness token to look for
             "alive": None if service_role(name)[0] in ZENOH_LESS else name in alive,
             # RUNNING but no report while we listened: hung (health-watch will replace it)
-            "health": h.state if h else ("silent" if p.get("statename") == "RUNNING" and name not in ZENOH_LESS
+            "health": h.state if h else ("silent" if p.get("statename") == "RUNNING" and service_role(name)[0] not in ZENOH_LESS
                                          else None),
             "detail": h.detail if h else "",
             "rates": dict(h.rates) if h else {}, "counters": dict(h.counters) if h else {},

@@ -349,11 +349,17 @@ def _cmd_up(args: argparse.Namespace) -> int:
     if viewer and not supervisor._port_free(args.rerun_port):
         raise SystemExit(f"skyherd: tcp port {args.rerun_port} is in use (a Rerun viewer already running?): pass "
                          f"--rerun-connect {plan.connect} instead of --viewer/--web, or another --rerun-port")
-    supervisor.up(args.scenario, args.run_dir, args.port, args.fleet, args.speed, args.foreground,
-                  drone=not args.no_drone, autopilot=args.autopilot or ("auto" if args.mavlink else "ardupilot"),
-                  extra=_stack_extra(args),
-                  telemetry=plan, viewer=viewer, viewer_url=url, mavlink_url=args.mavlink, ros2=_ros2_plan(args),
-                  say=lambda line: print(f"skyherd: {line}", file=sys.stderr, flush=True), site=site, host=args.host)
+    from skyherd.deploy.launcher import PlanError
+
+    try:
+        supervisor.up(args.scenario, args.run_dir, args.port, args.fleet, args.speed, args.foreground,
+                      drone=not args.no_drone, autopilot=args.autopilot or ("auto" if args.mavlink else "ardupilot"),
+                      extra=_stack_extra(args), telemetry=plan, viewer=viewer, viewer_url=url, mavlink_url=args.mavlink,
+                      ros2=_ros2_plan(args), say=lambda line: print(f"skyherd: {line}", file=sys.stderr, flush=True),
+                      site=site, host=args.host)
+    except PlanError as exc:
+        print(f"skyherd: {exc}", file=sys.stderr)
+        return 2
     print(f"skyherd: {args.scenario} is up (run dir {args.run_dir}); `skyherd status` watches it, "
           "`skyherd down` stops it", file=sys.stderr)
     from .bridge import read_latch
@@ -398,14 +404,15 @@ def _format_rates(rates: dict[str, float]) -> str:
 
 
 def _format_status(rows: list[dict]) -> str:
-    lines = [f"{'service':<11} {'state':<9} {'pid':>7} {'uptime':>8} {'alive':<6} {'health':<9} rates, drops, detail"]
+    w = max([11] + [len(r["service"]) for r in rows])  # camera-<name> and the like can be longer
+    lines = [f"{'service':<{w}} {'state':<9} {'pid':>7} {'uptime':>8} {'alive':<6} {'health':<9} rates, drops, detail"]
     for r in rows:
         up = "" if r["uptime_s"] is None else f"{r['uptime_s']}s"
         drops = {k: v for k, v in r["counters"].items() if k not in ("received", "published", "frames", "batches") and v}
         extra = "; ".join(x for x in (r["detail"], _format_rates(r["rates"]),
                                       ", ".join(f"{k}={v}" for k, v in drops.items())) if x)
         alive = "n/a" if r["alive"] is None else "yes" if r["alive"] else "NO"
-        lines.append(f"{r['service']:<11} {r['state']:<9} {r['pid'] or '-':>7} {up:>8} {alive:<6} "
+        lines.append(f"{r['service']:<{w}} {r['state']:<9} {r['pid'] or '-':>7} {up:>8} {alive:<6} "
                      f"{r['health'] or '-':<9} {extra}")
     return "\n".join(lines)
 
@@ -456,10 +463,16 @@ def _cmd_run(args: argparse.Namespace) -> int:
         from pathlib import Path
 
         plan = TelemetryPlan(connect=args.rerun_connect, save_to=str(Path(args.save).resolve()) if args.save else None)
-    report = run_stack(args.scenario, args.duration, speed=args.speed, fleet=args.fleet,
-                       tty=sys.stderr.isatty(), drone=not args.no_drone,
-                       autopilot=args.autopilot or ("auto" if args.mavlink else "ardupilot"), extra=_stack_extra(args),
-                       telemetry=plan, mavlink_url=args.mavlink, ros2=_ros2_plan(args))
+    from skyherd.deploy.launcher import PlanError
+
+    try:
+        report = run_stack(args.scenario, args.duration, speed=args.speed, fleet=args.fleet,
+                           tty=sys.stderr.isatty(), drone=not args.no_drone,
+                           autopilot=args.autopilot or ("auto" if args.mavlink else "ardupilot"),
+                           extra=_stack_extra(args), telemetry=plan, mavlink_url=args.mavlink, ros2=_ros2_plan(args))
+    except PlanError as exc:
+        print(f"skyherd: {exc}", file=sys.stderr)
+        return 2
     if args.json:
         print(json.dumps(report))
     else:
