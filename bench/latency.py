@@ -144,6 +144,78 @@ def bench_latency(sizes: tuple[int, ...] = SIZES, seconds: float = 8.0, progress
     return rows
 
 
+CAMERA_CASES: tuple[tuple[str, str], ...] = (("relay as one camera", "relay-one"), ("wide40", "wide40"),
+                                             ("relay", "relay"))
+
+
+def _one_camera_relay(folder: Path) -> Path:
+    """The relay's robots and target under one camera at 60 m that sees them all: the
+    single-camera baseline of the several-camera rows, measured in the same run."""
+    from skyherd.sim.scenario import World, load
+
+    sc = load("relay")
+    w = World.from_scenario(sc)
+    poses = [[float(x), float(y), float(np.degrees(a))] for x, y, a in w.initial_pose]
+    text = f"""
+name = "relay-one"
+duration_s = 600.0
+seed = {sc.seed}
+[camera]
+height_m = 60.0
+[robots]
+poses = {json.dumps(poses)}
+footprint_radius_m = {sc.robots.footprint_radius_m}
+[target]
+world_points = {json.dumps([list(p) for p in sc.target.world_points])}
+camera = {{ x = 0.0, y = 0.0, height_m = 60.0 }}
+[avoidance]
+safety_radius_m = {sc.avoidance.safety_radius_m}
+[vision]
+dictionary = "none"
+"""
+    path = folder / "relay-one.toml"
+    path.write_text(text)
+    return path
+
+
+def bench_cameras(seconds: float = 8.0, progress: bool = False) -> list[dict]:
+    """End-to-end latency (capture -> bridge) and frames with 1, 2 and 3 cameras at 30 Hz, every
+    service a process, the cameras flying their paths themselves (no MAVLink vehicles: what is
+    measured is the control path). ``camera_hz``: frames each camera delivered per second (the
+    lowest of them); ``dropped``: batches the bridge never saw (controller -> bridge)."""
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for label, name in CAMERA_CASES:
+            if progress:
+                print(f"bench cameras: {label} ...", file=sys.stderr)
+            path = str(_one_camera_relay(Path(tmp))) if name == "relay-one" else name
+            from skyherd.sim.scenario import World, load
+
+            world = World.from_scenario(load(path))
+            with ProcessStack(path, fleet=f"cams{len(rows)}", extra={"camera": ["--rate", f"{RATE_HZ:g}"]}) as stack:
+                rt, mon = observe(stack.endpoint, stack.fleet, world.target_shape_m)
+                mon.wait_for(lambda o: len(o.latency_ms) > 5, 20.0)
+                with mon._lock:  # start counting once the stack is warm
+                    mon.obs.latency_ms.clear()
+                    mon.obs.compute_ms.clear()
+                    mon.obs.ack_seqs.clear()
+                    before = {k: dict(h.counters) for k, h in mon.obs.health.items()}
+                    t0 = time.monotonic()
+                time.sleep(seconds)
+                rep = mon.report(0.1)
+                elapsed = time.monotonic() - t0
+                rt.close()
+            cams = [k for k in rep["counters"] if k == "camera" or k.startswith("camera-")]
+            hz = [(rep["counters"][k].get("frames", 0) - before.get(k, {}).get("frames", 0)) / elapsed for k in cams]
+            rows.append({"case": label, "cameras": len(world.cameras), "robots": world.n,
+                         "p50_ms": round(rep["latency_p50_ms"], 3), "p99_ms": round(rep["latency_p99_ms"], 3),
+                         "compute_p50_ms": round(rep["compute_p50_ms"], 3),
+                         "camera_hz": round(min(hz), 1) if hz else None,
+                         "batches_per_s": round(rep["frames_commanded"] / elapsed, 1),
+                         "dropped": rep["frames_missing"]})
+    return rows
+
+
 def bench_codec(sizes: tuple[int, ...] = SIZES, reps: int = 2000) -> list[dict]:
     """Encode + decode per message: msgspec MessagePack with validation vs stdlib json without."""
     rows = []

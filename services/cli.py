@@ -241,6 +241,14 @@ def _cmd_bench(args: argparse.Namespace) -> int:
                  "same hops; ratio = (p50 - compute) / floor p50")
         cols = [("robots", "d"), ("p50_ms", ".3f"), ("p99_ms", ".3f"), ("compute_p50_ms", ".3f"),
                 ("floor_p50_ms", ".3f"), ("ratio", ".2f"), ("frames", "d"), ("dropped", "d")]
+    elif args.what == "cameras":
+        from skyherd.bench.latency import bench_cameras
+
+        rows = bench_cameras(progress=not args.json and sys.stderr.isatty())
+        title = ("several cameras at 30 Hz, every service a process: frame capture -> command accepted by the bridge; "
+                 "camera_hz the slowest camera's delivered rate; dropped = batches the bridge never saw")
+        cols = [("case", "s"), ("cameras", "d"), ("robots", "d"), ("p50_ms", ".3f"), ("p99_ms", ".3f"),
+                ("compute_p50_ms", ".3f"), ("camera_hz", ".1f"), ("batches_per_s", ".1f"), ("dropped", "d")]
     elif args.what == "telemetry":
         from skyherd.bench.telemetry import bench_telemetry
 
@@ -675,10 +683,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_simulate)
 
     p = sub.add_parser("bench", help="benchmarks")
-    p.add_argument("what", choices=["controller", "latency", "codec", "vision", "telemetry", "formation", "scale", "ros2",
-                                    "robustness", "hosts"],
+    p.add_argument("what", choices=["controller", "latency", "cameras", "codec", "vision", "telemetry", "formation",
+                                    "scale", "ros2", "robustness", "hosts"],
                    help="controller: one tick vs OpenCV's estimator; latency: end to end through the processes vs "
-                        "raw Zenoh; codec: the wire encoding; vision: marker detection vs the bare ArUco detector; "
+                        "raw Zenoh; cameras: latency and frames with 1, 2 and 3 cameras; codec: the wire encoding; vision: marker detection vs the bare ArUco detector; "
                         "telemetry: the control processes' CPU with Rerun telemetry on vs off; formation: the "
                         "crowded/crossing suite, one row per case x method; scale: 100-3000 robots headless, end "
                         "to end; robustness: a live stack under bad input, kills and freezes; hosts: frame -> "
