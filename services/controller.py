@@ -31,7 +31,7 @@ from .core.multicam import MultiCameraController
 from .core.gating import DetectionGate, GateParams
 from .core.homography import as_real, pairwise_homographies
 from .core.latency import LatencyEstimate
-from .telemetry import Telemetry, log_controller, log_series_names
+from .telemetry import SERIES_EVERY, Telemetry, log_controller, log_series_names
 from .runtime import Runtime, add_common_args, log, serve, setup_logging, write_atomically, zenoh_config
 from .simulation import PAIRWISE_RECORD_MAX, controller_params, gate_params
 from .target import TargetError, load_target, target_json
@@ -291,6 +291,10 @@ class ControllerService:
             main = res.results.get(self.multi.main) if self.multi.main is not None else None
             if main is not None and seq % self.telemetry_every == 0:
                 Ad, td = main.desired
+                # The goals of one camera per batch, in turn (telemetry samples every
+                # SERIES_EVERY-th batch: taking the camera that just delivered would always show
+                # the same one).
+                c = (seq // SERIES_EVERY) % len(self.cameras)
                 goals = as_real(res.goals[c])
                 tel = ControllerTelemetry(header=header, hd=(float(Ad.real), float(-Ad.imag), float(td.real),
                                                              float(td.imag)), scale=float(main.scale),

@@ -45,3 +45,35 @@ def test_losing_one_drone_holds_only_the_robots_no_other_camera_sees():
     finally:
         rt.close()
         stack.close()
+
+
+def test_rerun_shows_every_camera(tmp_path):
+    import os
+
+    from skyherd.services.telemetry import TelemetryPlan, default_blueprint
+    from test_telemetry import read_recording
+
+    plan = TelemetryPlan(save_dir=str(tmp_path / "parts"), save_to=str(tmp_path / "run.rrd"))
+    stack = ThreadStack(load("wide40"), speed=2.0, telemetry=plan).start()
+    rt, mon = observe(stack.endpoint, stack.fleet, stack.world.target_shape_m)
+    try:
+        assert mon.wait_for(lambda o: len(o.ack_seqs) > 150, timeout_s=40)
+    finally:
+        rt.close()
+        stack.close()
+    # Per-camera services, and the control ones still logged by the recorder only.
+    assert "recorder.rrd" in os.listdir(tmp_path / "parts") and "camera-west.rrd" not in os.listdir(tmp_path / "parts")
+    _, rows = read_recording(plan.finish())
+    for cam in ("west", "east"):
+        for what in ("detections", "goals"):
+            assert rows.get(f"/camera/{cam}/calibrated/{what}"), f"nothing logged on /camera/{cam}/calibrated/{what}"
+        assert rows.get(f"/camera/{cam}/calibrated")  # each its own lens: overlays sit on its own image
+
+    def views(node):
+        yield node
+        if isinstance(node.contents, (list, tuple)):
+            for child in node.contents:
+                yield from views(child)
+
+    origins = [str(getattr(v, "origin", "")) for v in views(default_blueprint(["west", "east"]).root_container)]
+    assert {"camera/west", "camera/east", "world"} <= {o.strip("/") for o in origins}
