@@ -6,6 +6,11 @@ arrive out of order, drops detections that disagree with the frame-to-frame imag
 (:mod:`.core.gating`), and publishes the commands, then H^d, the goals and (for small fleets)
 the pairwise homographies for telemetry.
 
+With several cameras (a scenario's ``[[cameras]]``) it listens to each camera's own detections
+key, gates each camera on its own, and at every frame any camera delivers commands every robot
+from all cameras' latest frames, fused into one view (:mod:`.core.multicam`); the batches are
+then numbered here, and health names the cameras gone silent.
+
 The target is the scenario's, or a target file (``--target FILE``, made by ``skyherd target``).
 The controller serves the target in use on a Zenoh queryable for late joiners, and takes a new
 one on ``.../controller/target/set`` (``skyherd target snapshot --apply``).
@@ -74,7 +79,10 @@ class FrameOrder:
         return True
 
 
-FEED_MAX_AGE_S: float = 0.25  # a camera whose last frame is older sees nothing (its robots may be held)
+# A camera whose last frame is older than this, or than FEED_MAX_PERIODS of its own frame
+# interval (a slow camera: pixels on a busy machine), sees nothing: the robots only it saw are held.
+FEED_MAX_AGE_S: float = 0.25
+FEED_MAX_PERIODS: float = 3.0
 
 
 class CameraFeed:
@@ -90,9 +98,17 @@ class CameraFeed:
         self.heading: np.ndarray | None = None
         self.height_m = 1.0
         self.lost_logged = False
+        self.period_s = 0.0  # its frame interval, smoothed
+
+    def arrive(self, now: float) -> None:
+        if self.arrived is not None:
+            gap = min(now - self.arrived, 1.0)  # a long silence is not its frame rate
+            self.period_s = gap if self.period_s == 0.0 else 0.9 * self.period_s + 0.1 * gap
+        self.arrived = now
 
     def young(self, now: float, max_age_s: float) -> bool:
-        return self.arrived is not None and now - self.arrived <= max_age_s
+        limit = max(max_age_s, FEED_MAX_PERIODS * self.period_s)
+        return self.arrived is not None and now - self.arrived <= limit
 
 
 class ControllerService:
@@ -265,7 +281,8 @@ class ControllerService:
             if g.coasted.any():
                 self.rt.counters["coasted"] += int(g.coasted.sum())
             now = time.monotonic()
-            feed.points, feed.heading, feed.height_m, feed.arrived = g.points, g.heading, det.height_m, now
+            feed.points, feed.heading, feed.height_m = g.points, g.heading, det.height_m
+            feed.arrive(now)
             young = [f.young(now, FEED_MAX_AGE_S) for f in self.feeds]
             n = len(self.ids)
             pts = [f.points if ok else np.full((n, 2), np.nan) for f, ok in zip(self.feeds, young)]
@@ -308,7 +325,7 @@ class ControllerService:
         for f, ok in zip(self.feeds, young):
             if not ok and f.arrived is not None and not f.lost_logged:
                 log.warning("controller: camera %s has sent no frame for %.0f ms: the robots only it saw are held",
-                            f.name, 1e3 * FEED_MAX_AGE_S)
+                            f.name, 1e3 * max(FEED_MAX_AGE_S, FEED_MAX_PERIODS * f.period_s))
                 f.lost_logged = True
             elif ok and f.lost_logged:
                 log.info("controller: camera %s delivers again", f.name)

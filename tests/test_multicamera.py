@@ -86,3 +86,31 @@ def test_keep_in_view_follows_the_robots_and_climbs():
     cams = np.asarray(r.trace.cameras)  # (T, C, 4) x, y, yaw, height
     assert (cams[-1, 0, 0] < -3.0 - 0.5) and (cams[-1, 1, 0] > 3.0 + 0.5) or cams[-1, :, 3].max() > 8.5
     assert cams[:, :, 3].max() <= 40.0
+
+
+def test_a_robot_out_of_every_view_is_reacquired_without_a_jump():
+    # Camera b flies away and back: the two robots only it sees go unseen for seconds, then
+    # come back into its view and are driven on from their new detections.
+    d = two_views(6.0, line_m=3.0)
+    d["cameras"][1]["trajectory"] = {"kind": "waypoints", "waypoints": [[3.0, 0.0], [21.0, 0.0], [3.0, 0.0]],
+                                     "speed_mps": 6.0, "loop": False}
+    r = simulate(from_dict(d, "away"))
+    seen = np.asarray(r.trace.seen_by).any(axis=2)
+    v = np.asarray(r.trace.v)
+    gone = ~seen[:, 4] & ~seen[:, 5]
+    dt = r.trace.t[1] - r.trace.t[0]
+    assert gone.sum() * dt > 2.0  # seconds out of every view
+    # Held once the gate's coast for a missed detection (0.2 s) has run out: with two robots
+    # left in b's view it cannot fit b's image motion, so it cannot tell "left" from "missed".
+    for i in (4, 5):
+        last_seen = np.maximum.accumulate(np.where(seen[:, i], np.arange(len(seen)), -1))
+        driven_blind = ~seen[:, i] & (v[:, i] != 0)
+        assert ((np.arange(len(seen)) - last_seen)[driven_blind] * dt <= 0.2 + 1.5 * dt).all()
+    pose = np.asarray(r.trace.pose)[:-1]
+    # While out of view they do not move; once back they are driven again and the formation forms.
+    k0, k1 = np.flatnonzero(gone)[[0, -1]]
+    assert np.abs(pose[k1, 4:6, :2] - pose[k0, 4:6, :2]).max() < 0.05
+    assert r.converged_s is not None and r.converged_s > r.trace.t[k1] and r.collisions == 0
+    # No jump: the first commands after the return are the law's, bounded by the limits.
+    after = v[k1 + 1:k1 + 30, 4:6]
+    assert np.abs(after).max() <= r.world.scenario.controller.v_max_mps + 1e-9
