@@ -38,7 +38,7 @@ def two_views(gap_m: float, keep: bool = False, line_m: float = 4.0) -> dict:
     xs = np.arange(6) * 3.0 - 7.5
     traj = {"kind": "static", "keep_in_view": keep, "max_height_m": 40.0}
     return {
-        "name": "two", "duration_s": 40.0,
+        "name": "two", "duration_s": 25.0,
         "cameras": [{"name": "a", "height_m": 8.0, "trajectory": {**traj, "center": [-gap_m / 2, 0.0]}},
                     {"name": "b", "height_m": 8.0, "trajectory": {**traj, "center": [gap_m / 2, 0.0]}}],
         # the east half starts 1.5 m north of the west half: a formation must undo that

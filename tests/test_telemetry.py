@@ -231,7 +231,7 @@ def _skyherd(*args: str, check: bool = True) -> subprocess.CompletedProcess:
     return proc
 
 
-def _screenshot(url: str, path, ready=None, wait_s: float = 20.0, timeout_s: float = 150.0) -> list[str]:
+def _screenshot(url: str, path, ready=None, wait_s: float = 10.0, timeout_s: float = 150.0) -> list[str]:
     """The page in headless Chromium (Playwright drives Debian's chromium): a screenshot after
     ``wait_s``, then every 5 s until ``ready(image)`` holds or ``timeout_s`` has passed. A
     software-rendered viewer on a busy 2-core machine lags the stream by tens of seconds (the
