@@ -112,6 +112,17 @@ def _floor(endpoint: str, n: int, frames: int) -> list[float]:
     return got
 
 
+def _warm(mon, timeout_s: float) -> dict:
+    """Wait for the stack's first commands, then start counting afresh; returns every service's
+    counters at that moment (what later rates are taken from)."""
+    mon.wait_for(lambda o: len(o.latency_ms) > 5, timeout_s)
+    with mon._lock:
+        mon.obs.latency_ms.clear()
+        mon.obs.compute_ms.clear()
+        mon.obs.ack_seqs.clear()
+        return {k: dict(h.counters) for k, h in mon.obs.health.items()}
+
+
 def bench_latency(sizes: tuple[int, ...] = SIZES, seconds: float = 8.0, progress: bool = False) -> list[dict]:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -124,11 +135,7 @@ def bench_latency(sizes: tuple[int, ...] = SIZES, seconds: float = 8.0, progress
             world = World.from_scenario(load(path))
             with ProcessStack(str(path), fleet=f"bench{n}") as stack:
                 rt, mon = observe(stack.endpoint, stack.fleet, world.target_shape_m)
-                mon.wait_for(lambda o: len(o.latency_ms) > 5, 15.0)
-                with mon._lock:  # start counting once the stack is warm
-                    mon.obs.latency_ms.clear()
-                    mon.obs.compute_ms.clear()
-                    mon.obs.ack_seqs.clear()
+                _warm(mon, 15.0)
                 time.sleep(seconds)
                 rep = mon.report(0.1)
                 floor = _floor(stack.endpoint, n, int(seconds * RATE_HZ))
@@ -194,13 +201,8 @@ def bench_cameras(seconds: float = 8.0, progress: bool = False) -> list[dict]:
             world = World.from_scenario(load(path))
             with ProcessStack(path, fleet=f"cams{len(rows)}", extra={"camera": ["--rate", f"{RATE_HZ:g}"]}) as stack:
                 rt, mon = observe(stack.endpoint, stack.fleet, world.target_shape_m)
-                mon.wait_for(lambda o: len(o.latency_ms) > 5, 20.0)
-                with mon._lock:  # start counting once the stack is warm
-                    mon.obs.latency_ms.clear()
-                    mon.obs.compute_ms.clear()
-                    mon.obs.ack_seqs.clear()
-                    before = {k: dict(h.counters) for k, h in mon.obs.health.items()}
-                    t0 = time.monotonic()
+                before = _warm(mon, 20.0)
+                t0 = time.monotonic()
                 time.sleep(seconds)
                 rep = mon.report(0.1)
                 elapsed = time.monotonic() - t0

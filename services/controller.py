@@ -99,6 +99,7 @@ class CameraFeed:
         self.height_m = 1.0
         self.lost_logged = False
         self.period_s = 0.0  # its frame interval, smoothed
+        self.clock = LatencyEstimate()  # its frame clock against the wall (its frames' latency)
 
     def arrive(self, now: float) -> None:
         if self.arrived is not None:
@@ -125,9 +126,7 @@ class ControllerService:
         self.fleet_ids = None if fleet_ids is None else frozenset(int(i) for i in fleet_ids)
         self.telemetry_every = telemetry_every
         self.keep_target: str | None = None  # where a target set at run time is kept across restarts
-        self._order = FrameOrder()
         self._batch_seq = 0  # several cameras: batches numbered here, across target changes too
-        self._last_time: float | None = None
         self._fits_view = True  # last said: the placed target fits the camera's view
         self._lock = threading.Lock()
         self.latency = LatencyEstimate()  # exposure to action, for the safety filter
@@ -155,7 +154,7 @@ class ControllerService:
         self._sorted_order = order
         points = np.column_stack([target.x, target.y])
         self.ctl = FormationController(points, target.height_m, self.params)
-        self.gate = DetectionGate(len(self.ids), self.gate_params)
+        self.feed = CameraFeed("camera", len(self.ids), self.gate_params)  # the one camera (or unused)
         if self.cameras is not None:
             self.multi = MultiCameraController(points, target.height_m, self.params, len(self.cameras))
             self.feeds = [CameraFeed(name, len(self.ids), self.gate_params) for name in self.cameras]
@@ -215,19 +214,15 @@ class ControllerService:
         t0 = self.rt.arrived_ns()
         arrival_wall_ns = time.time_ns() if self.rt.telemetry.enabled else 0  # for inline telemetry only
         with self._lock:  # one frame at a time, in order
-            if not self._order.admit(det.header.seq, key, self.rt):
+            frame = self._admit(self.feed, det, key)
+            if frame is None:
                 return
-            if self._order.restarted:
-                self._last_time = None
-                self.gate.reset()
-            points, heading = self._by_target_index(det, key)
-            dt = 0.0 if self._last_time is None else max(det.header.frame_time_s - self._last_time, 0.0)
-            self._last_time = det.header.frame_time_s
+            points, heading, dt = frame
             motion = None
             if det.frame_motion is not None:
                 a, b, c, d = det.frame_motion
                 motion = (complex(a, b), complex(c, d))
-            g = self.gate.filter(points, det.height_m, dt, heading)
+            g = self.feed.gate.filter(points, det.height_m, dt, heading)
             if g.rejected.any():
                 self.rt.counters["outliers_rejected"] += int(g.rejected.sum())
             if g.coasted.any():
@@ -266,15 +261,11 @@ class ControllerService:
         t0 = self.rt.arrived_ns()
         with self._lock:
             feed = self.feeds[c]
-            if not feed.order.admit(det.header.seq, key, self.rt):
+            frame = self._admit(feed, det, key)
+            if frame is None:
                 return
-            if feed.order.restarted:
-                feed.last_time = None
-                feed.gate.reset()
-            points, heading = self._by_target_index(det, key)
+            points, heading, dt_c = frame
             hdr = det.header
-            dt_c = 0.0 if feed.last_time is None else max(hdr.frame_time_s - feed.last_time, 0.0)
-            feed.last_time = hdr.frame_time_s
             g = feed.gate.filter(points, det.height_m, dt_c, heading, view=det.view)
             if g.rejected.any():
                 self.rt.counters["outliers_rejected"] += int(g.rejected.sum())
@@ -290,7 +281,15 @@ class ControllerService:
             motions = [g.motion if k == c else None for k in range(len(self.feeds))]
             dt = 0.0 if self._last_tick is None else now - self._last_tick
             self._last_tick = now
-            latency = self.latency.frame(hdr.stamp_ns, hdr.frame_time_s, time.time_ns())
+            # Each camera's own clock (frame time vs wall) gives its frames' latency; the transit
+            # to the bridge is the batches', one for all. The other cameras' latest frames are
+            # older than this one: their robots have moved since. The safety filter allows for
+            # that as for latency (every pair's radius grows by what the robots can drive
+            # meanwhile): a slow camera costs speed, never a contact.
+            clock = feed.clock
+            stale_s = max([now - f.arrived for f, ok in zip(self.feeds, young) if ok] or [0.0])
+            latency = (clock.frame(hdr.stamp_ns, hdr.frame_time_s, time.time_ns())
+                       + clock.rate * min(self.latency.transit_s + stale_s, clock.max_wall_s))
             res = self.multi.tick(pts, [f.height_m for f in self.feeds], heads, dt, motions, latency_s=latency,
                                   fresh=[k == c for k in range(len(self.feeds))])
             self._feed_health(young, res)
@@ -318,6 +317,20 @@ class ControllerService:
                                           goals_x=goals[:, 0].tolist(), goals_y=goals[:, 1].tolist(),
                                           camera=self.cameras[c])
                 self._tel.put(tel)
+
+    def _admit(self, feed: CameraFeed, det: Detections, key: str):
+        """``(points, heading, dt)`` of a frame in order (a restarted stream resets the feed's
+        gate and clock), None for one to drop."""
+        if not feed.order.admit(det.header.seq, key, self.rt):
+            return None
+        if feed.order.restarted:
+            feed.last_time = None
+            feed.gate.reset()
+        points, heading = self._by_target_index(det, key)
+        t = det.header.frame_time_s
+        dt = 0.0 if feed.last_time is None else max(t - feed.last_time, 0.0)
+        feed.last_time = t
+        return points, heading, dt
 
     def _feed_health(self, young: list[bool], res) -> None:
         """Health says which cameras deliver and how many robots none sees; a camera going
