@@ -128,6 +128,30 @@ def _issue(directory: Path, name: str, common_name: str, ca_cert, ca_key, hosts=
     return Issued(name, cert_path, key_path, common_name)
 
 
+def scenario_cameras(scenario: str | None) -> list[str] | None:
+    """The camera names of a scenario (by name or path) with several, else None."""
+    if scenario is None:
+        return None
+    from skyherd.sim.scenario import camera_specs, load
+
+    names = [c.name for c in camera_specs(load(scenario))]
+    return names if len(names) > 1 else None
+
+
+def identities_for(cameras: list[str] | None, services=SERVICES) -> list[str]:
+    """``services``, with ``camera``, ``drone`` and ``vehicle`` as ``camera-<name>`` and so on
+    for each of several ``cameras`` (each is an identity of its own)."""
+    from skyherd.protocol.keys import PER_CAMERA
+
+    names = cameras or []
+    if len(names) <= 1:
+        return list(services)
+    out: list[str] = []
+    for s in services:
+        out += [f"{s}-{c}" for c in names] if s in PER_CAMERA else [s]
+    return out
+
+
 def init(directory: str | Path, fleet: str = "default", services=SERVICES, operators=OPERATORS, hosts=(),
          days: int = DAYS, now: dt.datetime | None = None) -> list[Issued]:
     """A new CA in ``directory`` (made 0700; it must not hold one already) and one certificate per
@@ -183,6 +207,8 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument("--fleet", default="default", help="fleet name, part of every common name (default default)")
     p.add_argument("--services", default=",".join(SERVICES), help=f"comma-separated (default {','.join(SERVICES)})")
     p.add_argument("--operators", default=",".join(OPERATORS), help="comma-separated (default operator)")
+    p.add_argument("--scenario", default=None,
+                   help="with several cameras: camera, drone and vehicle become camera-<name>, ... for each")
     p.add_argument("--host", action="append", default=[], metavar="NAME|ADDRESS",
                    help="a name or address clients reach the router at (repeatable; localhost is always in)")
     p.add_argument("--days", type=int, default=DAYS, help=f"validity (default {DAYS})")
@@ -198,6 +224,7 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument("--fleet", default="default", help="fleet name (default default)")
     p.add_argument("--listen", default="tls/0.0.0.0:7447", help="endpoint (default tls/0.0.0.0:7447)")
     p.add_argument("--operators", default=",".join(OPERATORS), help="comma-separated operator identities")
+    p.add_argument("--scenario", default=None, help="with several cameras: grants for camera-<name>, ... too")
     p = sub.add_parser("client-config", help="print a service's client config: its certificate, the router over TLS")
     p.add_argument("name", help="the identity (its NAME.pem and NAME.key in --dir)")
     p.add_argument("--dir", default="/etc/skyherd/tls", help="where ca.pem and the identity's pair are")
@@ -214,12 +241,13 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
         if args.certs_command == "router-config":
             from .acl import router_file
 
-            print(router_file(args.fleet, args.dir, args.listen, operators=[x for x in args.operators.split(",") if x]),
-                  end="")
+            print(router_file(args.fleet, args.dir, args.listen, services=identities_for(scenario_cameras(args.scenario)),
+                              operators=[x for x in args.operators.split(",") if x]), end="")
             return 0
         if args.certs_command == "init":
             split = lambda s: [x for x in s.split(",") if x]  # noqa: E731
-            issued = init(args.dir, args.fleet, split(args.services), split(args.operators), args.host, args.days)
+            services = identities_for(scenario_cameras(args.scenario), split(args.services))
+            issued = init(args.dir, args.fleet, services, split(args.operators), args.host, args.days)
             print(f"{args.dir}/ca.pem  CA of fleet {args.fleet}")
         else:
             issued = [add(args.dir, args.name, args.fleet, args.host, args.days)]

@@ -203,11 +203,14 @@ class ThreadStack:
         import zenoh
 
         from .acl import router_file
-        from .certs import client_file
+        from .certs import client_file, identities_for
 
         d = self.tls_dir
-        text = router_file(self.fleet, str(d), self.endpoint) if name == "router" else \
-            client_file(identity or name, d, self.endpoint)
+        if name == "router":
+            cameras = self.world.camera_names if len(self.world.cameras) > 1 else None
+            text = router_file(self.fleet, str(d), self.endpoint, services=identities_for(cameras))
+        else:
+            text = client_file(identity or name, d, self.endpoint)
         return zenoh.Config.from_json5(text)
 
     def _spawn(self, name: str, make, keys: Keys | None = None) -> None:

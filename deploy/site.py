@@ -22,6 +22,10 @@ certificates. ``skyherd up --site SITE.toml --host NAME`` starts NAME's services
     address = "10.0.0.3"
     services = ["bridge", "fleet"]
 
+With a scenario of several cameras each camera's services are placed by name --
+``camera-<name>``, ``drone-<name>``, ``vehicle-<name>`` (each drone's companion computer, say) --
+and every camera must be placed; their certificates come from ``skyherd certs init ... --scenario``.
+
 Every service connects to ``tls/<router host's address>:<port>`` with its own certificate
 (``<certs>/<service>.pem``); the router uses the default-deny ACL of :mod:`.acl` for the fleet.
 Each host also runs a ``health-watch`` for its own services. Pure: parsing and validation only.
@@ -33,7 +37,7 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-from skyherd.protocol.keys import Keys
+from skyherd.protocol.keys import PER_CAMERA, Keys, service_role
 
 # What a site may place, and the order a host starts them in (the router first).
 PLACEABLE: tuple[str, ...] = ("router", "recorder", "vehicle", "drone", "fleet", "ros2", "bridge", "camera",
@@ -70,9 +74,21 @@ class Site:
     def endpoint(self) -> str:
         return f"tls/{self.router_host.address}:{self.port}"
 
+    cameras: tuple[str, ...] | None = None  # the scenario's, when it has several
+
+    def _order(self, names) -> tuple[str, ...]:
+        """Start order: by role as in PLACEABLE, a role's cameras in the scenario's order."""
+        cams = list(self.cameras or ())
+
+        def key(name: str):
+            role, cam = service_role(name)
+            return PLACEABLE.index(role), cams.index(cam) if cam in cams else -1
+
+        return tuple(sorted(names, key=key))
+
     @property
     def services(self) -> tuple[str, ...]:
-        return tuple(s for s in PLACEABLE if any(s in h.services for h in self.hosts.values()))
+        return self._order({s for h in self.hosts.values() for s in h.services})
 
     def host(self, name: str) -> Host:
         if name not in self.hosts:
@@ -81,8 +97,7 @@ class Site:
 
     def local_services(self, host: str) -> tuple[str, ...]:
         """``host``'s services in start order, its health-watch last."""
-        mine = self.host(host).services
-        return tuple(s for s in PLACEABLE if s in mine) + ("health-watch",)
+        return self._order(self.host(host).services) + ("health-watch",)
 
     def has(self, service: str) -> bool:
         return any(service in h.services for h in self.hosts.values())
@@ -105,9 +120,11 @@ class Site:
 
     def router_json5(self) -> str:
         from .acl import router_file
-        from .certs import SERVICES
+        from .certs import identities_for
 
-        return router_file(self.fleet, str(self.certs), self.endpoint, services=SERVICES, operators=self.operators)
+        return router_file(self.fleet, str(self.certs), self.endpoint,
+                           services=identities_for(list(self.cameras) if self.cameras else None),
+                           operators=self.operators)
 
 
 def load(path: str | Path) -> Site:
@@ -130,6 +147,11 @@ def load(path: str | Path) -> Site:
         raise SiteError(f"{p}: port must be 1..65535, got {port!r}")
     certs = Path(raw.get("certs", "tls"))
     certs = certs if certs.is_absolute() else (p.parent / certs).resolve()
+    scenario = str(raw.get("scenario", "fig5"))
+    cameras = _cameras(p, scenario)
+    placeable = [s for s in PLACEABLE if not (cameras and s in PER_CAMERA)]
+    if cameras:
+        placeable += [f"{role}-{c}" for role in PER_CAMERA for c in cameras]
     hosts: dict[str, Host] = {}
     placed: dict[str, str] = {}
     for name, h in (raw.get("hosts") or {}).items():
@@ -137,18 +159,37 @@ def load(path: str | Path) -> Site:
             raise SiteError(f"{p}: [hosts.{name}] needs address = \"...\" and services = [...], nothing else")
         services = tuple(h.get("services", []))
         for s in services:
-            if s not in PLACEABLE:
-                raise SiteError(f"{p}: [hosts.{name}] unknown service {s!r} (one of {', '.join(PLACEABLE)})")
+            if cameras and s in PER_CAMERA:
+                raise SiteError(f"{p}: [hosts.{name}] {s!r}: the scenario has cameras {', '.join(cameras)}; place "
+                                f"each by name ({', '.join(f'{s}-{c}' for c in cameras)})")
+            if s not in placeable:
+                raise SiteError(f"{p}: [hosts.{name}] unknown service {s!r} (one of {', '.join(placeable)})")
             if s in placed:
                 raise SiteError(f"{p}: {s} is placed on both {placed[s]} and {name}")
             placed[s] = name
         hosts[name] = Host(name, str(h["address"]), services)
-    missing = [s for s in REQUIRED if s not in placed]
+    required = [x for s in REQUIRED for x in ([f"{s}-{c}" for c in cameras] if cameras and s in PER_CAMERA else [s])]
+    missing = [s for s in required if s not in placed]
     if not (placed.keys() & {"fleet", "ros2"}):
         missing.append("fleet (or ros2)")
     if missing:
         raise SiteError(f"{p}: no host runs {', '.join(missing)}")
-    if "vehicle" in placed and placed["vehicle"] != placed.get("drone"):
-        raise SiteError(f"{p}: the simulated vehicle must run on the drone's host (they speak MAVLink over its loopback)")
+    for c in (cameras or [None]):
+        vehicle, drone = (f"vehicle-{c}", f"drone-{c}") if c else ("vehicle", "drone")
+        if vehicle in placed and placed[vehicle] != placed.get(drone):
+            raise SiteError(f"{p}: the simulated {vehicle} must run on {drone}'s host (they speak MAVLink over its "
+                            f"loopback)")
     operators = tuple(raw.get("operators", ["operator"]))
-    return Site(p, fleet, str(raw.get("scenario", "fig5")), certs, port, operators, hosts)
+    return Site(p, fleet, scenario, certs, port, operators, hosts, tuple(cameras) if cameras else None)
+
+
+def _cameras(path: Path, scenario: str) -> list[str] | None:
+    """The site's scenario's cameras when it has several (loaded as every service will load it)."""
+    from skyherd.sim.scenario import ScenarioError
+
+    from .certs import scenario_cameras
+
+    try:
+        return scenario_cameras(scenario)
+    except ScenarioError as exc:
+        raise SiteError(f"{path}: scenario: {exc}") from None

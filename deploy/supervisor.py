@@ -95,7 +95,7 @@ def write_config(run: RunDir, scenario: str, port: int, fleet: str, speed: float
     if site is not None:
         endpoint, scenario, fleet = site.endpoint, site.scenario, site.fleet
         services = site.local_services(host)
-        drone = "drone" in services
+        drone = any(service_role(s)[0] == "drone" for s in services)
         site.check_certs(s for s in services if service_role(s)[0] != "vehicle")
         (run.path / "zenoh").mkdir(parents=True, exist_ok=True)
     plan = camera_plan(scenario, drone, mavlink_url, mavlink_port)
@@ -124,7 +124,8 @@ def write_config(run: RunDir, scenario: str, port: int, fleet: str, speed: float
             conf = run.path / "zenoh" / f"{name}.json5"
             conf.write_text(site.router_json5() if name == "router" else site.client_json5(name))
             cmd += ["--config", str(conf)]
-            if service_role(name)[0] == "camera" and site.has("drone") and "--pose-from-drone" not in cmd:
+            role, cam = service_role(name)
+            if role == "camera" and site.has(f"drone-{cam}" if cam else "drone") and "--pose-from-drone" not in cmd:
                 cmd.append("--pose-from-drone")  # the drone flies on another host: its pose comes over Zenoh
         programs.append(prog_tpl.format(name=name, command=shlex.join(cmd).replace("%", "%%"),
                                         priority=priority * 10, run_dir=run.path))

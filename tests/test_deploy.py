@@ -3,6 +3,9 @@
 import json
 import time
 from importlib import resources
+from pathlib import Path
+
+import pytest
 
 import zenoh
 
@@ -189,3 +192,36 @@ def test_half_open_connections_do_not_lock_new_sessions_out_of_the_router():
         for s in flood:
             s.close()
         router.close()
+
+
+def test_a_site_places_each_cameras_services_by_name(tmp_path):
+    from skyherd.deploy.site import SiteError, load as load_site
+
+    def site(*hosts: str) -> Path:
+        path = tmp_path / "site.toml"
+        body = "\n".join(f'[hosts.h{i}]\naddress = "10.0.0.{i + 1}"\nservices = {h}\n' for i, h in enumerate(hosts))
+        path.write_text(f'fleet = "lab"\nscenario = "wide40"\ncerts = "tls"\n{body}')
+        return path
+
+    ground = '["router", "controller", "bridge", "fleet"]'
+    s = load_site(site(ground, '["vehicle-west", "drone-west", "camera-west"]',
+                       '["vehicle-east", "drone-east", "camera-east"]'))
+    assert s.cameras == ("west", "east")
+    assert s.local_services("h1") == ("vehicle-west", "drone-west", "camera-west", "health-watch")
+    # The router's ACL knows every camera's identities.
+    assert '"service-camera-east"' in s.router_json5() and '"service-camera"' not in s.router_json5()
+    with pytest.raises(SiteError, match=r"'camera'.*cameras west, east.*camera-west, camera-east"):
+        load_site(site('["router", "controller", "bridge", "fleet", "camera"]'))
+    with pytest.raises(SiteError, match="no host runs camera-east"):
+        load_site(site(ground, '["camera-west"]'))
+    with pytest.raises(SiteError, match="vehicle-east must run on drone-east's host"):
+        load_site(site(ground, '["camera-west", "camera-east", "vehicle-east"]', '["drone-east"]'))
+
+
+def test_certs_for_several_cameras(tmp_path):
+    from skyherd.deploy.certs import main as certs_main
+
+    assert certs_main(["init", str(tmp_path / "tls"), "--fleet", "lab", "--scenario", "relay"]) == 0
+    made = sorted(p.name for p in (tmp_path / "tls").glob("*.pem"))
+    assert {"camera-left.pem", "drone-middle.pem", "vehicle-right.pem", "controller.pem"} <= set(made)
+    assert "camera.pem" not in made

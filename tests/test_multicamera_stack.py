@@ -77,3 +77,38 @@ def test_rerun_shows_every_camera(tmp_path):
 
     origins = [str(getattr(v, "origin", "")) for v in views(default_blueprint(["west", "east"]).root_container)]
     assert {"camera/west", "camera/east", "world"} <= {o.strip("/") for o in origins}
+
+
+def test_several_cameras_over_mutual_tls_each_on_its_own_keys(tmp_path):
+    """Per-camera identities through a real mTLS router under the default-deny ACL: the relay
+    converges, and one camera's certificate cannot speak for another camera."""
+    import time
+
+    import zenoh
+
+    from skyherd.deploy import certs
+    from skyherd.protocol.keys import Keys
+
+    d = tmp_path / "certs"
+    certs.init(d, fleet="tlscams", services=certs.identities_for(["left", "middle", "right"]))
+    stack = ThreadStack(load("relay"), fleet="tlscams", speed=4.0, tls_dir=str(d)).start()
+    rt, mon = observe(stack.endpoint, stack.fleet, stack.world.target_shape_m,
+                      conf=stack.session_config("monitor", identity="operator"))
+    seen: list[str] = []
+    try:
+        assert mon.wait_for(lambda o: o.error and o.error[-1] < 0.1, timeout_s=40), stack.running["controller"].runtime.detail
+        keys = Keys("tlscams")
+        rt.session.declare_subscriber(f"{keys.base}/camera/*/detections",
+                                      lambda s: seen.append(bytes(s.payload.to_bytes())))
+        with zenoh.open(stack.session_config("camera-left")) as left:
+            time.sleep(0.5)
+            left.put(keys.for_camera("right").detections, b"spoofed by camera-left")
+            left.put(keys.for_camera("left").detections, b"camera-left on its own key")
+            time.sleep(1.0)
+        assert b"camera-left on its own key" in seen and b"spoofed by camera-left" not in seen
+        for name in ("controller", "camera-left", "camera-middle", "camera-right", "bridge"):
+            counters = stack.running[name].runtime.counters
+            assert counters["errors"] == 0, (name, dict(counters))
+    finally:
+        rt.close()
+        stack.close()
