@@ -51,7 +51,7 @@ def test_rerun_shows_every_camera(tmp_path):
     import os
 
     from skyherd.services.telemetry import TelemetryPlan, default_blueprint
-    from test_telemetry import read_recording
+    from test_telemetry import blueprint_views, read_recording
 
     plan = TelemetryPlan(save_dir=str(tmp_path / "parts"), save_to=str(tmp_path / "run.rrd"))
     stack = ThreadStack(load("wide40"), speed=2.0, telemetry=plan).start()
@@ -69,13 +69,7 @@ def test_rerun_shows_every_camera(tmp_path):
             assert rows.get(f"/camera/{cam}/calibrated/{what}"), f"nothing logged on /camera/{cam}/calibrated/{what}"
         assert rows.get(f"/camera/{cam}/calibrated")  # each its own lens: overlays sit on its own image
 
-    def views(node):
-        yield node
-        if isinstance(node.contents, (list, tuple)):
-            for child in node.contents:
-                yield from views(child)
-
-    origins = [str(getattr(v, "origin", "")) for v in views(default_blueprint(["west", "east"]).root_container)]
+    origins = [str(getattr(v, "origin", "")) for v in blueprint_views(default_blueprint(["west", "east"]).root_container)]
     assert {"camera/west", "camera/east", "world"} <= {o.strip("/") for o in origins}
 
 

@@ -43,6 +43,14 @@ def read_recording(path) -> tuple[list, dict[str, list[dict]]]:
     return reader.recordings(), rows
 
 
+def blueprint_views(node):
+    """Every container and view of a blueprint, depth first."""
+    yield node
+    if isinstance(node.contents, (list, tuple)):  # a container (a view's contents is its query)
+        for child in node.contents:
+            yield from blueprint_views(child)
+
+
 def values(rows: list[dict], column: str) -> list:
     return [r[column] for r in rows if r.get(column) is not None]
 
@@ -139,13 +147,7 @@ def test_the_world_view_shows_the_current_footprint_and_paths_as_history(recordi
     assert len(drone[-1][0]) > len(drone[0][0])
     from skyherd.services.telemetry import default_blueprint
 
-    def views(node):
-        yield node
-        if isinstance(node.contents, (list, tuple)):  # a container (a view's contents is its query)
-            for child in node.contents:
-                yield from views(child)
-
-    world = [v for v in views(default_blueprint().root_container) if getattr(v, "origin", None) == "world"]
+    world = [v for v in blueprint_views(default_blueprint().root_container) if getattr(v, "origin", None) == "world"]
     assert len(world) == 1 and world[0].properties.get("VisibleTimeRanges") is None
 
 

@@ -118,9 +118,7 @@ class Mosaic:
     components: list[Component]
     points: list[np.ndarray]  # per component (N,) complex in its reference's image, NaN: unseen there
     heading: list[np.ndarray]  # per component (N,) image headings in that frame (NaN: not measured)
-    seen_by: np.ndarray  # (N, C) bool
     owner: np.ndarray  # (N,) index into components of the one that commands the robot, -1: unseen
-    links: list[Link]
 
 
 def build_mosaic(points: list[np.ndarray], heights: list[float], headings: list[np.ndarray | None] | None = None,
@@ -129,7 +127,6 @@ def build_mosaic(points: list[np.ndarray], heights: list[float], headings: list[
     ``links`` (default: fitted on this frame alone, :func:`fit_link`)."""
     C = len(points)
     n = points[0].shape[0]
-    seen = np.column_stack([np.isfinite(p) for p in points]) if C else np.zeros((n, 0), dtype=bool)
     if links is None:
         links = [lk for a in range(C) for b in range(a + 1, C)
                  if (lk := fit_link(points[a], points[b], heights[a], heights[b], a, b, params)) is not None]
@@ -189,7 +186,7 @@ def build_mosaic(points: list[np.ndarray], heights: list[float], headings: list[
     order = sorted(range(len(components)), key=lambda i: (-counts[i], components[i].ref))
     for i in reversed(order):  # the component seeing the most robots writes last, so it wins
         owner[np.isfinite(fused[i])] = i
-    return Mosaic(components, fused, fused_heading, seen, owner, links)
+    return Mosaic(components, fused, fused_heading, owner)
 
 
 def _eccentricity(c: int, adj: dict[int, set[int]]) -> int:
