@@ -20,6 +20,8 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test]'
+	@echo "compiling the barrier filter for large fleets (numba, once: about 20 s)"
+	$(BIN)/python -c "from skyherd.services.core import barrier_kernel; barrier_kernel.warm()"
 	touch $@
 
 run: $(STAMP)

@@ -31,6 +31,7 @@ from skyherd.protocol.messages import (Codec, CommandAck, CommandBatch, Controll
                                        Target)
 from skyherd.sim.scenario import World, load
 
+from .core import safety
 from .core.formation import FormationController
 from .core.multicam import MultiCameraController
 from .core.gating import DetectionGate, GateParams
@@ -440,6 +441,12 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
             return 2
     if args.keep_target:
         target = kept_target(args.keep_target, world.n) or target
+    if world.n >= safety.KERNEL_MIN_ROBOTS and safety.compiled_kernel() is not None:
+        # Compiled before the first frame (from the disk cache, or once per machine: 10-20 s).
+        started = time.monotonic()
+        safety.compiled_kernel().warm()
+        log.info("controller: barrier filter for %d robots ready in %.1f s (compiled once per machine, then cached)",
+                 world.n, time.monotonic() - started)
 
     def run(stop: threading.Event) -> None:
         telemetry = Telemetry.from_args("controller", args)

@@ -69,6 +69,19 @@ from dataclasses import dataclass
 import numpy as np
 
 from .avoidance import neighbour_pairs_ij
+from .homography import as_real
+
+# From this many robots the filter runs compiled, robot by robot (barrier_kernel); below it the
+# whole-array numpy path is as quick and needs no compilation.
+KERNEL_MIN_ROBOTS = 64
+
+
+def compiled_kernel():
+    """:mod:`.barrier_kernel` if numba is installed, else None; imported on first use, since
+    numba takes half a second to import and small fleets never need it."""
+    from . import barrier_kernel
+
+    return barrier_kernel if barrier_kernel.AVAILABLE else None
 
 
 @dataclass(frozen=True)
@@ -193,7 +206,7 @@ def qp2_batch(a: np.ndarray, b: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray,
             cx, cy = np.concatenate([x0x, px], axis=1), np.concatenate([x0y, py], axis=1)
         viol = (ax[:, None, :] * cx[:, :, None] + ay[:, None, :] * cy[:, :, None] - b[:, None, :]).max(axis=2)
     viol[np.isnan(viol)] = np.inf
-    tol = 1e-9 * (1.0 + np.abs(b).max(axis=1, keepdims=True))
+    tol = 1e-9 * (1.0 + np.abs(np.where(nrm2 > 0.0, b, 0.0)).max(axis=1, keepdims=True))  # padding aside
     cost = (cx - x0x) ** 2 + (cy - x0y) ** 2
     feasible = viol <= tol
     best = np.argmin(np.where(feasible, cost, np.inf), axis=1)
@@ -223,6 +236,11 @@ def nearest_neighbours(q: np.ndarray, k: int, reach: float) -> tuple[np.ndarray,
     idx[i[keep], rank[keep]] = j[keep]
     ok[i[keep], rank[keep]] = True
     return idx, ok
+
+
+def _column(a: np.ndarray | None, n: int, fill: float) -> np.ndarray:
+    """``a`` as a contiguous float64 (n,) array, or ``fill`` everywhere when it is None."""
+    return np.full(n, fill) if a is None else np.ascontiguousarray(a, dtype=float)
 
 
 def symmetric(idx: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -306,6 +324,20 @@ def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_
         reach = reach_m if reach_m is not None else D + 2.0 * (limits.v_max + 1e-9) + 2.0 * l
         if inflate_m is not None:
             reach += 2.0 * float(inflate_m.max(initial=0.0))
+        g = params.gamma if gamma is None else gamma
+        if n >= KERNEL_MIN_ROBOTS and (kernel := compiled_kernel()) is not None:
+            c = np.ascontiguousarray  # one layout, one compiled version: no compilation mid-run
+            qx, qy = c(q.real), c(q.imag)
+            idx, valid = kernel.symmetric_lists(*kernel.knn_within(qx, qy, int(min(params.neighbours, n - 1)),
+                                                                   float(reach)))
+            kernel.filter_rows(
+                qx, qy, c(u.real), c(u.imag), idx, valid, c(act, dtype=np.int64), c(movable & known), v, w,
+                _column(inflate_m, n, 0.0), _column(priority, n, 1.0), priority is not None, float(D), float(l),
+                float(params.weight_m), float(g), c(walls if walls is not None else (0.0,) * 4, dtype=float),
+                walls is not None, float(reach), _column(None if drift is None else drift.real, n, 0.0),
+                _column(None if drift is None else drift.imag, n, 0.0), active, violation)
+            v, w = saturate(v, w, limits)
+            return FilterResult(v, w, active, violation)
         idx, valid = symmetric(*nearest_neighbours(q, params.neighbours, reach))
         near_wall = None
         if walls is not None:

@@ -1,0 +1,362 @@
+"""The barrier filter's per-robot programme compiled for large fleets (numba).
+
+:func:`.safety.barrier_filter` builds every robot's half-planes and solves its two-variable
+programme with whole-array numpy operations. That is exact and quick for tens of robots, but at
+a thousand each tick is some sixty array passes over (N, K) and (N, K^2) blocks, and the
+candidate search costs K^2 per robot whatever the robot needs: 10-16 ms a tick at 1000 robots
+(issue 16). A robot's programme is a few dozen flops once its neighbours are known, so here it
+is written once, per robot, and compiled: the same constraints, the same candidates (the nominal
+command, each live line's projection, each pair's vertex) visited in the same order, the same
+tie rule, so both paths give the same commands (``tests/core/test_barrier_kernel.py`` holds them
+to 1e-9 on random crowds, walls, latency and priorities). Robots whose nominal command breaks no
+constraint leave after K dot products; the vertex search runs only for the few with two or more
+live constraints.
+
+numba is the tool because the work is a loop over robots with early exits, which numpy cannot
+express without doing every robot's worst case; the compiled functions are cached on disk
+(``cache=True``), so a process pays the compilation once per machine, not per start. Without
+numba (:data:`AVAILABLE` False) the numpy path serves every size.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+try:
+    import numba
+except ImportError:  # optional: the numpy path is complete on its own
+    numba = None
+
+AVAILABLE = numba is not None
+
+
+def _njit(f):
+    return numba.njit(cache=True, nogil=True)(f) if numba is not None else f
+
+
+@_njit
+def _solve(A, b, m, x0x, x0y, live, cx, cy, viol):
+    """The exact optimum of ``min |x - x0|^2 s.t. A[k] . x <= b[k]`` over the ``live`` rows of
+    the first ``m``: ``(x, y, violation)``. Candidates in the order :func:`.safety.qp2_batch`
+    visits them: ``x0``, the projections, the vertices (i < j); the nearest feasible one wins,
+    the first on a tie; if none is feasible, the least violating."""
+    nl = 0
+    for k in range(m):
+        if live[k]:
+            live[nl] = k  # compact: live[:nl] now holds the indices of the live rows
+            nl += 1
+    bmax = 0.0
+    for t in range(nl):
+        bmax = max(bmax, abs(b[live[t]]))
+    tol = 1e-9 * (1.0 + bmax)
+    nc = 0
+    cx[nc], cy[nc] = x0x, x0y
+    nc += 1
+    for t in range(nl):
+        k = live[t]
+        ax, ay = A[k, 0], A[k, 1]
+        nrm2 = ax * ax + ay * ay
+        f = (ax * x0x + ay * x0y - b[k]) / nrm2
+        cx[nc], cy[nc] = x0x - f * ax, x0y - f * ay
+        nc += 1
+    for s in range(nl):
+        i = live[s]
+        for t in range(s + 1, nl):
+            j = live[t]
+            det = A[i, 0] * A[j, 1] - A[i, 1] * A[j, 0]
+            if abs(det) < 1e-12:  # parallel lines: no vertex
+                continue
+            cx[nc] = (b[i] * A[j, 1] - b[j] * A[i, 1]) / det
+            cy[nc] = (A[i, 0] * b[j] - A[j, 0] * b[i]) / det
+            nc += 1
+    best, best_cost = -1, np.inf
+    least, least_viol = 0, np.inf
+    for c in range(nc):
+        worst = -np.inf
+        for t in range(nl):
+            k = live[t]
+            worst = max(worst, A[k, 0] * cx[c] + A[k, 1] * cy[c] - b[k])
+        viol[c] = worst
+        if worst <= tol:
+            cost = (cx[c] - x0x) ** 2 + (cy[c] - x0y) ** 2
+            if cost < best_cost:
+                best, best_cost = c, cost
+        elif worst < least_viol:
+            least, least_viol = c, worst
+    if best < 0:
+        best = least
+    return cx[best], cy[best], max(viol[best], 0.0)
+
+
+@_njit
+def filter_rows(qx, qy, ux, uy, idx, valid, act, commanded, v, w, inflate, priority, use_priority,
+                D, l, lam, gamma, walls, use_walls, reach, driftx, drifty, active, violation):
+    """Filter the commands ``v, w`` of the robots ``act`` in place (see :func:`.safety.barrier_filter`
+    for the meaning of every argument; ``commanded``: movable with a known heading, the robots that
+    take a share of a pair's budget). Sets ``active`` and ``violation`` for every robot whose
+    nominal command broke a constraint."""
+    K = idx.shape[1]
+    M = K + 4
+    A = np.empty((M, 2))
+    b = np.empty(M)
+    ax0 = np.empty(M)
+    live = np.empty(M, dtype=np.int64)
+    cand = 1 + M + M * (M - 1) // 2
+    cx, cy, cviol = np.empty(cand), np.empty(cand), np.empty(cand)
+    coef = -2.0 * l / lam
+    for r in range(act.shape[0]):
+        i = act[r]
+        va, wa = v[i], lam * w[i]
+        m = 0
+        for c in range(K):
+            if not valid[i, c]:
+                continue
+            j = idx[i, c]
+            dx, dy = qx[i] - qx[j], qy[i] - qy[j]
+            rad = D + inflate[i] + inflate[j]
+            h = dx * dx + dy * dy - rad * rad
+            if not commanded[j]:
+                share = 1.0
+            elif use_priority:
+                share = priority[i] / (priority[i] + priority[j])
+            else:
+                share = 0.5
+            # conj(d) u: its real part d.u, its imaginary part d.(-i u) (the mirrored left normal)
+            du_re = dx * ux[i] + dy * uy[i]
+            du_im = dx * uy[i] - dy * ux[i]
+            A[m, 0], A[m, 1] = -2.0 * du_re, coef * du_im
+            b[m] = share * gamma * h
+            m += 1
+        if use_walls:
+            # The four sides, inward normals 1, -1, i, -i: conj(n) u and conj(n) drift.
+            for s in range(4):
+                if s == 0:
+                    hw, nre, nim, dr = qx[i] - walls[0], ux[i], uy[i], driftx[i]
+                elif s == 1:
+                    hw, nre, nim, dr = walls[1] - qx[i], -ux[i], -uy[i], -driftx[i]
+                elif s == 2:
+                    hw, nre, nim, dr = qy[i] - walls[2], uy[i], -ux[i], drifty[i]
+                else:
+                    hw, nre, nim, dr = walls[3] - qy[i], -uy[i], ux[i], -drifty[i]
+                hw -= l + inflate[i]
+                if hw < reach:
+                    A[m, 0], A[m, 1] = -nre, (-l / lam) * nim
+                    b[m] = gamma * hw + dr
+                    m += 1
+        bad = False
+        worst = -np.inf
+        inside = False
+        for k in range(m):
+            ax0[k] = A[k, 0] * va + A[k, 1] * wa
+            if ax0[k] > b[k]:
+                bad = True
+            worst = max(worst, ax0[k] - b[k])
+            if b[k] < 0.0:
+                inside = True
+        if not bad:
+            continue
+        # Zero is feasible (every b >= 0), so the optimum lies within |x0| of x0: a constraint
+        # that holds on that disc cannot be active. A robot already inside a barrier keeps all.
+        r0 = np.hypot(va, wa)
+        nl = 0
+        one = -1
+        for k in range(m):
+            if inside:
+                on = A[k, 0] != 0.0 or A[k, 1] != 0.0
+            else:
+                on = ax0[k] + np.hypot(A[k, 0], A[k, 1]) * r0 > b[k]
+            live[k] = 1 if on else 0
+            if on:
+                nl += 1
+                one = k
+        if nl == 0:  # only degenerate constraints (coincident points): keep x0
+            xv, xw, vi = va, wa, max(worst, 0.0)
+        elif nl == 1:  # the projection on the one live line (it is violated)
+            ax, ay = A[one, 0], A[one, 1]
+            f = (ax * va + ay * wa - b[one]) / (ax * ax + ay * ay)
+            xv, xw, vi = va - f * ax, wa - f * ay, 0.0
+        else:
+            xv, xw, vi = _solve(A, b, m, va, wa, live, cx, cy, cviol)
+        v[i], w[i] = xv, xw / lam
+        active[i] = True
+        violation[i] = vi
+
+
+@_njit
+def symmetric_lists(idx, valid):
+    """Neighbour lists (N, K) made symmetric (see :func:`.safety.symmetric`): where i lists j but
+    j does not list i, i is appended to j's row in extra columns. Returns ``(idx, valid)``."""
+    n, k = idx.shape
+    extra = np.zeros(n, dtype=np.int64)
+    missing = np.zeros((n, k), dtype=np.bool_)
+    width = k
+    for i in range(n):
+        for c in range(k):
+            if not valid[i, c]:
+                continue
+            j = idx[i, c]
+            found = False
+            for e in range(k):
+                if valid[j, e] and idx[j, e] == i:
+                    found = True
+                    break
+            if not found:
+                missing[i, c] = True
+                extra[j] += 1
+                width = max(width, k + extra[j])
+    out = np.zeros((n, width), dtype=np.int64)
+    ok = np.zeros((n, width), dtype=np.bool_)
+    fill = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        fill[i] = k
+        for c in range(k):
+            out[i, c], ok[i, c] = idx[i, c], valid[i, c]
+    for i in range(n):  # by row, then column: the order safety.symmetric appends in
+        for c in range(k):
+            if missing[i, c]:
+                j = idx[i, c]
+                out[j, fill[j]], ok[j, fill[j]] = i, True
+                fill[j] += 1
+    return out, ok
+
+
+# Neighbour search on a grid of cells at least ``c`` wide: every point within ``c`` of a point
+# lies in its own cell or one of the eight around it, and the three cells of a grid row next to
+# it are stored together, so a query is three runs through a counting-sorted index. A k-d tree
+# answers any query; this answers the fixed-radius one the filter and the contact count ask
+# every tick in a fraction of its time (1000 robots: ~0.15 ms against 1.6-4.8 ms for the tree's
+# k-nearest query). The grid spans the points' bounding box; where that would take more than
+# four cells per point (a far outlier) the cells grow, which costs candidates, never answers.
+
+
+@_njit
+def _grid(x, y, c):
+    """``(ix, iy, order, start, ny)``: each point's cell (-1: not finite), the points sorted by
+    cell, and where each cell's run starts in ``order`` (cell id ``ix * ny + iy``)."""
+    n = x.shape[0]
+    x0, y0, x1, y1 = np.inf, np.inf, -np.inf, -np.inf
+    for i in range(n):
+        if np.isfinite(x[i]) and np.isfinite(y[i]):
+            x0, x1 = min(x0, x[i]), max(x1, x[i])
+            y0, y1 = min(y0, y[i]), max(y1, y[i])
+    if not x0 <= x1:
+        x0 = x1 = y0 = y1 = 0.0
+    nx = int((x1 - x0) / c) + 1
+    ny = int((y1 - y0) / c) + 1
+    cap = 4 * n + 64
+    while nx * ny > cap:
+        c *= 1.5
+        nx = int((x1 - x0) / c) + 1
+        ny = int((y1 - y0) / c) + 1
+    ix = np.full(n, -1, dtype=np.int64)
+    iy = np.full(n, -1, dtype=np.int64)
+    count = np.zeros(nx * ny + 1, dtype=np.int64)
+    for i in range(n):
+        if np.isfinite(x[i]) and np.isfinite(y[i]):
+            ix[i] = min(int((x[i] - x0) / c), nx - 1)
+            iy[i] = min(int((y[i] - y0) / c), ny - 1)
+            count[ix[i] * ny + iy[i] + 1] += 1
+    start = np.cumsum(count)
+    fill = start[:-1].copy()
+    order = np.empty(start[-1], dtype=np.int64)
+    for i in range(n):
+        if ix[i] >= 0:
+            cell = ix[i] * ny + iy[i]
+            order[fill[cell]] = i
+            fill[cell] += 1
+    return ix, iy, order, start, ny
+
+
+@_njit
+def knn_within(x, y, k, reach):
+    """The ``k`` nearest other points strictly within ``reach`` of each point, nearest first:
+    ``(idx (N, k), valid (N, k))``; the lists :func:`.safety.nearest_neighbours` gives."""
+    n = x.shape[0]
+    idx = np.zeros((n, k), dtype=np.int64)
+    valid = np.zeros((n, k), dtype=np.bool_)
+    if n < 2 or k <= 0:
+        return idx, valid
+    ix, iy, order, start, ny = _grid(x, y, reach)
+    nx = (start.shape[0] - 1) // ny
+    bd = np.empty(k)
+    bj = np.empty(k, dtype=np.int64)
+    r2 = reach * reach
+    for i in range(n):
+        if ix[i] < 0:
+            continue
+        cnt = 0
+        for gx in range(max(ix[i] - 1, 0), min(ix[i] + 2, nx)):
+            row = gx * ny
+            for s in range(start[row + max(iy[i] - 1, 0)], start[row + min(iy[i] + 2, ny)]):
+                j = order[s]
+                if j == i:
+                    continue
+                ex, ey = x[i] - x[j], y[i] - y[j]
+                d2 = ex * ex + ey * ey
+                if d2 >= r2 or (cnt == k and d2 >= bd[k - 1]):
+                    continue
+                # insert (d2, j) into the sorted list of the best k so far
+                t = cnt if cnt < k else k - 1
+                while t > 0 and (bd[t - 1] > d2 or (bd[t - 1] == d2 and bj[t - 1] > j)):
+                    bd[t], bj[t] = bd[t - 1], bj[t - 1]
+                    t -= 1
+                bd[t], bj[t] = d2, j
+                if cnt < k:
+                    cnt += 1
+        for t in range(cnt):
+            idx[i, t], valid[i, t] = bj[t], True
+    return idx, valid
+
+
+@_njit
+def _pairs_pass(x, y, r2, ix, iy, order, start, ny, pi, pj, pd, store):
+    """Count (and with ``store``, write) the pairs ``i < j`` closer than ``sqrt(r2)``."""
+    n = x.shape[0]
+    nx = (start.shape[0] - 1) // ny
+    m = 0
+    for i in range(n):
+        if ix[i] < 0:
+            continue
+        for gx in range(max(ix[i] - 1, 0), min(ix[i] + 2, nx)):
+            row = gx * ny
+            for s in range(start[row + max(iy[i] - 1, 0)], start[row + min(iy[i] + 2, ny)]):
+                j = order[s]
+                if j <= i:
+                    continue
+                ex, ey = x[i] - x[j], y[i] - y[j]
+                d2 = ex * ex + ey * ey
+                if d2 < r2:
+                    if store:
+                        pi[m], pj[m], pd[m] = i, j, np.sqrt(d2)
+                    m += 1
+    return m
+
+
+@_njit
+def pairs_within(x, y, r):
+    """Every pair ``i < j`` strictly closer than ``r``: ``(i, j, distance)``."""
+    ix, iy, order, start, ny = _grid(x, y, r)
+    none_i, none_d = np.empty(0, dtype=np.int64), np.empty(0)
+    m = _pairs_pass(x, y, r * r, ix, iy, order, start, ny, none_i, none_i, none_d, False)
+    pi, pj, pd = np.empty(m, dtype=np.int64), np.empty(m, dtype=np.int64), np.empty(m)
+    _pairs_pass(x, y, r * r, ix, iy, order, start, ny, pi, pj, pd, True)
+    return pi, pj, pd
+
+
+KERNELS = (knn_within, symmetric_lists, filter_rows, pairs_within) if AVAILABLE else ()
+
+
+def warm() -> None:
+    """Compile (or load from the disk cache) every kernel for the argument types the filter and
+    the contact count pass, on a tiny problem: a cold compilation takes 10-20 s on a 2-core
+    machine, which belongs before a controller's first frame, not in it."""
+    if not AVAILABLE:
+        return
+    x = np.array([0.0, 0.5, 3.0])
+    y = np.zeros(3)
+    idx, valid = symmetric_lists(*knn_within(x, y, 2, 1.0))
+    z = np.zeros(3)
+    filter_rows(x, y, z + 1.0, z.copy(), idx, valid, np.arange(3, dtype=np.int64), np.ones(3, dtype=np.bool_),
+                z + 1.0, z.copy(), z.copy(), z + 1.0, True, 0.4, 0.1, 0.1, 3.0, np.zeros(4), True, 1.0,
+                z.copy(), z.copy(), np.zeros(3, dtype=np.bool_), z.copy())
+    pairs_within(x, y, 1.0)

@@ -1,0 +1,103 @@
+"""The compiled barrier filter (large fleets) against the numpy one (every size): same commands."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from skyherd.services.core import barrier_kernel, safety
+from skyherd.services.core.safety import Limits, SafetyParams, barrier_filter
+
+pytestmark = pytest.mark.skipif(not barrier_kernel.AVAILABLE, reason="numba is not installed: no compiled path")
+
+
+def _crowd(rng, n: int, packed: float):
+    """``n`` robots at about ``packed`` safety distances apart, random headings and commands;
+    a few with unknown headings and a few not commanded."""
+    side = np.sqrt(n) * packed * 0.5
+    p = rng.uniform(0, side, n) + 1j * rng.uniform(0, side, n)
+    h = rng.uniform(-np.pi, np.pi, n)
+    h[rng.random(n) < 0.05] = np.nan
+    v, w = rng.uniform(-1, 1, n), rng.uniform(-3, 3, n)
+    movable = rng.random(n) > 0.1
+    return p, h, v, w, movable, side
+
+
+def _both(monkeypatch, *args, **kwargs):
+    compiled = barrier_filter(*args, **kwargs)
+    with monkeypatch.context() as m:
+        m.setattr(safety, "KERNEL_MIN_ROBOTS", 10 ** 9)
+        plain = barrier_filter(*args, **kwargs)
+    return compiled, plain
+
+
+@pytest.mark.parametrize("case", ["plain", "walls", "latency", "priority", "everything"])
+@pytest.mark.parametrize("packed", [1.2, 2.5])
+def test_compiled_filter_gives_the_numpy_filters_commands(case, packed, monkeypatch, rng):
+    params = SafetyParams(safety_m=0.5, lookahead_m=0.05, margin_m=0.03)
+    lim = Limits(1.0, 3.0, wheel_base_m=0.3, wheel_max_mps=1.2)
+    for trial in range(3):
+        n = int(rng.integers(safety.KERNEL_MIN_ROBOTS, 300))
+        p, h, v, w, movable, side = _crowd(rng, n, packed)
+        kw = {}
+        if case in ("walls", "everything"):
+            # a view a little smaller than the crowd: some robots start outside it (b < 0)
+            kw["walls"] = (0.3, side - 0.3, 0.2, side - 0.4)
+            kw["drift"] = rng.normal(0, 0.2, n) + 1j * rng.normal(0, 0.2, n)
+        if case in ("latency", "everything"):
+            kw["inflate_m"] = rng.uniform(0, 0.08, n)
+        if case in ("priority", "everything"):
+            kw["priority"] = rng.uniform(0.5, 4.0, n)
+            kw["gamma"] = 1.7
+        compiled, plain = _both(monkeypatch, p, h, v, w, movable, params, lim, **kw)
+        assert np.allclose(compiled.v, plain.v, rtol=1e-9, atol=1e-9)
+        assert np.allclose(compiled.omega, plain.omega, rtol=1e-9, atol=1e-9)
+        assert (compiled.active == plain.active).all()
+        assert np.allclose(compiled.violation, plain.violation, rtol=1e-9, atol=1e-9)
+        assert plain.active.sum() > n // 10  # the crowd is dense enough to constrain many robots
+
+
+def test_compiled_neighbour_lists_are_the_numpy_ones(rng):
+    q = rng.uniform(0, 20, 400) + 1j * rng.uniform(0, 20, 400)
+    q[7] = q[3]  # two on one spot
+    q[11] = 5e4 + 3j  # one far away: the grid's cells grow, the lists stay right
+    for k, reach in ((3, 5.0), (6, 1.5), (6, 100.0)):
+        a = barrier_kernel.symmetric_lists(*barrier_kernel.knn_within(q.real.copy(), q.imag.copy(), k, reach))
+        b = safety.symmetric(*safety.nearest_neighbours(q, k, reach))
+        assert a[0].shape == b[0].shape
+        assert (a[1] == b[1]).all() and (np.where(a[1], a[0], -1) == np.where(b[1], b[0], -1)).all()
+
+
+def test_coincident_robots_in_a_large_fleet_get_finite_commands(monkeypatch):
+    n = 100
+    p = np.repeat(np.arange(n // 2) * 3.0, 2) + 0j  # pairs of robots on the same spot
+    res, plain = _both(monkeypatch, p, np.zeros(n), np.ones(n), np.zeros(n), np.ones(n, bool), SafetyParams(), Limits())
+    assert np.isfinite(res.v).all() and np.isfinite(res.omega).all()
+    assert np.allclose(res.v, plain.v) and np.allclose(res.omega, plain.omega)
+
+
+def test_grid_pairs_are_every_pair_within_the_radius(rng):
+    from scipy.spatial import cKDTree
+
+    xy = rng.uniform(0, 30, (500, 2))
+    for r in (0.5, 2.0, 40.0):
+        i, j, d = barrier_kernel.pairs_within(xy[:, 0].copy(), xy[:, 1].copy(), r)
+        ref = cKDTree(xy).query_pairs(r, output_type="ndarray")
+        assert set(zip(i.tolist(), j.tolist())) == set(map(tuple, ref.tolist())) and (i < j).all()
+        assert np.allclose(d, np.hypot(*(xy[i] - xy[j]).T))
+    x = xy[:, 0].copy()
+    x[4] = np.nan  # not a place: in no pair
+    i, j, _ = barrier_kernel.pairs_within(x, xy[:, 1].copy(), 5.0)
+    assert 4 not in set(i.tolist()) | set(j.tolist())
+
+
+def test_warm_compiles_every_kernel_for_the_types_the_filter_uses(monkeypatch, rng):
+    """After warm() a large fleet's first tick compiles nothing (one signature per kernel)."""
+    barrier_kernel.warm()
+    before = {f: len(f.signatures) for f in barrier_kernel.KERNELS}
+    n = 120
+    p, h, v, w, movable, side = _crowd(rng, n, 1.5)
+    barrier_filter(p, h, v, w, movable, SafetyParams(), Limits(), walls=(0.0, side, 0.0, side),
+                   inflate_m=np.full(n, 0.01), priority=np.ones(n), drift=np.zeros(n, complex), gamma=2.0)
+    barrier_filter(p, h, v, w, movable, SafetyParams(), Limits())
+    assert {f: len(f.signatures) for f in barrier_kernel.KERNELS} == before
