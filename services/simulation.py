@@ -23,7 +23,7 @@ from skyherd.sim.scenario import CameraRig, Scenario, World
 from .core.avoidance import AvoidanceParams
 from .core.control import Gains
 from .core.formation import ControllerParams, DeadlockParams, FormationController, Hold
-from .core.safety import Limits, SafetyParams
+from .core.safety import KERNEL_MIN_ROBOTS, Limits, SafetyParams, compiled_kernel
 from .core.gating import DetectionGate, GateParams
 from .core.multicam import MultiCameraController, Responsibility
 from .core.viewkeeping import KeepParams, ViewKeeper
@@ -181,6 +181,8 @@ def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = Non
     call's start) to the last metric; ``loop_wall_s`` the closed loop alone."""
     t_start = time.perf_counter() if started is None else started
     world = World.from_scenario(sc, seed)
+    if world.n >= KERNEL_MIN_ROBOTS and (kernel := compiled_kernel()) is not None:
+        kernel.warm()  # compiled or loaded before the loop, so tick_ms is the tick's
     if len(world.cameras) > 1 or world.cameras[0].spec.trajectory.keep_in_view:
         return simulate_cameras(sc, world, avoidance, seed, progress, method, t_start)
     run_seed = sc.seed if seed is None else seed
@@ -270,6 +272,17 @@ def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = Non
                    tick_s, ticks, run_seed)
 
 
+def _path_lengths(poses: list[np.ndarray], block: int = 256) -> np.ndarray:
+    """Each robot's driven path (m) through a trace of (N, 3) poses, a block of steps at a time
+    (a 1000-robot minute is 1800 poses: stacking them at once cost more than the sums)."""
+    path = np.zeros(poses[0].shape[0])
+    for k in range(0, len(poses) - 1, block):
+        xy = np.asarray(poses[k:k + block + 1])[:, :, :2]
+        step = np.diff(xy, axis=0)
+        path += np.hypot(step[..., 0], step[..., 1]).sum(axis=0)
+    return path
+
+
 def _scored(sc: Scenario, world: World, params: ControllerParams, tr: Trace, pose: np.ndarray, perm: np.ndarray,
             contacts: Contacts, sim_s: float, t_start: float, loop_wall: float, tick_s: float, ticks: int,
             run_seed: int, **extra) -> SimResult:
@@ -281,9 +294,7 @@ def _scored(sc: Scenario, world: World, params: ControllerParams, tr: Trace, pos
     tr.min_distance.append(contacts.update(pose[:, :2]))
     tr.formation_error.append(rigid_alignment_rms(pose[:, :2], shape[perm]))
 
-    poses = np.asarray(tr.pose)
-    steps_xy = np.diff(poses[:, :, :2], axis=0)
-    path = np.hypot(steps_xy[..., 0], steps_xy[..., 1]).sum(axis=0)
+    path = _path_lengths(tr.pose)
     err = np.asarray(tr.formation_error)
     t_arr = np.asarray(tr.t)
     start = world.initial_pose[:, :2]
@@ -299,7 +310,8 @@ def _scored(sc: Scenario, world: World, params: ControllerParams, tr: Trace, pos
                   if r.wheel_base_m is not None else None)
     at_goal = int(np.count_nonzero(np.hypot(*(rigid_placement(pose[:, :2], shape[perm]) - pose[:, :2]).T)
                                    <= sc.metrics.tolerance_m))
-    settled = float(settled_path_m(t_arr, poses[:, :, :2]).max())
+    last = int(np.searchsorted(t_arr, t_arr[-1] - 10.0))  # the settling window only, not the whole trace
+    settled = float(settled_path_m(t_arr[last:], np.asarray(tr.pose[last:])[:, :, :2]).max())
     flips = float(omega_sign_flips_per_min(t_arr[:-1], ws).max())
     return SimResult(
         scenario=sc.name, robots=world.n, avoidance=params.avoidance.enabled, seed=run_seed,

@@ -265,7 +265,13 @@ def _best_rotation(s: np.ndarray, q: np.ndarray, n_grid: int = _TIME_GRID,
 
     step = 2.0 * np.pi / n_grid
     grid = np.arange(n_grid) * step
-    _, radii = _mec_batch(sc[None] - _rotated(qc, grid), order, tol)
+    if n <= _PY_WELZL_MAX:
+        _, radii = _mec_batch(sc[None] - _rotated(qc, grid), order, tol)
+    else:
+        # Many robots: one rotation at a time, each trying the last support first (the support
+        # changes a few dozen times round the circle), instead of testing every open rotation
+        # against each new support (1000 robots: 0.15 s against 0.36 s, the same radii).
+        radii = np.array([radius(float(th)) for th in grid])
     best_r, best_th = float(radii.min()), float(grid[int(radii.argmin())])
     # r(theta) is L-Lipschitz with L = MEC radius of q: a grid minimum within L*step of the best
     # may hide the global minimum in its bracket, so those are refined too (capped).
@@ -544,13 +550,19 @@ def wheel_infeasible_fraction(v: np.ndarray, omega: np.ndarray, wheel_base_m: fl
 class Contacts:
     """Footprint contacts and the closest pair, one time step at a time: ``update(xy)`` returns
     the smallest centre distance of this step and counts each pair once per time it *starts*
-    to overlap (discs of ``radius``). All pairs up to 64 robots, a k-d tree beyond, so a step
-    costs O(N log N) rather than O(N^2)."""
+    to overlap (discs of ``radius``). All pairs up to 64 robots, a k-d tree or a cell grid
+    beyond, so a step costs O(N log N) rather than O(N^2)."""
 
     def __init__(self, n: int, radius: float):
         self.n, self.limit = n, 2.0 * radius
         self.onsets = 0
         self._touching = np.zeros(0, dtype=np.int64)  # pair codes i * n + j, i < j, last step
+        self._last = np.inf  # the closest distance of the last step
+        self._pairs = None
+        if n > 64:
+            from skyherd.services.core import barrier_kernel
+
+            self._pairs = barrier_kernel.pairs_within if barrier_kernel.AVAILABLE else None
 
     def update(self, xy: np.ndarray) -> float:
         n = self.n
@@ -562,6 +574,17 @@ class Contacts:
             dist = d[i, j]
             closest = float(dist.min())
             now = (i * n + j)[dist < self.limit]
+        elif self._pairs is not None and np.isfinite(self._last):
+            # The closest pair moves little in a step: every pair closer than a bound somewhat
+            # above the last closest distance, from a cell grid, holds it (or none is that
+            # close, and the tree below answers).
+            x, y = np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1])
+            i, j, dist = self._pairs(x, y, max(1.25 * self._last, self.limit) + 1e-9)
+            if not dist.size:
+                self._last = np.inf
+                return self.update(xy)
+            closest = float(dist.min())
+            now = np.sort((i * n + j)[dist < self.limit])
         else:
             from scipy.spatial import cKDTree
 
@@ -576,4 +599,5 @@ class Contacts:
         if now.size:
             self.onsets += int(now.size - np.isin(now, self._touching, assume_unique=True).sum())
         self._touching = now
+        self._last = closest
         return closest

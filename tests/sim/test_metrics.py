@@ -279,15 +279,18 @@ def test_wheel_infeasible_fraction():
 
 @pytest.mark.parametrize("n", [10, 150])
 def test_contacts_match_all_pairs_over_a_run(n):
-    """The per-step contact counter (all pairs up to 64 robots, a k-d tree beyond) against the
-    plain all-pairs count of overlap onsets and the closest pair."""
+    """The per-step contact counter (all pairs up to 64 robots, a k-d tree or a cell grid
+    beyond) against the plain all-pairs count of overlap onsets and the closest pair; halfway
+    the crowd spreads out at once, past the grid's bound from the last closest pair."""
     from skyherd.sim.metrics import Contacts
 
     rng = np.random.default_rng(n)
     xy = rng.uniform(0, np.sqrt(n) * 1.2, (n, 2))
     contacts, onsets, prev = Contacts(n, 0.3), 0, np.zeros((n, n), dtype=bool)
-    for _ in range(40):
+    for step in range(40):
         xy = xy + rng.normal(0, 0.15, xy.shape)
+        if step in (20, 30):
+            xy *= 3.0 if step == 20 else 1 / 3.0
         d = np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1))
         d[np.diag_indices(n)] = np.inf
         touching = np.triu(d < 0.6, k=1)
