@@ -662,11 +662,7 @@ def _cmd_scenarios(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="skyherd", description="Drive ground robots into a formation given by "
-                                     "one image, seen by a flying camera.")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-
+def _add_simulate(sub) -> None:
     p = sub.add_parser("simulate", help="run a scenario headless, faster than real time, and report")
     p.add_argument("scenario", help="a built-in scenario name (see `skyherd scenarios`), suite:LABEL, scale:N, "
                                     "or a .toml path")
@@ -681,6 +677,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also write the camera's view at simulated time T: rendered, markers found, goals drawn")
     add_fault_args(p)
     p.set_defaults(func=_cmd_simulate)
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The whole command line, or with ``only = "simulate"`` just that command (it is run as a
+    process per size by the scale benchmark, and every service module it would not use costs
+    start-up time)."""
+    parser = argparse.ArgumentParser(prog="skyherd", description="Drive ground robots into a formation given by "
+                                     "one image, seen by a flying camera.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_simulate(sub)
+    if only == "simulate":
+        _plain_text(parser)
+        return parser
 
     p = sub.add_parser("bench", help="benchmarks")
     p.add_argument("what", choices=["controller", "latency", "cameras", "codec", "vision", "telemetry", "formation",
@@ -895,14 +904,19 @@ def _plain_text(parser: argparse.ArgumentParser) -> None:
 def main(argv: list[str] | None = None) -> int:
     from skyherd.sim.scenario import ScenarioError
 
-    from skyherd.deploy.supervisor import StackError
-
     raw = list(sys.argv[1:] if argv is None else argv)
-    args = build_parser().parse_args(raw)
+    headless = raw[:1] == ["simulate"]
+    if headless:
+        errors: tuple[type[Exception], ...] = (ScenarioError,)
+    else:
+        from skyherd.deploy.supervisor import StackError
+
+        errors = (ScenarioError, StackError)
+    args = build_parser("simulate" if headless else None).parse_args(raw)
     args.raw_argv = raw  # what a service re-executed under another interpreter is given again
     try:
         return args.func(args)
-    except (ScenarioError, StackError) as exc:
+    except errors as exc:
         print(f"skyherd: {exc}", file=sys.stderr)
         return 2
     except BrokenPipeError:
