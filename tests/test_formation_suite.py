@@ -190,3 +190,83 @@ def test_fifty_robots_to_fixed_slots_of_a_packed_grid_no_longer_wait_for_room():
     Spread first, then contracted: about half that."""
     r = run("crowd50_grid")
     assert r.converged_s is not None and safe(r) and r.limit_ratio < 4.5, r.summary()
+
+
+RINGS_AT_6M5 = """
+name = "rings_noise1_6m5"
+description = "25 GRITSBots from random starts to two concentric rings, camera at 6.5 m, 1 px noise"
+duration_s = 45
+seed = 23
+[camera]
+height_m = 6.5
+[trajectory]
+kind = "static"
+center = [0.0, 0.0]
+[robots]
+random = { count = 25, center = [0.0, 0.0], size_m = [2.9, 1.7], min_separation_m = 0.225 }
+preset = "gritsbot"
+[target]
+world_points = [
+  [0.45, 0.0], [0.3641, 0.2645], [0.1391, 0.428], [-0.1391, 0.428], [-0.3641, 0.2645],
+  [-0.45, 0.0], [-0.3641, -0.2645], [-0.1391, -0.428], [0.1391, -0.428], [0.3641, -0.2645],
+  [0.7841, 0.1589], [0.6516, 0.4641], [0.4065, 0.689], [0.0911, 0.7948], [-0.24, 0.7631],
+  [-0.5297, 0.5995], [-0.7277, 0.3323], [-0.8, 0.0076], [-0.7339, -0.3185], [-0.5409, -0.5894],
+  [-0.2544, -0.7585], [0.0761, -0.7964], [0.3934, -0.6966], [0.6427, -0.4763], [0.7809, -0.1737],
+]
+camera = { x = 0.0, y = 0.0, yaw_deg = 0.0, height_m = 6.5 }
+[controller]
+v_max_mps = 0.2
+[avoidance]
+safety_radius_m = 0.15
+[noise]
+pixel_std = 1.0
+"""
+
+
+def test_a_noise_band_wider_than_the_tolerance_still_parks_robots_inside_it(tmp_path):
+    """An unseen case: 1 px at 6.5 m makes the noise-following dead-band ~22 mm, wider than the
+    lab tolerance (s / 8 = 18.75 mm). Robots parked the first frame noise showed them inside the
+    band, anywhere up to 22 mm out: every robot stood still and the formation error stayed at
+    22 mm, never converged. A moving robot now parks only when its low-passed error is inside
+    the band too, which it reaches close to its goal."""
+    path = tmp_path / "rings.toml"
+    path.write_text(RINGS_AT_6M5)
+    r = simulate(load(str(path)), record_pairwise=False)
+    assert r.converged_s is not None and not r.deadlocked, r.summary()
+    assert r.formation_error_m < 0.75 * r.tolerance_m and r.at_goal >= 24
+    assert safe(r) and r.settled_path_m < 0.05
+
+
+CROSSROADS = """
+name = "crossroads"
+description = "4 robots 8 m out north, east, south and west, each bound across the middle"
+duration_s = 40
+seed = 0
+[camera]
+height_m = 25.0
+[trajectory]
+kind = "static"
+center = [0.0, 0.0]
+[robots]
+poses = [[0, 8.0, 180], [8.0, 0, 90], [0, -8.0, 0], [-8.0, 0, -90]]
+footprint_radius_m = 0.3
+[target]
+world_points = [[0.0, -3.0], [-3.0, 0.0], [3.0, 0.0], [0.0, 3.0]]
+camera = { x = 0.0, y = 0.0, yaw_deg = 0.0, height_m = 25.0 }
+[controller]
+v_max_mps = 1.0
+[avoidance]
+safety_radius_m = 0.8
+"""
+
+
+def test_a_crowd_sliding_along_itself_without_progress_counts_as_held(tmp_path):
+    """An unseen case: four robots meeting at a crossroads slid along each other at half speed
+    for 25 s, the filter never slowing them enough to count as held, their goals (placed on the
+    crowd) sliding with them; the group drifted 18 m and took 4.3x the limit. Constrained for
+    stall_s without getting closer, a robot is held: the detours and the tie-break resolve it."""
+    path = tmp_path / "crossroads.toml"
+    path.write_text(CROSSROADS)
+    r = simulate(load(str(path)), record_pairwise=False)
+    assert r.converged_s is not None and safe(r), r.summary()
+    assert r.limit_ratio < 2.5 and max(r.path_length_m) < 12.0, r.summary()

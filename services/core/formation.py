@@ -61,7 +61,12 @@ class DeadlockParams:
     to arrive decides when the formation is reached, so it is the one others give way to. Robots
     held against each other (three in a triangle lock every motion the barrier allows) break the
     tie: after ``yield_after_s`` every one of them but the one with the farthest to go (lowest
-    id on a tie) backs straight off for ``yield_s``, and the one left drives through."""
+    id on a tie) backs straight off for ``yield_s``, and the one left drives through.
+
+    Held is also a robot the filter has constrained for ``stall_s`` without its distance to its
+    goal falling by a tenth of the safety distance: robots can slide along each other at half
+    speed for ever, their goals (placed on the crowd) sliding with them. Four robots crossing
+    at a crossroads did that for 25 s, the whole group drifting 18 m across the view."""
 
     enabled: bool = True
     slow: float = 0.3
@@ -73,6 +78,7 @@ class DeadlockParams:
     yield_after_s: float = 1.5  # held this long beside another held robot: one of them backs off...
     yield_s: float = 1.0  # ...for this long...
     yield_speed: float = 0.5  # ...at this share of v_max
+    stall_s: float = 3.0  # constrained this long without getting 10 % of s closer: held too
 
 
 @dataclass(frozen=True)
@@ -209,6 +215,8 @@ class FormationController:
         self._dir = np.ones(self.n)  # +1 forwards, -1 backwards (cbf method)
         self._yield_s = np.zeros(self.n)  # seconds left backing off to break a lock
         self._room_s = np.zeros(self.n)  # seconds left stepping out of a held robot's path
+        self._best_m = np.full(self.n, np.inf)  # the closest each robot has come to its goal (m)...
+        self._stall_s = np.zeros(self.n)  # ...and how long it has been constrained since
         self._room_dir = np.zeros(self.n, dtype=complex)  # ...in this image direction
         self._backwards = np.zeros(self.n, dtype=bool)  # commanded v < 0 last tick
         # Commands sent, as look-ahead point speeds (m/s) stamped on the frame clock: while a
@@ -283,8 +291,9 @@ class FormationController:
             moved = perm != self.perm  # robots with a new slot: their goal-bound memory starts again
             self._err_filt[moved] = np.nan
             self._parked[moved] = False
-            for state in (self._stuck_s, self._detour, self._yield_s, self._room_s):
+            for state in (self._stuck_s, self._detour, self._yield_s, self._room_s, self._stall_s):
                 state[moved] = 0.0
+            self._best_m[moved] = np.inf
             self.perm = perm
             self._target_c = self._target_named[perm]
             self._scaled_for = None
@@ -475,7 +484,14 @@ class FormationController:
                             np.where(np.abs(beta) < 0.5 * np.pi - REVERSE_HYSTERESIS, 1.0, sign))
         travel = np.where(sign < 0, wrap_angle(beta + np.pi), beta)  # goal angle off the travel direction
         heading_t = np.where(sign < 0, heading + np.pi, heading)
-        judged = np.where(was_parked, np.abs(ef), rho)
+        # A moving robot parks only when its low-passed error is inside a noise-driven band too:
+        # on the raw error alone it stopped the first frame noise showed it inside, anywhere up to the band
+        # from its goal (25 robots, 1 px at 6.5 m: a 22 mm band, the formation stuck at 22 mm
+        # against a tolerance of 19 mm). The low-passed error lags an approach, so the robot
+        # drives on until it is close on average, and parks there.
+        # Without noise the band is the constant goal_deadband_m and the raw error is exact.
+        noisy = band_m > gains.goal_deadband_m
+        judged = np.where(was_parked, np.abs(ef), np.maximum(rho, np.abs(ef)) if noisy else rho)
         v, omega, parked = aligned_law(rho, travel, height_m, gains, was_parked, band_m, judged)
         moving = ~parked
         speed = np.minimum((gains.k_v * height_m) * rho, gains.v_max)
@@ -584,6 +600,18 @@ class FormationController:
             v_f[k], w_f[k] = np.where(clear, v[k], 0.0), 0.0
         if dl.enabled and dt > 0:
             held = moving & (v_nom > 1e-3) & (v_f < dl.slow * v_nom)
+            # Progress: constrained, and no closer to the goal by a tenth of s for stall_s.
+            way = rho * height_m
+            best = self._best_m[sel]
+            gained = way < best - 0.1 * p.safety.safety_m
+            # Only a robot the filter lets drive at half its speed or more (a slower one is held
+            # above), and not near its goal (there a contracting placement moves goals on purpose).
+            constrained = moving & res.active[:m] & (v_f >= 0.5 * v_nom) & (way > 2.0 * p.safety.safety_m)
+            fresh = gained | ~constrained
+            self._best_m[sel] = np.where(fresh, way, best)
+            stall = np.where(fresh, 0.0, self._stall_s[sel] + dt)
+            self._stall_s[sel] = stall
+            held |= constrained & (stall > dl.stall_s)
             stuck = self._stuck_s[sel]
             stuck = np.where(held, stuck + dt, np.maximum(stuck - dt, 0.0))
             grow = stuck > dl.after_s
