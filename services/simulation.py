@@ -143,14 +143,16 @@ class SimResult:
         }
 
 
-def converged_time(t: np.ndarray, error: np.ndarray, tol: float) -> float | None:
+def converged_time(t: np.ndarray, error: np.ndarray, tol: float, hold_s: float = 1.0) -> float | None:
     """First time after which the formation error stays at or below ``tol`` to the end of the
-    run; None if the last sample is above it."""
+    run, provided that is at least ``hold_s`` before the end; None otherwise. A team still on
+    the move that happens to be inside the tolerance in the last frames has not reached the
+    formation (an unseen case "converged" at 90.0 s of 90 while driving 32 cm in its last 10 s)."""
     above = np.flatnonzero(~(error <= tol))
-    if above.size == 0:
-        return float(t[0])
-    last = above[-1]
-    return None if last == len(t) - 1 else float(t[last + 1])
+    first = 0 if above.size == 0 else above[-1] + 1
+    if first >= len(t) or t[-1] - t[first] < hold_s - 1e-9:
+        return None
+    return float(t[first])
 
 
 def count_collisions(pose_trace: np.ndarray, radius: float) -> int:

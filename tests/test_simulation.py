@@ -70,6 +70,9 @@ def test_convergence_time_and_collision_counting():
     t = np.arange(6.0)
     assert converged_time(t, np.array([5, 3, 0.05, 0.2, 0.05, 0.01]), 0.1) == 4.0
     assert converged_time(t, np.array([5, 3, 0.05, 0.2, 0.05, 0.3]), 0.1) is None
+    # inside the tolerance only in the last second of the run: not held, not converged
+    assert converged_time(t, np.array([5, 3, 0.05, 0.2, 0.3, 0.05]), 0.1) is None
+    assert converged_time(t, np.array([5, 3, 0.05, 0.2, 0.3, 0.05]), 0.1, hold_s=0.0) == 5.0
     # Two robots touch twice (two separate contacts), a third never.
     x = np.array([3, 0.5, 0.4, 3, 0.5, 3])
     poses = np.zeros((6, 3, 3))
