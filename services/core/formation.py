@@ -63,10 +63,11 @@ class DeadlockParams:
     tie: after ``yield_after_s`` every one of them but the one with the farthest to go (lowest
     id on a tie) backs straight off for ``yield_s``, and the one left drives through.
 
-    Held is also a robot the filter has constrained for ``stall_s`` without its distance to its
-    goal falling by a tenth of the safety distance: robots can slide along each other at half
-    speed for ever, their goals (placed on the crowd) sliding with them. Four robots crossing
-    at a crossroads did that for 25 s, the whole group drifting 18 m across the view."""
+    Held is also a robot the filter has constrained for ``stall_s`` while letting it drive at
+    half its nominal speed or more, farther than two safety distances from its goal, without
+    that distance falling by a tenth of the safety distance: robots can slide along each other
+    for ever, their goals (placed on the crowd) sliding with them. Four robots crossing at a
+    crossroads did that for 25 s, the whole group drifting 18 m across the view."""
 
     enabled: bool = True
     slow: float = 0.3
@@ -215,9 +216,9 @@ class FormationController:
         self._dir = np.ones(self.n)  # +1 forwards, -1 backwards (cbf method)
         self._yield_s = np.zeros(self.n)  # seconds left backing off to break a lock
         self._room_s = np.zeros(self.n)  # seconds left stepping out of a held robot's path
+        self._room_dir = np.zeros(self.n, dtype=complex)  # ...in this image direction
         self._best_m = np.full(self.n, np.inf)  # the closest each robot has come to its goal (m)...
         self._stall_s = np.zeros(self.n)  # ...and how long it has been constrained since
-        self._room_dir = np.zeros(self.n, dtype=complex)  # ...in this image direction
         self._backwards = np.zeros(self.n, dtype=bool)  # commanded v < 0 last tick
         # Commands sent, as look-ahead point speeds (m/s) stamped on the frame clock: while a
         # frame travels to the robots they keep moving under these (see ``latency_s``).
@@ -485,10 +486,10 @@ class FormationController:
         travel = np.where(sign < 0, wrap_angle(beta + np.pi), beta)  # goal angle off the travel direction
         heading_t = np.where(sign < 0, heading + np.pi, heading)
         # A moving robot parks only when its low-passed error is inside a noise-driven band too:
-        # on the raw error alone it stopped the first frame noise showed it inside, anywhere up to the band
-        # from its goal (25 robots, 1 px at 6.5 m: a 22 mm band, the formation stuck at 22 mm
-        # against a tolerance of 19 mm). The low-passed error lags an approach, so the robot
-        # drives on until it is close on average, and parks there.
+        # on the raw error alone it stopped the first frame noise showed it inside, anywhere up
+        # to the band from its goal (25 robots, 1 px at 6.5 m: a 22 mm band, the formation
+        # stuck at 22 mm against a tolerance of 18.75 mm). The low-passed error lags an
+        # approach, so the robot drives on until it is close on average, and parks there.
         # Without noise the band is the constant goal_deadband_m and the raw error is exact.
         noisy = band_m > gains.goal_deadband_m
         judged = np.where(was_parked, np.abs(ef), np.maximum(rho, np.abs(ef)) if noisy else rho)
