@@ -441,10 +441,10 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
             return 2
     if args.keep_target:
         target = kept_target(args.keep_target, world.n) or target
-    if world.n >= safety.KERNEL_MIN_ROBOTS and safety.compiled_kernel() is not None:
+    if world.n >= safety.KERNEL_MIN_ROBOTS and (kernel := safety.compiled_kernel()) is not None:
         # Compiled before the first frame (from the disk cache, or once per machine: 10-20 s).
         started = time.monotonic()
-        safety.compiled_kernel().warm()
+        kernel.warm()
         log.info("controller: barrier filter for %d robots ready in %.1f s (compiled once per machine, then cached)",
                  world.n, time.monotonic() - started)
 

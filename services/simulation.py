@@ -16,8 +16,8 @@ import numpy as np
 from skyherd.sim.camera import CameraPose, project
 from skyherd.sim.detection import detect, frame_dropped
 from skyherd.sim.kinematics import step_unicycle
-from skyherd.sim.metrics import (Contacts, omega_sign_flips_per_min, time_limit_assigned_s,
-                                 time_limit_s, wheel_infeasible_fraction)
+from skyherd.sim.metrics import (Contacts, omega_sign_flips_per_min, path_lengths_m, settled_path_m,
+                                 time_limit_assigned_s, time_limit_s, wheel_infeasible_fraction)
 from skyherd.sim.scenario import CameraRig, Scenario, World
 
 from .core.avoidance import AvoidanceParams
@@ -274,18 +274,6 @@ def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = Non
                    tick_s, ticks, run_seed)
 
 
-def _path_lengths(poses: list[np.ndarray]) -> np.ndarray:
-    """Each robot's driven path (m) through a trace of (N, 3) poses, a step at a time (stacking
-    a 3000-robot minute, 1800 poses, into one array cost seconds; this, tens of ms); a step
-    with a NaN end adds nothing."""
-    path = np.zeros(poses[0].shape[0])
-    for prev, now in zip(poses, poses[1:]):
-        dx, dy = now[:, 0] - prev[:, 0], now[:, 1] - prev[:, 1]
-        step = np.sqrt(dx * dx + dy * dy)
-        path += np.where(np.isnan(step), 0.0, step)
-    return path
-
-
 def _scored(sc: Scenario, world: World, params: ControllerParams, tr: Trace, pose: np.ndarray, perm: np.ndarray,
             contacts: Contacts, sim_s: float, t_start: float, loop_wall: float, tick_s: float, ticks: int,
             run_seed: int, **extra) -> SimResult:
@@ -297,7 +285,7 @@ def _scored(sc: Scenario, world: World, params: ControllerParams, tr: Trace, pos
     tr.min_distance.append(contacts.update(pose[:, :2]))
     tr.formation_error.append(rigid_alignment_rms(pose[:, :2], shape[perm]))
 
-    path = _path_lengths(tr.pose)
+    path = path_lengths_m(tr.pose)
     err = np.asarray(tr.formation_error)
     t_arr = np.asarray(tr.t)
     start = world.initial_pose[:, :2]
@@ -313,9 +301,7 @@ def _scored(sc: Scenario, world: World, params: ControllerParams, tr: Trace, pos
                   if r.wheel_base_m is not None else None)
     at_goal = int(np.count_nonzero(np.hypot(*(rigid_placement(pose[:, :2], shape[perm]) - pose[:, :2]).T)
                                    <= sc.metrics.tolerance_m))
-    # settled_path_m over the trace's last 10 s, as _path_lengths (no stacked copy of the window)
-    last = int(np.searchsorted(t_arr, t_arr[-1] - 10.0))
-    settled = float(_path_lengths(tr.pose[last:]).max()) if len(tr.pose) - last >= 2 else 0.0
+    settled = float(settled_path_m(t_arr, tr.pose).max())
     flips = float(omega_sign_flips_per_min(t_arr[:-1], ws).max())
     return SimResult(
         scenario=sc.name, robots=world.n, avoidance=params.avoidance.enabled, seed=run_seed,

@@ -482,20 +482,35 @@ def _window(t: np.ndarray, window_s: float) -> np.ndarray:
     return t >= t[-1] - window_s
 
 
-def settled_path_m(t: np.ndarray, pose_xy: np.ndarray, window_s: float = 10.0) -> np.ndarray:
+def path_lengths_m(poses) -> np.ndarray:
+    """Path length (m) each robot drove through a sequence of (N, >= 2) poses (extra columns,
+    e.g. heading, ignored), a step at a time: stacking a 3000-robot minute, 1800 poses, into
+    one array cost seconds, this tens of ms. A step with a NaN end adds nothing.
+
+    >>> path_lengths_m([np.array([[0.0, 0.0]]), np.array([[3.0, 4.0]]), np.array([[np.nan, 0.0]])])
+    array([5.])
+    """
+    path = np.zeros(len(poses[0]))
+    for prev, now in zip(poses, poses[1:]):
+        dx, dy = now[:, 0] - prev[:, 0], now[:, 1] - prev[:, 1]
+        step = np.sqrt(dx * dx + dy * dy)
+        path += np.where(np.isnan(step), 0.0, step)
+    return path
+
+
+def settled_path_m(t: np.ndarray, pose_xy, window_s: float = 10.0) -> np.ndarray:
     """Path length (m) each robot drove in the last ``window_s`` seconds: shape (N,).
 
     Sum of the step lengths ``|xy[k+1] - xy[k]|`` between consecutive samples with
-    ``t >= t[-1] - window_s``; near zero once a formation has settled (dithering shows up here).
-    ``pose_xy`` is (T, N, 2) (extra trailing columns, e.g. heading, are ignored); steps with a
-    NaN end contribute 0.
+    ``t >= t[-1] - window_s`` (``t`` ascending); near zero once a formation has settled
+    (dithering shows up here). ``pose_xy`` is (T, N, 2) or a list of T (N, 2) arrays (extra
+    trailing columns, e.g. heading, are ignored); steps with a NaN end contribute 0.
 
     >>> settled_path_m(np.arange(4.0), np.array([[[0, 0]], [[3, 4]], [[3, 4]], [[3, 5]]]), 2.0)
     array([1.])
     """
-    xy = np.asarray(pose_xy, dtype=float)[..., :2][_window(t, window_s)]
-    steps = np.linalg.norm(np.diff(xy, axis=0), axis=-1)
-    return np.nansum(steps, axis=0)
+    first = int(np.argmax(_window(t, window_s)))  # the window is the trace's tail
+    return path_lengths_m(pose_xy[first:])
 
 
 def omega_sign_flips_per_min(t: np.ndarray, omega: np.ndarray, window_s: float = 10.0,
@@ -560,9 +575,9 @@ class Contacts:
         self._last = np.inf  # the closest distance of the last step
         self._pairs = None
         if n > 64:
-            from skyherd.services.core import barrier_kernel
+            from skyherd.services.core.safety import compiled_kernel
 
-            self._pairs = barrier_kernel.pairs_within if barrier_kernel.AVAILABLE else None
+            self._pairs = kernel.pairs_within if (kernel := compiled_kernel()) is not None else None
 
     def update(self, xy: np.ndarray) -> float:
         n = self.n

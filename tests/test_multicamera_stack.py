@@ -50,17 +50,10 @@ def test_losing_one_drone_holds_only_the_robots_no_other_camera_sees():
 def test_rerun_shows_every_camera(tmp_path):
     import os
 
-    from skyherd.services.telemetry import TelemetryPlan, default_blueprint
-    from test_telemetry import blueprint_views, read_recording
+    from skyherd.services.telemetry import default_blueprint
+    from test_telemetry import blueprint_views, read_recording, record_run
 
-    plan = TelemetryPlan(save_dir=str(tmp_path / "parts"), save_to=str(tmp_path / "run.rrd"))
-    stack = ThreadStack(load("wide40"), speed=2.0, telemetry=plan).start()
-    rt, mon = observe(stack.endpoint, stack.fleet, stack.world.target_shape_m)
-    try:
-        assert mon.wait_for(lambda o: len(o.ack_seqs) > 150, timeout_s=40)
-    finally:
-        rt.close()
-        stack.close()
+    plan, _ = record_run(load("wide40"), tmp_path, 150, 40, speed=2.0)
     # Per-camera services, and the control ones still logged by the recorder only.
     assert "recorder.rrd" in os.listdir(tmp_path / "parts") and "camera-west.rrd" not in os.listdir(tmp_path / "parts")
     _, rows = read_recording(plan.finish())

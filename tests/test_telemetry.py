@@ -43,6 +43,20 @@ def read_recording(path) -> tuple[list, dict[str, list[dict]]]:
     return reader.recordings(), rows
 
 
+def record_run(sc, tmp, acks: int, timeout_s: float, inline: bool = False, **stack_kw):
+    """Run ``sc`` live with every service recording into ``tmp`` until the bridge has acked
+    ``acks`` batches, then stop it: ``(plan, stack)``; ``plan.finish()`` merges the parts."""
+    plan = TelemetryPlan(save_dir=str(tmp / "parts"), save_to=str(tmp / "run.rrd"), inline=inline)
+    stack = ThreadStack(sc, telemetry=plan, **stack_kw).start()
+    rt, mon = observe(stack.endpoint, stack.fleet, stack.world.target_shape_m)
+    try:
+        assert mon.wait_for(lambda o: len(o.ack_seqs) > acks, timeout_s=timeout_s)
+    finally:
+        rt.close()
+        stack.close()
+    return plan, stack
+
+
 def blueprint_views(node):
     """Every container and view of a blueprint, depth first."""
     yield node
@@ -59,15 +73,8 @@ def values(rows: list[dict], column: str) -> list:
 def recording(tmp_path_factory):
     """fig5 from pixels with the MAVLink drone, every service recording; merged like `down` does."""
     tmp = tmp_path_factory.mktemp("rrd")
-    plan = TelemetryPlan(save_dir=str(tmp / "parts"), save_to=str(tmp / "run.rrd"))
-    stack = ThreadStack(load("fig5"), speed=SPEED, source="render", jpeg_rate_hz=5.0, drone=True,
-                        telemetry=plan).start()
-    rt, mon = observe(stack.endpoint, stack.fleet, stack.world.target_shape_m)
-    try:
-        assert mon.wait_for(lambda o: len(o.ack_seqs) > 90, timeout_s=40)  # takeoff, then 3 s of frames
-    finally:
-        rt.close()
-        stack.close()
+    # takeoff, then 3 s of frames
+    plan, _ = record_run(load("fig5"), tmp, 90, 40, speed=SPEED, source="render", jpeg_rate_hz=5.0, drone=True)
     path = plan.finish()
     # The control processes do not touch Rerun: the recorder logs what they publish.
     assert sorted(os.listdir(tmp / "parts")) == [f"{s}.rrd" for s in ("drone", "fleet", "recorder", "router")]
@@ -197,14 +204,8 @@ def test_a_vanished_viewer_never_stops_the_control_loop():
 
 def test_inline_logging_records_the_same_stages(tmp_path):
     """``inline``: the control processes log themselves (as a service run by hand does)."""
-    plan = TelemetryPlan(save_dir=str(tmp_path / "parts"), save_to=str(tmp_path / "run.rrd"), inline=True)
-    stack = ThreadStack(load("fig5"), speed=SPEED, source="render", jpeg_rate_hz=5.0, telemetry=plan).start()
-    rt, mon = observe(stack.endpoint, stack.fleet, stack.world.target_shape_m)
-    try:
-        assert mon.wait_for(lambda o: len(o.ack_seqs) > 60, timeout_s=20)
-    finally:
-        rt.close()
-        stack.close()
+    plan, stack = record_run(load("fig5"), tmp_path, 60, 20, inline=True, speed=SPEED, source="render",
+                             jpeg_rate_hz=5.0)
     assert "recorder" not in stack.running and {"camera.rrd", "controller.rrd", "bridge.rrd"} <= set(
         os.listdir(tmp_path / "parts"))
     _, rows = read_recording(plan.finish())
