@@ -343,7 +343,49 @@ def pairs_within(x, y, r):
     return pi, pj, pd
 
 
-KERNELS = (knn_within, symmetric_lists, filter_rows, pairs_within) if AVAILABLE else ()
+@_njit
+def _neighbours_pass(x, y, who, among, r2, ix, iy, order, start, ny, out_b, out_j, store):
+    """Count (and with ``store``, write) the pairs :func:`neighbours_of` gives."""
+    nx = (start.shape[0] - 1) // ny
+    m = 0
+    for b in range(who.shape[0]):
+        i = who[b]
+        if ix[i] < 0:
+            continue
+        first = m
+        for gx in range(max(ix[i] - 1, 0), min(ix[i] + 2, nx)):
+            row = gx * ny
+            for s in range(start[row + max(iy[i] - 1, 0)], start[row + min(iy[i] + 2, ny)]):
+                j = order[s]
+                if j == i or not among[j]:
+                    continue
+                ex, ey = x[i] - x[j], y[i] - y[j]
+                if ex * ex + ey * ey < r2:
+                    if store:  # into this query's run, kept sorted by j
+                        out_b[m] = b
+                        t = m
+                        while t > first and out_j[t - 1] > j:
+                            out_j[t] = out_j[t - 1]
+                            t -= 1
+                        out_j[t] = j
+                    m += 1
+    return m
+
+
+@_njit
+def neighbours_of(x, y, who, among, r):
+    """For each query ``who[b]``, the points ``j`` with ``among[j]``, ``j != who[b]``, strictly
+    within ``r`` of it: ``(b, j)`` ordered by ``b``, then ``j`` (the order ``np.nonzero`` gives
+    on the dense (B, N) block it replaces)."""
+    ix, iy, order, start, ny = _grid(x, y, r)
+    none = np.empty(0, dtype=np.int64)
+    m = _neighbours_pass(x, y, who, among, r * r, ix, iy, order, start, ny, none, none, False)
+    out_b, out_j = np.empty(m, dtype=np.int64), np.empty(m, dtype=np.int64)
+    _neighbours_pass(x, y, who, among, r * r, ix, iy, order, start, ny, out_b, out_j, True)
+    return out_b, out_j
+
+
+KERNELS = (knn_within, symmetric_lists, filter_rows, pairs_within, neighbours_of) if AVAILABLE else ()
 
 
 def warm() -> None:
@@ -360,3 +402,4 @@ def warm() -> None:
                 z + 1.0, z.copy(), z.copy(), z + 1.0, True, 0.4, 0.1, 0.1, 3.0, np.zeros(4), True, 1.0,
                 z.copy(), z.copy(), np.zeros(3, dtype=np.bool_), z.copy())
     pairs_within(x, y, 1.0)
+    neighbours_of(x, y, np.arange(2, dtype=np.int64), np.ones(3, dtype=np.bool_), 1.0)

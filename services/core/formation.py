@@ -19,7 +19,7 @@ import numpy as np
 
 from .avoidance import AvoidanceParams, ImageAvoidance, gyroscopic_steering
 from .control import Gains, aligned_law, alignment, control_law, goal_offset, heading_from_motion
-from .safety import Limits, SafetyParams, barrier_filter, frame_gamma, saturate
+from .safety import Limits, SafetyParams, barrier_filter, frame_gamma, neighbours_of, saturate
 from .frames import wrap_angle
 from .homography import (as_complex, as_real, desired_similarity_c, fit_similarity_c, goal_points_c, shift_into_box,
                          similarity_matrix)
@@ -595,9 +595,8 @@ class FormationController:
             # drives its slow straight probe (it needs only motion_min_step_m to show its heading)
             # unless a neighbour is closer than that step beyond the safety distance and margin.
             k = np.flatnonzero(unknown)
-            gap = np.abs(q[k, None] - q[None, :])
-            gap[np.arange(k.size), k] = np.inf
-            clear = gap.min(axis=1) > p.safety.safety_m + p.safety.margin_m + 2.0 * p.motion_min_step_m
+            clear = np.ones(k.size, dtype=bool)
+            clear[neighbours_of(q, k, p.safety.safety_m + p.safety.margin_m + 2.0 * p.motion_min_step_m)[0]] = False
             v_f[k], w_f[k] = np.where(clear, v[k], 0.0), 0.0
         if dl.enabled and dt > 0:
             held = moving & (v_nom > 1e-3) & (v_f < dl.slow * v_nom)
@@ -623,12 +622,14 @@ class FormationController:
             long_held = np.flatnonzero((stuck > dl.yield_after_s) & (y == 0.0))
             if long_held.size >= 2:
                 # Held robots near each other: all but the one with the farthest to go back off.
-                gap = np.abs(q[long_held, None] - q[None, long_held])
-                near = gap < 2.0 * p.safety.radius_m + 2.0 * p.safety.lookahead_m
+                among = np.zeros(q.shape[0], dtype=bool)
+                among[long_held] = True
+                b_i, j = neighbours_of(q, long_held, 2.0 * p.safety.radius_m + 2.0 * p.safety.lookahead_m, among)
                 order = np.lexsort((long_held, -rho[long_held]))  # farthest first, then lowest id
-                rank = np.empty(long_held.size, dtype=int)
-                rank[order] = np.arange(long_held.size)
-                outranked = (near & (rank[None, :] < rank[:, None])).any(axis=1)
+                rank = np.empty(q.shape[0], dtype=int)
+                rank[long_held[order]] = np.arange(long_held.size)
+                outranked = np.zeros(long_held.size, dtype=bool)
+                outranked[b_i[rank[j] < rank[long_held[b_i]]]] = True  # a near one ranks higher
                 backs = long_held[outranked]
                 y[backs] = dl.yield_s
                 stuck[backs] = 0.0
@@ -637,11 +638,10 @@ class FormationController:
             if held_on.size:
                 # Robots in the way of one held that long, with less of their way to go, step
                 # out of its path (sideways to its line to the goal) and let it through.
-                gap = np.abs(q[:m][None, :] - q[held_on, None])  # (B, m)
-                touching = gap < p.safety.radius_m + 2.0 * p.safety.lookahead_m + p.safety.margin_m
-                touching &= rho[None, :] < rho[held_on, None]
-                touching[np.arange(held_on.size), held_on] = False
-                b_i, j = np.nonzero(touching)
+                b_i, j = neighbours_of(q, held_on, p.safety.radius_m + 2.0 * p.safety.lookahead_m + p.safety.margin_m,
+                                       np.arange(q.shape[0]) < m)  # ours, not obstacles
+                keep = rho[j] < rho[held_on[b_i]]
+                b_i, j = b_i[keep], j[keep]
                 if j.size:
                     i = held_on[b_i]
                     d = q[j] - q[i]

@@ -240,6 +240,24 @@ def nearest_neighbours(q: np.ndarray, k: int, reach: float) -> tuple[np.ndarray,
     return idx, ok
 
 
+def neighbours_of(q: np.ndarray, who: np.ndarray, r: float, among: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """For each query ``who[b]`` the points ``j`` of ``q`` (complex, (N,); only where ``among``,
+    if given) other than itself strictly within ``r``: ``(b, j)``, by ``b`` then ``j``. The
+    deadlock rules ask it of the held robots every tick; a dense (B, N) block is quick for a
+    few robots and quadratic for a fleet, so large ones use the compiled cell grid."""
+    n = q.shape[0]
+    who = np.asarray(who, dtype=np.int64)
+    if n >= KERNEL_MIN_ROBOTS and (kernel := compiled_kernel()) is not None:
+        ok = np.ones(n, dtype=bool) if among is None else np.ascontiguousarray(among, dtype=bool)
+        return kernel.neighbours_of(np.ascontiguousarray(q.real), np.ascontiguousarray(q.imag), who, ok, float(r))
+    near = np.abs(q[None, :] - q[who, None]) < r
+    if among is not None:
+        near &= among[None, :]
+    near[np.arange(who.size), who] = False
+    return np.nonzero(near)
+
+
 def _column(a: np.ndarray | None, n: int, fill: float) -> np.ndarray:
     """``a`` as a contiguous float64 (n,) array, or ``fill`` everywhere when it is None."""
     return np.full(n, fill) if a is None else np.ascontiguousarray(a, dtype=float)

@@ -91,6 +91,23 @@ def test_grid_pairs_are_every_pair_within_the_radius(rng):
     assert 4 not in set(i.tolist()) | set(j.tolist())
 
 
+def test_compiled_neighbours_of_the_held_are_the_dense_ones(monkeypatch, rng):
+    """The deadlock rules' query, compiled (large fleets) and dense (small ones): same pairs, same order."""
+    q = rng.uniform(0, 15, 300) + 1j * rng.uniform(0, 15, 300)
+    q[7] = q[3]  # two on one spot
+    q[11] = 4e4 - 2j  # one far away
+    for r in (0.4, 1.3, 6.0):
+        who = rng.choice(300, 40, replace=False)
+        for among in (None, rng.random(300) < 0.6):
+            b, j = safety.neighbours_of(q, who, r, among)
+            with monkeypatch.context() as m:
+                m.setattr(safety, "KERNEL_MIN_ROBOTS", 10 ** 9)
+                b0, j0 = safety.neighbours_of(q, who, r, among)
+            assert b.size == b0.size > 0
+            assert (b == b0).all() and (j == j0).all()
+            assert (j != who[b]).all()
+
+
 def test_warm_compiles_every_kernel_for_the_types_the_filter_uses(monkeypatch, rng):
     """After warm() a large fleet's first tick compiles nothing (one signature per kernel)."""
     barrier_kernel.warm()
@@ -100,4 +117,6 @@ def test_warm_compiles_every_kernel_for_the_types_the_filter_uses(monkeypatch, r
     barrier_filter(p, h, v, w, movable, SafetyParams(), Limits(), walls=(0.0, side, 0.0, side),
                    inflate_m=np.full(n, 0.01), priority=np.ones(n), drift=np.zeros(n, complex), gamma=2.0)
     barrier_filter(p, h, v, w, movable, SafetyParams(), Limits())
+    safety.neighbours_of(p, np.arange(5), 2.0, movable)
+    safety.neighbours_of(p, np.arange(5), 2.0)
     assert {f: len(f.signatures) for f in barrier_kernel.KERNELS} == before
