@@ -140,9 +140,9 @@ def _spin_until_sigterm(node) -> None:
     """Say "ready" (subscribed) on stdout, then take callbacks until SIGTERM."""
     import signal
 
-    from rclpy.executors import SingleThreadedExecutor
+    from skyherd.services.ros2_env import spinning_executor
 
-    executor = SingleThreadedExecutor()
+    executor = spinning_executor()  # the one skyherd's own ROS 2 processes spin with
     executor.add_node(node)
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())

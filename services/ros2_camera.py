@@ -68,9 +68,10 @@ class Ros2ImageSource:
 
     def __init__(self, topic: str, make_detector, heights, camera=None):
         import rclpy
-        import rclpy.executors
         from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+
+        from .ros2_env import spinning_executor
 
         self.topic = topic
         self.compressed = topic.endswith("/compressed")
@@ -96,7 +97,7 @@ class Ros2ImageSource:
         self.node.create_subscription(CompressedImage if self.compressed else Image, topic, self._on_image, qos)
         self.node.create_subscription(CameraInfo, self.info_topic, self._on_info, qos)
         # An executor of its own: rclpy's global one is not for two threads (the process may spin others)
-        self._executor = rclpy.executors.SingleThreadedExecutor(context=self._context)
+        self._executor = spinning_executor(self._context)
         self._executor.add_node(self.node)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._spin, name="ros2-camera-spin", daemon=True)

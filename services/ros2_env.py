@@ -84,3 +84,19 @@ def add_ros_args(parser) -> None:
     g.add_argument("--discovery", choices=DISCOVERY, default=None,
                    help="ROS_AUTOMATIC_DISCOVERY_RANGE: localhost keeps discovery on this machine (default: the "
                         "environment's, else ROS's own default, the subnet)")
+
+
+def spinning_executor(context=None):
+    """The executor a skyherd ROS 2 process spins its nodes with: rclpy's events executor
+    (``rclpy.experimental``, C++-driven: each message reaches its callback without the Python
+    wait-set rebuild of the classic executors) where this rclpy has it, Kilted's does; the
+    single-threaded one otherwise. Measured (``skyherd bench ros2``, same machine, same hour):
+    the ROS hop's median 1.83 -> 1.26 ms at 4 robots, 3.81 -> 1.84 at 20, 11.3 -> 5.6 at 100."""
+    import rclpy.executors
+
+    try:
+        from rclpy.experimental import EventsExecutor
+    except ImportError:
+        return rclpy.executors.SingleThreadedExecutor(context=context)
+    return EventsExecutor(context=context)
+

@@ -31,13 +31,14 @@ class Ros2FleetService(FleetService):
     def __init__(self, rt: Runtime, world, topics: TopicMap, speed: float = 1.0,
                  firmware_timeout_s: float = FIRMWARE_TIMEOUT_S):
         import rclpy
-        from rclpy.executors import SingleThreadedExecutor
+
+        from .ros2_env import spinning_executor
 
         super().__init__(rt, world, speed, firmware_timeout_s, zenoh_commands=False)
         self._rclpy = rclpy
         self._context = rclpy.context.Context()
         rclpy.init(context=self._context)
-        self._executor = SingleThreadedExecutor(context=self._context)
+        self._executor = spinning_executor(self._context)
         self.nodes = []
         qos = command_qos()
         for rid in self.ids:
