@@ -35,7 +35,7 @@ def _njit(f):
 
 
 @_njit
-def _solve(A, b, m, x0x, x0y, live, cx, cy, viol):
+def _solve(A, b, m, x0x, x0y, live, cx, cy):
     """The exact optimum of ``min |x - x0|^2 s.t. A[k] . x <= b[k]`` over the ``live`` rows of
     the first ``m``: ``(x, y, violation)``. Candidates in the order :func:`.safety.qp2_batch`
     visits them: ``x0``, the projections, the vertices (i < j); the nearest feasible one wins,
@@ -69,23 +69,37 @@ def _solve(A, b, m, x0x, x0y, live, cx, cy, viol):
             cx[nc] = (b[i] * A[j, 1] - b[j] * A[i, 1]) / det
             cy[nc] = (A[i, 0] * b[j] - A[j, 0] * b[i]) / det
             nc += 1
+    # The nearest feasible candidate, the first on a tie: a candidate no nearer than the best so
+    # far is not tested, and a test stops at the first line it breaks. Only if none holds
+    # (rounding) is every candidate's violation needed: the least violating then.
     best, best_cost = -1, np.inf
+    for c in range(nc):
+        cost = (cx[c] - x0x) ** 2 + (cy[c] - x0y) ** 2
+        if not cost < best_cost:
+            continue
+        holds = True
+        for t in range(nl):
+            k = live[t]
+            if A[k, 0] * cx[c] + A[k, 1] * cy[c] - b[k] > tol:
+                holds = False
+                break
+        if holds:
+            best, best_cost = c, cost
+    if best >= 0:
+        worst = -np.inf
+        for t in range(nl):
+            k = live[t]
+            worst = max(worst, A[k, 0] * cx[best] + A[k, 1] * cy[best] - b[k])
+        return cx[best], cy[best], max(worst, 0.0)
     least, least_viol = 0, np.inf
     for c in range(nc):
         worst = -np.inf
         for t in range(nl):
             k = live[t]
             worst = max(worst, A[k, 0] * cx[c] + A[k, 1] * cy[c] - b[k])
-        viol[c] = worst
-        if worst <= tol:
-            cost = (cx[c] - x0x) ** 2 + (cy[c] - x0y) ** 2
-            if cost < best_cost:
-                best, best_cost = c, cost
-        elif worst < least_viol:
+        if worst < least_viol:
             least, least_viol = c, worst
-    if best < 0:
-        best = least
-    return cx[best], cy[best], max(viol[best], 0.0)
+    return cx[least], cy[least], max(least_viol, 0.0)
 
 
 @_njit
@@ -102,7 +116,7 @@ def filter_rows(qx, qy, ux, uy, idx, valid, act, commanded, v, w, inflate, prior
     ax0 = np.empty(M)
     live = np.empty(M, dtype=np.int64)
     cand = 1 + M + M * (M - 1) // 2
-    cx, cy, cviol = np.empty(cand), np.empty(cand), np.empty(cand)
+    cx, cy = np.empty(cand), np.empty(cand)
     coef = -2.0 * l / lam
     for r in range(act.shape[0]):
         i = act[r]
@@ -176,7 +190,7 @@ def filter_rows(qx, qy, ux, uy, idx, valid, act, commanded, v, w, inflate, prior
             f = (ax * va + ay * wa - b[one]) / (ax * ax + ay * ay)
             xv, xw, vi = va - f * ax, wa - f * ay, 0.0
         else:
-            xv, xw, vi = _solve(A, b, m, va, wa, live, cx, cy, cviol)
+            xv, xw, vi = _solve(A, b, m, va, wa, live, cx, cy)
         v[i], w[i] = xv, xw / lam
         active[i] = True
         violation[i] = vi
