@@ -28,14 +28,16 @@ def step_unicycle(pose: np.ndarray, v: np.ndarray, omega: np.ndarray, dt: float)
     phi1 = phi + dphi
     straight = np.abs(dphi) < _STRAIGHT
     safe = np.where(straight, 1.0, omega)
-    arc_dx = v / safe * (np.cos(phi1) - np.cos(phi))
-    arc_dy = v / safe * (np.sin(phi1) - np.sin(phi))
-    mid = phi + 0.5 * dphi
-    lin_dx = -v * dt * np.sin(mid)
-    lin_dy = v * dt * np.cos(mid)
+    dx = v / safe * (np.cos(phi1) - np.cos(phi))
+    dy = v / safe * (np.sin(phi1) - np.sin(phi))
+    s = np.flatnonzero(straight)
+    if s.size:  # the expansion only where it is needed (its sines cost as much as the arc's)
+        mid = phi[s] + 0.5 * dphi[s]
+        dx[s] = -v[s] * dt * np.sin(mid)
+        dy[s] = v[s] * dt * np.cos(mid)
     out = np.empty_like(pose)
-    out[:, 0] = x + np.where(straight, lin_dx, arc_dx)
-    out[:, 1] = y + np.where(straight, lin_dy, arc_dy)
+    out[:, 0] = x + dx
+    out[:, 1] = y + dy
     out[:, 2] = (phi1 + np.pi) % (2.0 * np.pi) - np.pi
     return out
 

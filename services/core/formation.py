@@ -483,8 +483,10 @@ class FormationController:
         if p.reverse:
             sign = np.where(np.abs(beta) > 0.5 * np.pi + REVERSE_HYSTERESIS, -1.0,
                             np.where(np.abs(beta) < 0.5 * np.pi - REVERSE_HYSTERESIS, 1.0, sign))
-        travel = np.where(sign < 0, wrap_angle(beta + np.pi), beta)  # goal angle off the travel direction
-        heading_t = np.where(sign < 0, heading + np.pi, heading)
+        back = sign < 0
+        travel = beta.copy()  # goal angle off the travel direction (wrapped only where it differs)
+        travel[back] = wrap_angle(beta[back] + np.pi)
+        heading_t = np.where(back, heading + np.pi, heading)
         # A moving robot parks only when its low-passed error is inside a noise-driven band too:
         # on the raw error alone it stopped the first frame noise showed it inside, anywhere up
         # to the band from its goal (25 robots, 1 px at 6.5 m: a 22 mm band, the formation
@@ -514,9 +516,13 @@ class FormationController:
         dl = p.deadlock
         detour = self._detour[sel]
         if dl.enabled:
-            beta_d = travel + np.radians(detour)  # image angles: + is a world right turn
-            v_nom = np.where(moving, speed * alignment(beta_d), 0.0)
-            omega_nom = np.where(moving, -gains.k_omega * beta_d, 0.0)
+            # Without a detour the nominal command is the law's (the same products, bit for bit).
+            v_nom, omega_nom = v.copy(), omega.copy()
+            turned = np.flatnonzero(moving & (detour != 0.0))
+            if turned.size:
+                beta_d = travel[turned] + np.radians(detour[turned])  # image angles: + is a world right turn
+                v_nom[turned] = speed[turned] * alignment(beta_d)
+                omega_nom[turned] = -gains.k_omega * beta_d
             backing = self._yield_s[sel] > 0.0
             if backing.any():
                 v_nom[backing] = -dl.yield_speed * gains.v_max
