@@ -715,7 +715,10 @@ class FormationController:
         if idx is None:
             self._parked = parked
         else:
-            self._parked = np.zeros(self.n, dtype=bool)
+            # Robots not usable this frame keep their state: a parked robot missed by one frame
+            # (a dropout) came back unparked and, judged then by the rule for moving robots,
+            # drove off after its noisy error (6-8 cm in the suite's last 10 s).
+            self._parked = self._parked.copy()  # a copy: the last TickResult may share it
             self._parked[idx] = parked
 
     def _headings(self, z: np.ndarray, heading_img: np.ndarray | None, idx, height_m: float) -> tuple[np.ndarray, bool]:

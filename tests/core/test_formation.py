@@ -161,6 +161,31 @@ def test_goal_dead_band_follows_the_measured_noise(pixel_std, rng):
     assert moved < 0.05  # metres driven by all robots together over 10 s
 
 
+def test_a_parked_robot_missed_for_a_frame_stays_parked():
+    """Parked a little off its goal (inside twice the band, where a parked robot stays), not
+    detected for one frame (a dropout), seen again where it was: it stays put. It used to come
+    back unparked, be judged by the moving robots' rule and drive off (the suite's 6-8 cm)."""
+    ctl = controller()
+    pose = np.column_stack([TARGET_WORLD, np.zeros(5)])
+    cam = TARGET_CAM
+    for _ in range(10):  # in formation: every robot parks
+        z, h = see(pose, cam)
+        res = ctl.tick(z, cam.height, h, 1 / 30)
+    assert (res.status == Hold.AT_GOAL).all()
+    band = ctl.goal_band_m
+    pose[0, 1] += 2.0 * band  # robot 0 nudged: its error lands between the band and twice it
+    for _ in range(30):
+        z, h = see(pose, cam)
+        res = ctl.tick(z, cam.height, h, 1 / 30)
+    assert res.status[0] == Hold.AT_GOAL and band < res.rho[0] * cam.height < 2.0 * band
+    z, h = see(pose, cam)
+    z[0], h[0] = np.nan, np.nan  # one frame without robot 0
+    ctl.tick(z, cam.height, h, 1 / 30)
+    z, h = see(pose, cam)
+    res = ctl.tick(z, cam.height, h, 1 / 30)
+    assert res.status[0] == Hold.AT_GOAL and res.v[0] == 0.0 and res.omega[0] == 0.0
+
+
 def test_a_detected_robot_outside_the_target_is_still_an_obstacle():
     """It is held at zero (NOT_IN_TARGET) but stands where it stands: the others avoid it."""
     target = project(TARGET_WORLD[:4], TARGET_CAM)
