@@ -173,5 +173,6 @@ class Ros2ImageSource:
     def close(self) -> None:
         self._stop.set()
         self._thread.join(1.0)
+        self._executor.shutdown(timeout_sec=1.0)  # let go of the node's handles before it goes
         self.node.destroy_node()
         self._rclpy.shutdown(context=self._context)

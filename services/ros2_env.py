@@ -96,7 +96,6 @@ def spinning_executor(context=None):
 
     try:
         from rclpy.experimental import EventsExecutor
-    except ImportError:
+    except (ImportError, AttributeError):  # an rclpy without it, or built without its extension
         return rclpy.executors.SingleThreadedExecutor(context=context)
     return EventsExecutor(context=context)
-

@@ -64,6 +64,7 @@ class Ros2FleetService(FleetService):
         finally:
             stop.set()
             spin.join(2.0)
+            self._executor.shutdown(timeout_sec=1.0)  # let go of the nodes' handles before they go
             for node in self.nodes:
                 node.destroy_node()
             self._rclpy.shutdown(context=self._context)

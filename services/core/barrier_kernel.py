@@ -97,7 +97,7 @@ def _solve(A, b, m, x0x, x0y, live, cx, cy):
         for t in range(nl):
             k = live[t]
             worst = max(worst, A[k, 0] * cx[c] + A[k, 1] * cy[c] - b[k])
-        if worst < least_viol:
+        if worst > tol and worst < least_viol:  # among those that break a line, as before
             least, least_viol = c, worst
     return cx[least], cy[least], max(least_viol, 0.0)
 

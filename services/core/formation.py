@@ -602,7 +602,8 @@ class FormationController:
             # unless a neighbour is closer than that step beyond the safety distance and margin.
             k = np.flatnonzero(unknown)
             clear = np.ones(k.size, dtype=bool)
-            clear[neighbours_of(q, k, p.safety.safety_m + p.safety.margin_m + 2.0 * p.motion_min_step_m)[0]] = False
+            gap = p.safety.safety_m + p.safety.margin_m + 2.0 * p.motion_min_step_m
+            clear[neighbours_of(q, k, float(np.nextafter(gap, np.inf)))[0]] = False  # a neighbour at <= gap blocks
             v_f[k], w_f[k] = np.where(clear, v[k], 0.0), 0.0
         if dl.enabled and dt > 0:
             held = moving & (v_nom > 1e-3) & (v_f < dl.slow * v_nom)
