@@ -247,7 +247,9 @@ def _screenshot(url: str, path, ready=None, wait_s: float = 10.0, timeout_s: flo
             "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-first-run",
             "--disable-background-networking", "--disable-component-update", "--disable-sync", "--disable-quic"])
         try:
-            page = browser.new_page(viewport={"width": 1600, "height": 1000})
+            # 1120 x 700: every view of the blueprint still has room, and a software-rendered
+            # frame costs half the pixels of 1600 x 1000 (the test took 85 s there, 55-63 here)
+            page = browser.new_page(viewport={"width": 1120, "height": 700})
             console: list[str] = []  # "type: text", and requests that failed
             page.on("console", lambda m: console.append(f"{m.type}: {m.text}"))
             page.on("requestfailed", lambda r: console.append(f"requestfailed: {r.url} ({r.failure})"))
@@ -315,7 +317,7 @@ def test_up_web_serves_the_viewer_and_down_writes_the_recording(tmp_path):
             if os.environ.get("SKYHERD_SCREENSHOT"):  # somewhere to look at it, when it fails
                 shutil.copy(shot, os.environ["SKYHERD_SCREENSHOT"])
             img = cv2.imread(str(shot))
-            assert img is not None and img.shape[:2] == (1000, 1600)
+            assert img is not None and img.shape[:2] == (700, 1120)
             camera_view, world_view, hd_view = views(img)
             assert sum(_fraction_near(world_view, c, 50) for c in robots) > 0.001, console[-5:]
             assert _fraction_near(hd_view, red, 50) > 0.001, console[-5:]
