@@ -91,7 +91,8 @@ def spinning_executor(context=None):
     (``rclpy.experimental``, C++-driven: each message reaches its callback without the Python
     wait-set rebuild of the classic executors) where this rclpy has it, Kilted's does; the
     single-threaded one otherwise. Measured (``skyherd bench ros2``, same machine, same hour):
-    the ROS hop's median 1.83 -> 1.26 ms at 4 robots, 3.81 -> 1.84 at 20, 11.3 -> 5.6 at 100."""
+    the ROS hop's median 1.83 -> 1.0-1.1 ms at 4 robots, 3.81 -> 1.7-1.9 at 20, 11.3 -> 5.2-5.6
+    at 100 (the README's table)."""
     import rclpy.executors
 
     try:
