@@ -48,8 +48,10 @@ def test_bench_controller_json_rows():
     rows = json.loads(run("bench", "controller", "--json").stdout)
     assert [r["robots"] for r in rows] == [4, 20, 100, 1000]
     for r in rows:
-        assert r["tick_us"] > 0 and r["cv2_us"] > 0
-        assert r["ratio"] == pytest.approx(r["tick_us"] / r["cv2_us"], rel=0.5)
+        # ratio is the median of per-round ratios (tests/test_bench_timing.py pins it on a fake
+        # clock), not tick_us / cv2_us: on a loaded machine the two differ by more than half.
+        assert r["tick_us"] > 0 and r["cv2_us"] > 0 and 0 < r["ratio"] < 1e4
+        assert r["paper_tick_us"] > 0 and r["filter_us"] > 0 and r["gate_us"] > 0
 
 
 def test_scenarios_lists_builtins():
