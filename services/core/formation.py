@@ -19,7 +19,8 @@ import numpy as np
 
 from .avoidance import AvoidanceParams, ImageAvoidance, gyroscopic_steering
 from .control import Gains, aligned_law, alignment, control_law, goal_offset, heading_from_motion
-from .safety import Limits, SafetyParams, barrier_filter, frame_gamma, neighbours_of, saturate
+from .safety import (KERNEL_MIN_ROBOTS, Limits, SafetyParams, barrier_filter, compiled_kernel, frame_gamma,
+                     neighbours_of, saturate)
 from .frames import wrap_angle
 from .homography import (as_complex, as_real, desired_similarity_c, fit_similarity_c, goal_points_c, shift_into_box,
                          similarity_matrix)
@@ -207,6 +208,7 @@ class FormationController:
         self._still = np.zeros(self.n, dtype=bool)  # commanded exactly zero last frame
         self._stuck_s = np.zeros(self.n)
         self._detour = np.zeros(self.n)
+        self._neighbours = None  # the compiled filter's candidate lists, kept across ticks
         self._seen_at = np.full(self.n, np.nan, dtype=complex)
         self._seen_age = np.full(self.n, np.inf)
         self.filtered = 0  # robots whose command the safety filter changed last tick
@@ -593,7 +595,8 @@ class FormationController:
             walls = ((x0 + k) * height_m, (x1 - k) * height_m, (y0 + k) * height_m, (y1 - k) * height_m)
         res = barrier_filter(q, heading_all, v_nom, omega_nom, movable, p.safety, lim, priority=prio,
                              inflate_m=self._unseen_travel(sel, dt, rows),
-                             gamma=frame_gamma(p.safety, self._period_s), walls=walls, drift=drift)
+                             gamma=frame_gamma(p.safety, self._period_s), walls=walls, drift=drift,
+                             neighbours=self._neighbour_cache(q.shape[0]))
         v_f, w_f = res.v[:m], res.omega[:m]
         v_nom = v_nom[:m]
         if unknown is not None and unknown.any():
@@ -669,6 +672,12 @@ class FormationController:
         self._dir[sel] = sign
         return self._finish(v_f * sign, w_f, v_f, w_f, parked, idx, code, int(np.count_nonzero(res.active[:m])),
                             omega)
+
+    def _neighbour_cache(self, rows: int):
+        """The filter's candidate lists, once the filter runs compiled (numba is imported then)."""
+        if self._neighbours is None and rows >= KERNEL_MIN_ROBOTS and (kernel := compiled_kernel()) is not None:
+            self._neighbours = kernel.NeighbourCache()
+        return self._neighbours
 
     def _unseen_travel(self, sel, dt: float, rows: np.ndarray | None) -> np.ndarray | None:
         """Metres each row's look-ahead point may travel between this frame's exposure and its

@@ -303,7 +303,7 @@ def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_
                    reach_m: float | None = None, priority: np.ndarray | None = None,
                    inflate_m: np.ndarray | None = None, gamma: float | None = None,
                    walls: tuple[float, float, float, float] | None = None,
-                   drift: np.ndarray | None = None) -> FilterResult:
+                   drift: np.ndarray | None = None, neighbours=None) -> FilterResult:
     """Filter nominal commands of N robots so that every pair keeps ``params.safety_m``.
 
     ``p`` (N,) complex positions in metres, image frame (the calibrated image point times the
@@ -325,7 +325,9 @@ def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_
     least-violating command then drives it back in. ``drift`` (N,) complex, m/s: how fast the
     camera's own motion carries a still point at each robot across the image; the walls stand
     still in the image, so a robot near one must outrun it: ``n . (q' + drift) >= -gamma h``.
-    Returns commands inside ``limits``.
+    ``neighbours``: a :class:`.barrier_kernel.NeighbourCache` the caller keeps from tick to
+    tick (the compiled path then lists candidates once for many ticks; the same lists). Returns
+    commands inside ``limits``.
 
     In the image, world-left is ``-i u`` (the mirror), so ``q' = v u - i l omega u``.
     """
@@ -348,8 +350,11 @@ def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_
         if n >= KERNEL_MIN_ROBOTS and (kernel := compiled_kernel()) is not None:
             c = np.ascontiguousarray  # one layout, one compiled version: no compilation mid-run
             qx, qy = c(q.real), c(q.imag)
-            idx, valid = kernel.symmetric_lists(*kernel.knn_within(qx, qy, int(min(params.neighbours, n - 1)),
-                                                                   float(reach)))
+            k = int(min(params.neighbours, n - 1))
+            if neighbours is not None:
+                idx, valid = neighbours.lists(qx, qy, k, float(reach))
+            else:
+                idx, valid = kernel.symmetric_lists(*kernel.knn_within(qx, qy, k, float(reach)))
             kernel.filter_rows(
                 qx, qy, c(u.real), c(u.imag), idx, valid, c(act, dtype=np.int64), c(movable & known), v, w,
                 _column(inflate_m, n, 0.0), _column(priority, n, 1.0), priority is not None, float(D), float(l),

@@ -68,6 +68,33 @@ def test_compiled_neighbour_lists_are_the_numpy_ones(rng):
         assert (a[1] == b[1]).all() and (np.where(a[1], a[0], -1) == np.where(b[1], b[0], -1)).all()
 
 
+def test_neighbour_lists_kept_across_ticks_are_the_fresh_ones(rng):
+    """The cached candidate lists give exactly knn_within's lists, tick after tick, while the
+    crowd moves, the reach changes, points appear, vanish and jump -- and list rarely."""
+    n = 300
+    q = rng.uniform(0, 20, n) + 1j * rng.uniform(0, 20, n)
+    vel = rng.normal(0, 0.3, n) + 1j * rng.normal(0, 0.3, n)  # the fastest near 1 m/s
+    cache = barrier_kernel.NeighbourCache()
+    ticks = 200
+    for t in range(ticks):
+        q = q + vel / 30.0
+        reach = 3.0 + 0.3 * np.sin(t / 7.0)  # inflation grows and shrinks the reach
+        now = q.copy()
+        if t % 50 == 17:
+            now[5] = np.nan  # a robot not seen this tick
+        if t == 120:
+            q[9] += 4.0  # a robot jumps (an id swap): the lists must follow at once
+            now = q.copy()
+        if t >= 150:
+            now = np.concatenate([now, [10 + 10j]])  # an obstacle joins: one more row
+        x, y = now.real.copy(), now.imag.copy()
+        got = cache.lists(x, y, 6, reach)
+        want = barrier_kernel.symmetric_lists(*barrier_kernel.knn_within(x, y, 6, reach))
+        assert got[0].shape == want[0].shape
+        assert (got[1] == want[1]).all() and (np.where(got[1], got[0], -1) == np.where(want[1], want[0], -1)).all()
+    assert cache.listings < ticks / 3  # the point of the cache
+
+
 def test_coincident_robots_in_a_large_fleet_get_finite_commands(monkeypatch):
     n = 100
     p = np.repeat(np.arange(n // 2) * 3.0, 2) + 0j  # pairs of robots on the same spot
