@@ -442,40 +442,65 @@ def largest_move(x, y, x0, y0):
 
 
 @_njit
-def knn_in_lists(x, y, k, reach, start, cand):
-    """:func:`knn_within` with each point's search limited to its candidates ``cand[start[i]:
-    start[i + 1]]``: the same lists whenever those hold every point now within ``reach`` (the
-    order is the pair's ``(distance, index)``, which does not depend on the order visited)."""
+def symmetric_knn_in_lists(x, y, k, reach, start, cand):
+    """``symmetric_lists(*knn_within(x, y, k, reach))`` with each point's search limited to its
+    candidates ``cand[start[i]:start[i + 1]]``: the same lists whenever those hold every point
+    now within ``reach`` (a list's order is ``(distance, index)``, whatever the order visited).
+    Whether j lists i needs no search of j's row: it does iff j's list has room or ``(d_ij, i)``
+    comes before j's last entry -- one comparison where the search was a loop of unpredictable
+    branches (1000 robots: 0.17 ms a tick)."""
     n = x.shape[0]
     idx = np.zeros((n, k), dtype=np.int64)
-    valid = np.zeros((n, k), dtype=np.bool_)
-    if n < 2 or k <= 0:
-        return idx, valid
-    bd = np.empty(k)
-    bj = np.empty(k, dtype=np.int64)
+    dist = np.zeros((n, k))
+    cnt = np.zeros(n, dtype=np.int64)
     r2 = reach * reach
     for i in range(n):
-        if not (np.isfinite(x[i]) and np.isfinite(y[i])):
+        if n < 2 or k <= 0 or not (np.isfinite(x[i]) and np.isfinite(y[i])):
             continue
-        cnt = 0
+        c = 0
+        bd, bj = dist[i], idx[i]
         for s in range(start[i], start[i + 1]):
             j = cand[s]
             ex, ey = x[i] - x[j], y[i] - y[j]
             d2 = ex * ex + ey * ey
             if not d2 < r2:  # beyond reach, or not finite
                 continue
-            if cnt == k and (d2 > bd[k - 1] or (d2 == bd[k - 1] and j > bj[k - 1])):
+            if c == k and (d2 > bd[k - 1] or (d2 == bd[k - 1] and j > bj[k - 1])):
                 continue
-            t = cnt if cnt < k else k - 1
+            t = c if c < k else k - 1
             while t > 0 and (bd[t - 1] > d2 or (bd[t - 1] == d2 and bj[t - 1] > j)):
                 bd[t], bj[t] = bd[t - 1], bj[t - 1]
                 t -= 1
             bd[t], bj[t] = d2, j
-            if cnt < k:
-                cnt += 1
-        for t in range(cnt):
-            idx[i, t], valid[i, t] = bj[t], True
-    return idx, valid
+            if c < k:
+                c += 1
+        cnt[i] = c
+    # i lists j; does j list i? (d_ij is the same number either way round)
+    extra = np.zeros(n, dtype=np.int64)
+    missing = np.zeros((n, max(k, 0)), dtype=np.bool_)
+    width = max(k, 0)
+    for i in range(n):
+        for t in range(cnt[i]):
+            j = idx[i, t]
+            d2 = dist[i, t]
+            if cnt[j] == k and (d2 > dist[j, k - 1] or (d2 == dist[j, k - 1] and i > idx[j, k - 1])):
+                missing[i, t] = True
+                extra[j] += 1
+                width = max(width, k + extra[j])
+    out = np.zeros((n, width), dtype=np.int64)
+    ok = np.zeros((n, width), dtype=np.bool_)
+    fill = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        fill[i] = k
+        for t in range(cnt[i]):
+            out[i, t], ok[i, t] = idx[i, t], True
+    for i in range(n):  # by row, then column: the order safety.symmetric appends in
+        for t in range(cnt[i]):
+            if missing[i, t]:
+                j = idx[i, t]
+                out[j, fill[j]], ok[j, fill[j]] = i, True
+                fill[j] += 1
+    return out, ok
 
 
 class NeighbourCache:
@@ -485,8 +510,9 @@ class NeighbourCache:
     ``reach + skin`` when the candidates were last listed; that holds every point now within
     ``reach`` as long as no point has moved more than half the unused skin since. Robots move a
     few centimetres a frame, so one listing serves many ticks, and each tick visits a point's
-    ~15 candidates instead of the ~50 in the grid cells around it (1000 robots: 0.47 -> ~0.2 ms).
-    The lists are exactly :func:`knn_within`'s, made symmetric; ``listings`` counts the times
+    ~15 candidates instead of the ~50 in the grid cells around it (1000 robots, in a run: the
+    search and the symmetry 0.70 -> ~0.4 ms a tick). The lists are exactly
+    :func:`knn_within`'s, made symmetric (:func:`symmetric_lists`); ``listings`` counts the times
     the candidates were listed."""
 
     def __init__(self, skin: float = 0.2):
@@ -504,11 +530,11 @@ class NeighbourCache:
             self._start, self._cand = candidate_lists(x, y, self._r)
             self._x0, self._y0 = x.copy(), y.copy()
             self.listings += 1
-        return symmetric_lists(*knn_in_lists(x, y, k, reach, self._start, self._cand))
+        return symmetric_knn_in_lists(x, y, k, reach, self._start, self._cand)
 
 
 KERNELS = (knn_within, symmetric_lists, filter_rows, pairs_within, neighbours_of, candidate_lists, largest_move,
-           knn_in_lists) if AVAILABLE else ()
+           symmetric_knn_in_lists) if AVAILABLE else ()
 
 
 def warm() -> None:
