@@ -335,11 +335,11 @@ def _pairs_pass(x, y, r2, ix, iy, order, start, ny, pi, pj, pd, store):
             row = gx * ny
             for s in range(start[row + max(iy[i] - 1, 0)], start[row + min(iy[i] + 2, ny)]):
                 j = order[s]
-                if j <= i:
-                    continue
                 ex, ey = x[i] - x[j], y[i] - y[j]
                 d2 = ex * ex + ey * ey
-                if d2 < r2:
+                # distance first: "j > i" alone is a coin toss the branch predictor loses half
+                # the time, "near" is rare and predictable (a pass at 1000 points: 75 -> 57 us)
+                if d2 < r2 and j > i:
                     if store:
                         pi[m], pj[m], pd[m] = i, j, np.sqrt(d2)
                     m += 1
@@ -371,10 +371,8 @@ def _neighbours_pass(x, y, who, among, r2, ix, iy, order, start, ny, out_b, out_
             row = gx * ny
             for s in range(start[row + max(iy[i] - 1, 0)], start[row + min(iy[i] + 2, ny)]):
                 j = order[s]
-                if j == i or not among[j]:
-                    continue
                 ex, ey = x[i] - x[j], y[i] - y[j]
-                if ex * ex + ey * ey < r2:
+                if ex * ex + ey * ey < r2 and j != i and among[j]:  # the rare, predictable test first
                     if store:  # into this query's run, kept sorted by j
                         out_b[m] = b
                         t = m
