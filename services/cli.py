@@ -8,8 +8,24 @@ import sys
 import time
 
 
+def process_age_s() -> float:
+    """Seconds since this process started (Linux: from /proc, to 10 ms), 0 where unknown: the
+    interpreter's start and the imports before any timer of ours could run."""
+    import os
+
+    try:
+        with open("/proc/self/stat") as f:
+            ticks = int(f.read().rsplit(")", 1)[1].split()[19])  # field 22, starttime: after "(comm)"
+        with open("/proc/uptime") as f:
+            uptime = float(f.read().split()[0])
+        return max(0.0, uptime - ticks / os.sysconf("SC_CLK_TCK"))
+    except (OSError, ValueError, IndexError):
+        return 0.0
+
+
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    started = time.perf_counter()  # wall_s and speedup count the whole command from here
+    # wall_s and speedup count the whole command, from the process's start (as `time` would)
+    started = time.perf_counter() - process_age_s()
     import msgspec
 
     from skyherd.sim.scenario import load

@@ -90,7 +90,7 @@ class SimResult:
     avoidance: bool
     seed: int
     sim_s: float
-    wall_s: float  # the whole run: world, placement, loop, metrics (from the caller's start)
+    wall_s: float  # the whole run: world, placement, loop, metrics (from the caller's start: the CLI's is the process's)
     formation_error_m: float
     converged_s: float | None
     tolerance_m: float

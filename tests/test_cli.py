@@ -23,6 +23,24 @@ def test_simulate_json_reports_the_documented_keys():
     assert out["formation_error_m"] < 0.1
 
 
+def test_simulate_wall_time_counts_the_process_from_its_start():
+    """wall_s covers the whole command as `time` sees it: the interpreter's start and imports
+    too (the issue: the JSON said 2.86 s, the command took 38 s)."""
+    import time
+
+    t0 = time.monotonic()
+    probe = subprocess.run([sys.executable, "-c", "import time; time.sleep(0.6)\n"
+                            "from skyherd.services.cli import process_age_s; print(process_age_s())"],
+                           capture_output=True, text=True, timeout=60, check=True)
+    elapsed = time.monotonic() - t0
+    assert 0.6 <= float(probe.stdout) <= elapsed + 0.02  # /proc counts in 10 ms ticks
+    t0 = time.monotonic()
+    out = json.loads(run("simulate", "fig5", "--duration", "1", "--json").stdout)
+    elapsed = time.monotonic() - t0
+    assert out["loop_wall_s"] < out["wall_s"] <= elapsed + 0.02
+    assert out["speedup"] == pytest.approx(out["sim_s"] / out["wall_s"])
+
+
 def test_simulate_table_and_no_avoidance_flag():
     text = run("simulate", "square20", "--no-avoidance").stdout
     assert "avoidance off" in text and "collisions" in text
