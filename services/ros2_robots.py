@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import re
+import struct
 import sys
 import threading
 import time
@@ -47,6 +48,7 @@ from .runtime import Runtime, add_common_args, log, serve, setup_logging, zenoh_
 TIMEOUT_S: float = 0.3
 DEFAULT_TOPIC = "/robot{id}/cmd_vel"
 KINDS = ("twist", "twist_stamped")
+STAMP_MIN_NS, STAMP_END_NS = -(2 ** 31) * 1_000_000_000, 2 ** 31 * 1_000_000_000  # builtin_interfaces/Time
 # ROS 2 topic names: tokens of letters, digits and underscores, not starting with a digit, joined by "/"
 _TOPIC = re.compile(r"^~?/?[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*$")
 
@@ -147,20 +149,34 @@ def command_qos():
                       durability=DurabilityPolicy.VOLATILE)
 
 
-def twist_message(kind: str, v: float, omega: float, stamp_ns: int, frame_id: str):
-    """Twist (or TwistStamped, its header stamped ``stamp_ns``) with v on linear.x, omega on angular.z."""
-    from geometry_msgs.msg import Twist, TwistStamped
+class CdrTwist:
+    """A ``Twist`` or ``TwistStamped`` serialised as rclpy would (CDR, little endian), for
+    ``Publisher.publish(bytes)``: the adapter fills three numbers into a fixed layout instead of
+    having rclpy convert a Python message and serialise it (the per-command cost, which a
+    fleet's later commands of a frame wait behind: ~33 -> ~23 us a command). The bytes are
+    pinned against ``rclpy.serialization.serialize_message`` by the tests.
 
-    t = Twist()
-    t.linear.x = float(v)
-    t.angular.z = float(omega)
-    if kind == "twist":
-        return t
-    msg = TwistStamped()
-    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
-    msg.header.frame_id = frame_id
-    msg.twist = t
-    return msg
+    Layout: the 4-byte encapsulation header (CDR_LE), then for TwistStamped ``int32 sec,
+    uint32 nanosec, uint32 len, frame_id + NUL`` padded to 8 (alignment counts from after the
+    header), then the six doubles linear.xyz, angular.xyz."""
+
+    _HEADER = b"\x00\x01\x00\x00"
+
+    def __init__(self, kind: str, frame_id: str = "base_link"):
+        self.kind = kind
+        if kind == "twist":
+            self._struct = struct.Struct("<4s6d")
+        else:
+            name = frame_id.encode() + b"\x00"
+            pad = -(12 + len(name)) % 8
+            self._struct = struct.Struct(f"<4siII{len(name)}s{pad}x6d")
+            self._name = name
+
+    def pack(self, v: float, omega: float, stamp_ns: int) -> bytes:
+        if self.kind == "twist":
+            return self._struct.pack(self._HEADER, v, 0.0, 0.0, 0.0, 0.0, omega)
+        sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+        return self._struct.pack(self._HEADER, sec, nanosec, len(self._name), self._name, v, 0.0, 0.0, 0.0, 0.0, omega)
 
 
 def message_type(kind: str):
@@ -187,11 +203,10 @@ class Ros2RobotsService:
         self.node = rclpy.create_node("skyherd_robots", context=self._context)
         qos = command_qos()
         self._pubs = {}
-        self._msgs = {}  # one message per robot, refilled for each command (building one costs 20 us)
+        cdr = {kind: CdrTwist(kind, topics.frame_id) for kind in KINDS}
         for rid in ids:
             topic, kind = topics.topic(rid)
-            self._pubs[rid] = (self.node.create_publisher(message_type(kind), topic, qos), kind)
-            self._msgs[rid] = twist_message(kind, 0.0, 0.0, 0, topics.frame_id)
+            self._pubs[rid] = (self.node.create_publisher(message_type(kind), topic, qos), cdr[kind])
         self._lock = threading.Lock()
         self._last_at = {rid: -float("inf") for rid in ids}  # monotonic time of the last command
         self._zeroed = {rid: True for rid in ids}  # the last thing sent was a zero
@@ -202,13 +217,8 @@ class Ros2RobotsService:
                  ", ".join(f"{rid}->{self.topics.topic(rid)[0]}" for rid in ids[:4]) + (" ..." if len(ids) > 4 else ""))
 
     def _publish(self, rid: int, v: float, omega: float, stamp_ns: int) -> None:
-        pub, kind = self._pubs[rid]
-        msg = self._msgs[rid]  # publish serialises at once: the next command may refill it
-        t = msg if kind == "twist" else msg.twist
-        t.linear.x, t.angular.z = float(v), float(omega)
-        if kind != "twist":
-            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
-        pub.publish(msg)
+        pub, cdr = self._pubs[rid]
+        pub.publish(cdr.pack(v, omega, stamp_ns))  # serialised bytes: rclpy publishes them as they are
         self.rt.counters["published"] += 1
 
     def _on_command(self, cmd: VelocityCommand, key: str) -> None:
@@ -218,6 +228,9 @@ class Ros2RobotsService:
                            "unknown_robot")
             return
         stamp = cmd.header.stamp_ns if cmd.header is not None else cmd.issued_ns
+        if not STAMP_MIN_NS <= stamp < STAMP_END_NS:
+            self.rt.reject(key, f"stamp {stamp} ns does not fit a ROS 2 time (int32 seconds)", "bad_stamp")
+            return
         with self._lock:
             if self._stopping:  # the zeros of the exit are the last word
                 return

@@ -136,6 +136,17 @@ def test_a_camera_topic_that_cannot_be_is_a_clear_error():
 
 # ------------------------------------------------------------------ the adapter
 @needs_ros
+def test_adapter_bytes_are_rclpys_serialisation():
+    """The adapter publishes CDR it lays out itself: byte for byte what rclpy's serialize_message
+    gives, for Twist and TwistStamped, frame ids of every padding, extreme values and stamps."""
+    out = subprocess.run([ROS_PY, str(NODES / "cdr_check.py")], capture_output=True, text=True, timeout=120,
+                         env=ros_env())
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout.strip().splitlines()[-1])
+    assert report["checked"] == 5 * 6 * (1 + 7) and report["mismatched"] == 0, report
+
+
+@needs_ros
 def test_adapter_drives_ros2_robots_after_the_bridge(tmp_path):
     """v -> linear.x, omega -> angular.z, the rest 0; TwistStamped stamped with the frame and the
     map's frame_id; zeros on the bridge's watchdog, on an e-stop, on losing the bridge (its own
@@ -214,10 +225,14 @@ def test_adapter_drives_ros2_robots_after_the_bridge(tmp_path):
         bridge_thread.join(5)
         bridge_rt.close()
         direct = test_rt.publisher(keys.robot_cmd(1), VelocityCommand)
+        # A stamp no ROS 2 time can hold (int32 seconds) is dropped and counted, not sent garbled
+        direct.put(VelocityCommand(robot=1, v=0.9, omega=0.0, issued_ns=time.time_ns(),
+                                   header=FrameHeader(seq=1, stamp_ns=2 ** 62)))
         for _ in range(10):  # as a bridge would, then silence
             direct.put(VelocityCommand(robot=1, v=0.25, omega=0.0, issued_ns=time.time_ns()))
             time.sleep(0.03)
-        heard.until(lambda m: m.get("topic") == "/robot1/cmd_vel" and m["lx"] == pytest.approx(0.25), 3)
+        got = heard.until(lambda m: m.get("topic") == "/robot1/cmd_vel" and m["lx"] == pytest.approx(0.25), 3)
+        assert not any(m.get("lx") == pytest.approx(0.9) for m in got)
         t0 = time.monotonic()
         heard.until(lambda m: m.get("topic") == "/robot1/cmd_vel" and m["lx"] == 0, 3)
         assert time.monotonic() - t0 < 1.5  # its timeout is 0.3 s
