@@ -262,6 +262,7 @@ def derive_defaults(sc: Scenario) -> Scenario:
     limits, the frame rate. At ``s = 0.8 m``, 1 m/s these are the paper-scale values the
     built-in scenarios always had (influence 2 m, dead-band 2 cm, tolerance 0.1 m)."""
     rep = msgspec.structs.replace
+    sc_in = sc
     r, c, a, m = sc.robots, sc.controller, sc.avoidance, sc.metrics
     pre = PRESETS.get(r.preset or "", {})
     r = rep(r, footprint_radius_m=r.footprint_radius_m or pre.get("footprint_radius_m", 0.25),
@@ -287,7 +288,36 @@ def derive_defaults(sc: Scenario) -> Scenario:
             influence_m=a.influence_m or 2.5 * s, eta=a.eta or k * k, k_ca=a.k_ca or 4.0,
             stop_margin_m=a.stop_margin_m if a.stop_margin_m is not None else 0.125 * s)
     m = rep(m, tolerance_m=m.tolerance_m or s / 8.0)
-    return rep(sc, robots=r, controller=c, avoidance=a, metrics=m, **_cameras_filled(sc))
+    sc = rep(sc, robots=r, controller=c, avoidance=a, metrics=m, **_cameras_filled(sc))
+    return _barrier_fitted(sc, sc_given=sc_in)
+
+
+# The share of the target's closest goal distance the barrier radius may take when it is fitted.
+FIT_SHARE = 0.98
+
+
+def _barrier_fitted(sc: Scenario, sc_given: Scenario) -> Scenario:
+    """cbf: the barrier keeps look-ahead points ``D = s + 2 l + margin`` apart, so two goals
+    closer than D cannot both be held -- a formation at 1.1 safety radii was never reached, and
+    robots placed in it were driven out of it. Where the file leaves ``lookahead_m`` or
+    ``margin_m`` to be derived, they shrink (margin to at most half the slack) until D is 98 %
+    of the closest goal distance; set ones are kept (``_check`` then says what cannot work)."""
+    a, given = sc.avoidance, sc_given.avoidance
+    if a.method != "cbf" or (given.lookahead_m is not None and given.margin_m is not None):
+        return sc
+    try:
+        d_min = closest_pair(target_shape_m(sc))[0]
+    except Exception:  # an incomplete target: _check names what is wrong with it
+        return sc
+    s = a.safety_radius_m
+    slack = FIT_SHARE * d_min - s
+    if s + 2.0 * a.lookahead_m + a.margin_m <= FIT_SHARE * d_min or slack <= 0.0:
+        return sc
+    margin = a.margin_m if given.margin_m is not None else min(a.margin_m, 0.5 * slack)
+    lookahead = a.lookahead_m if given.lookahead_m is not None else min(a.lookahead_m, 0.5 * (slack - margin))
+    if not lookahead > 0.0:
+        return sc
+    return msgspec.structs.replace(sc, avoidance=msgspec.structs.replace(a, lookahead_m=lookahead, margin_m=margin))
 
 
 _LENS = tuple(CameraSpec.__struct_fields__)
@@ -355,7 +385,36 @@ def _explain(msg: str) -> str:
         return f"missing required key `{key}`"
     if not path:
         return what
+    if what.startswith("Invalid enum value"):
+        allowed = _choices_at(path)
+        if allowed:
+            what += f" (expected one of: {', '.join(map(repr, allowed))})"
     return f"key `{path}`: {what.replace('Expected', 'expected')}"
+
+
+def _choices_at(path: str) -> list:
+    """The values a Literal key at a dotted path of :class:`Scenario` allows (for error messages)."""
+    import typing
+
+    parent, _, name = re.sub(r"\[\d+\]", "", path).rpartition(".")
+    t: type = Scenario
+    for part in filter(None, parent.split(".")):
+        field = {f.name: f for f in msgspec.structs.fields(t)}.get(part)
+        nxt = None
+        for cand in getattr(field.type, "__args__", (field.type,)) if field else ():
+            if isinstance(cand, type) and issubclass(cand, msgspec.Struct):
+                nxt = cand
+        if nxt is None:
+            return []
+        t = nxt
+    field = {f.name: f for f in msgspec.structs.fields(t)}.get(name)
+    if field is None:
+        return []
+    out = []
+    for cand in (field.type, *getattr(field.type, "__args__", ())):
+        if typing.get_origin(cand) is typing.Literal:
+            out += list(typing.get_args(cand))
+    return out
 
 
 def _fields_at(path: str) -> list[str]:
@@ -473,6 +532,24 @@ def _check(sc: Scenario, src: str) -> None:
     tgt_pix = world.intrinsics.to_pixels(world.target_image)
     if not world.intrinsics.in_view(tgt_pix).all():
         fail(key, "some target points fall outside the target image")
+    # Geometry that no controller can satisfy: say so now, not after a run that never converges.
+    s_m, fp = a.safety_radius_m, r.footprint_radius_m
+    if s_m < 2.0 * fp:
+        fail("avoidance.safety_radius_m", f"must be at least twice robots.footprint_radius_m ({fp}): robots kept "
+                                          f"{s_m} m apart, centre to centre, would still overlap")
+    d, i, j = closest_pair(world.target_shape_m)
+    if d < s_m:
+        fail(key, f"robots {i} and {j} are {d:.3g} m apart in the target, closer than avoidance.safety_radius_m "
+                  f"({s_m}): no formation keeps both at their goals")
+    radius = s_m + 2.0 * a.lookahead_m + a.margin_m
+    if a.method == "cbf" and a.enabled and d < radius:
+        fail(key, f"robots {i} and {j} are {d:.3g} m apart in the target, closer than the barrier filter keeps their "
+                  f"look-ahead points (safety_radius_m + 2 lookahead_m + margin_m = {radius:.3g} m): lower "
+                  f"avoidance.lookahead_m or margin_m (left unset, they are fitted), or spread the target")
+    d, i, j = closest_pair(world.initial_pose[:, :2])
+    if d < s_m:
+        fail("robots", f"robots {i} and {j} start {d:.3g} m apart, closer than avoidance.safety_radius_m ({s_m}): "
+                       "the run would begin in breach; move them apart")
 
 
 _ARUCO_FIXED: dict[str, int] = {"DICT_ARUCO_ORIGINAL": 1024, "DICT_APRILTAG_16h5": 30, "DICT_APRILTAG_25h9": 35,
@@ -484,6 +561,43 @@ def aruco_dictionary_size(name: str) -> int | None:
     importing OpenCV: every service loads a scenario, and most never look at a pixel."""
     m = re.fullmatch(r"DICT_([4-7])X\1_(50|100|250|1000)", name)
     return int(m[2]) if m else _ARUCO_FIXED.get(name)
+
+
+def _lens(cam) -> Intrinsics:
+    return Intrinsics(cam.width_px, cam.height_px, cam.fx, cam.fy,
+                      cam.width_px / 2 if cam.cx is None else cam.cx, cam.height_px / 2 if cam.cy is None else cam.cy)
+
+
+def _target_image(sc: Scenario, intr: Intrinsics) -> tuple[np.ndarray, float]:
+    """The target's calibrated image points and the height the image was taken at."""
+    t = sc.target
+    if t.world_points is not None:
+        tc = t.camera
+        return project(np.array(t.world_points, dtype=float), CameraPose(tc.x, tc.y, np.radians(tc.yaw_deg),
+                                                                         tc.height_m)), tc.height_m
+    return intr.to_calibrated(np.array(t.image_points_px, dtype=float)), float(t.height_m)
+
+
+def target_shape_m(sc: Scenario) -> np.ndarray:
+    """(N, 2) the target formation in metres, plan frame (as :attr:`World.target_shape_m`)."""
+    target, height = _target_image(sc, _lens(camera_specs(sc)[0]))
+    return np.column_stack([target[:, 0], -target[:, 1]]) * height
+
+
+def closest_pair(xy: np.ndarray) -> tuple[float, int, int]:
+    """``(distance, i, j)`` of the two closest points of ``xy`` (N >= 2, 2), ``i < j``."""
+    n = xy.shape[0]
+    if n <= 256:
+        d = np.hypot(xy[:, None, 0] - xy[None, :, 0], xy[:, None, 1] - xy[None, :, 1])
+        d[np.tril_indices(n)] = np.inf
+        i, j = np.unravel_index(int(np.argmin(d)), d.shape)
+        return float(d[i, j]), int(i), int(j)
+    from scipy.spatial import cKDTree  # here: services load scenarios, most never need it
+
+    dd, jj = cKDTree(xy).query(xy, k=2)
+    i = int(np.argmin(dd[:, 1]))
+    j = int(jj[i, 1])
+    return float(dd[i, 1]), min(i, j), max(i, j)
 
 
 @dataclass(frozen=True)
@@ -503,9 +617,7 @@ class CameraRig:
 
     @classmethod
     def from_spec(cls, cam: CameraRigSpec, duration_s: float) -> "CameraRig":
-        intr = Intrinsics(cam.width_px, cam.height_px, cam.fx, cam.fy,
-                          cam.width_px / 2 if cam.cx is None else cam.cx,
-                          cam.height_px / 2 if cam.cy is None else cam.cy)
+        intr = _lens(cam)
         tr = cam.trajectory
         traj = Trajectory(kind=tr.kind, center=tuple(tr.center), radius_m=tr.radius_m, radius_end_m=tr.radius_end_m,
                           duration_s=duration_s, speed_mps=tr.speed_mps, phase_deg=tr.phase_deg,
@@ -564,15 +676,7 @@ class World:
             pose[:, 2] = np.radians(pose[:, 2])
         else:
             pose = _placed(sc.robots.random, sc.seed if seed is None else seed)
-        t = sc.target
-        if t.world_points is not None:
-            tc = t.camera
-            tpose = CameraPose(tc.x, tc.y, np.radians(tc.yaw_deg), tc.height_m)
-            target = project(np.array(t.world_points, dtype=float), tpose)
-            height = tc.height_m
-        else:
-            target = intr.to_calibrated(np.array(t.image_points_px, dtype=float))
-            height = float(t.height_m)
+        target, height = _target_image(sc, intr)
         shape = np.column_stack([target[:, 0], -target[:, 1]]) * height  # plan frame, metres
         nz = sc.noise
         noise = DetectionNoise(nz.pixel_std, nz.heading_std_deg, nz.dropout, nz.outlier, nz.swap, nz.margin_px,

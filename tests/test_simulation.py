@@ -108,3 +108,19 @@ def test_robots_crossing_with_half_a_second_of_latency_keep_the_safety_radius():
     res = simulate(sc, record_pairwise=False)
     assert res.min_distance_m >= sc.avoidance.safety_radius_m
     assert res.converged_s is not None
+
+
+@pytest.mark.parametrize("pitch", [0.85, 0.9])
+def test_robots_placed_in_a_formation_closer_than_the_barrier_radius_stay_in_it(pitch):
+    """An unseen case: 20 robots standing in their target, columns 0.889 m apart at s = 0.75.
+    The filter kept look-ahead points s + 2 l + margin = 0.94 m apart, so it drove them out of
+    the formation (3 m in the last 10 s, never converged); left unset, l and margin are now
+    fitted to the target's closest goals."""
+    from skyherd.sim.scenario import parse
+
+    poses = [[x, i * pitch, 90.0] for x in (-3.0, 3.0) for i in range(5)]
+    text = (f'name = "cols"\nduration_s = 12.0\n[camera]\nheight_m = 20.0\n[robots]\nposes = {poses}\n'
+            f'footprint_radius_m = 0.3\n[target]\nworld_points = {[p[:2] for p in poses]}\n'
+            f'camera = {{ x = 0.0, y = 0.0, height_m = 20.0 }}\n[avoidance]\nsafety_radius_m = 0.75\n')
+    res = simulate(parse(text.encode(), "cols.toml"))
+    assert res.converged_s == 0.0 and res.settled_path_m < 1e-6 and res.min_distance_m == pytest.approx(pitch)

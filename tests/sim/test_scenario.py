@@ -85,7 +85,7 @@ def test_missing_scenario_lists_builtins(tmp_path):
 
 @pytest.mark.parametrize("table, line, key, words", [
     ("[robots]", "wheel_base_m = 0.1", "robots.wheel_base_m", "needs both"),
-    ("[robots]", "preset = \"turtle\"", "robots.preset", "Invalid enum"),
+    ("[robots]", "preset = \"turtle\"", "robots.preset", "expected one of: 'gritsbot'"),
     ("[target]", "assignment = \"greedy\"", "target.assignment", "Invalid enum"),
 ])
 def test_errors_in_the_required_tables(table, line, key, words):
@@ -93,6 +93,46 @@ def test_errors_in_the_required_tables(table, line, key, words):
     with pytest.raises(ScenarioError) as err:
         parse(text.encode(), "my.toml")
     assert key in str(err.value) and words in str(err.value)
+
+
+def _two_columns(pitch: float, extra: str = "", target_pitch: float | None = None) -> bytes:
+    """Six robots in two columns ``pitch`` apart at paper scale (s = 0.75), the target the same
+    columns at ``target_pitch`` (default: exactly where they start)."""
+    tp = pitch if target_pitch is None else target_pitch
+    poses = [[x, i * pitch, 90.0] for x in (-3.0, 3.0) for i in range(3)]
+    goals = [[x, i * tp] for x in (-3.0, 3.0) for i in range(3)]
+    return (f'name = "cols"\nduration_s = 12.0\n[camera]\nheight_m = 20.0\n[robots]\nposes = {poses}\n'
+            f'footprint_radius_m = 0.3\n[target]\nworld_points = {goals}\n'
+            f'camera = {{ x = 0.0, y = 0.0, height_m = 20.0 }}\n[avoidance]\nsafety_radius_m = 0.75\n{extra}').encode()
+
+
+@pytest.mark.parametrize("text, key, words", [
+    (_two_columns(1.0, "", 0.5), "target.world_points", "robots 0 and 1 are 0.5 m apart in the target, closer than "
+                                                         "avoidance.safety_radius_m (0.75)"),
+    (_two_columns(0.7, "", 1.0), "robots", "robots 0 and 1 start 0.7 m apart, closer than avoidance.safety_radius_m"),
+    (_two_columns(1.0).replace(b"footprint_radius_m = 0.3", b"footprint_radius_m = 0.4"), "avoidance.safety_radius_m",
+     "twice robots.footprint_radius_m"),
+    (_two_columns(0.85, "lookahead_m = 0.1\nmargin_m = 0.05\n"), "target.world_points",
+     "closer than the barrier filter keeps their look-ahead points"),
+])
+def test_geometry_no_controller_can_satisfy_is_a_load_error(text, key, words):
+    """Found by trying unseen scenarios: each of these loaded, then never converged (or began
+    in breach, or collided while 'converged')."""
+    with pytest.raises(ScenarioError) as err:
+        parse(text, "my.toml")
+    assert f"key `{key}`" in str(err.value) and words in str(err.value), str(err.value)
+
+
+def test_the_barrier_radius_is_fitted_to_a_target_closer_than_it():
+    """Goals 0.85 m apart, s = 0.75: the derived look-ahead (0.075) and margin (0.0375) would
+    keep look-ahead points 0.94 m apart; left unset, they shrink to fit 98 % of the closest goals."""
+    a = parse(_two_columns(0.85), "t.toml").avoidance
+    assert a.safety_radius_m + 2 * a.lookahead_m + a.margin_m == pytest.approx(0.98 * 0.85)
+    assert 0 < a.margin_m <= 0.0375 + 1e-12 and 0 < a.lookahead_m < 0.075
+    a = parse(_two_columns(1.2), "t.toml").avoidance  # room enough: the usual derivation
+    assert (a.lookahead_m, a.margin_m) == (pytest.approx(0.075), pytest.approx(0.0375))
+    a = parse(_two_columns(0.85, "margin_m = 0.02\n"), "t.toml").avoidance  # a set margin is kept
+    assert a.margin_m == 0.02 and 0.75 + 2 * a.lookahead_m + 0.02 == pytest.approx(0.98 * 0.85)
 
 
 def test_gritsbot_preset_gives_the_wheel_model_and_its_limits():
