@@ -378,13 +378,30 @@ class FormationController:
         A, t, _ = A
         Ad, td, s = desired_similarity_c(A, t, z_mean if idx is None else complex(z.sum()) / m)
         goals_all = goal_points_c(Ad, td, target)  # NaN for robots absent from the target
-        if self._spread > 1.0:  # the placement, scaled about the target's centroid (see _spread_plan)
-            goals_all = goals_all + (self._spread - 1.0) * (target - self._target_mean) * Ad.conjugate()
         self._view = view if self.params.goals_in_view else None
-        self.fits_view = True
+        box = None
         if self._view is not None:
             k = self.params.view_margin * min(view[1] - view[0], view[3] - view[2])
             box = (view[0] + k, view[1] - k, view[2] + k, view[3] - k)
+        spread = self._spread
+        if spread > 1.0 and box is not None:
+            # Spread no wider than the view holds at this turn of the placement: a spread star or
+            # grid larger than the image had its goals centred, off the robots, turning with the
+            # image, and the crowd chased them to the borders for good. Kept lowered, so the
+            # spread never grows back and the contraction starts from what is used.
+            # The bound is where the filter's walls stand (half the goals' margin in): goals past
+            # them cannot be reached; short of that, goals_in_view's centring copes (crowd50_grid
+            # exceeds the goals' box while spread, and converges faster for it).
+            d = (target - self._target_mean) * Ad.conjugate()  # each goal from the centroid
+            d = d[np.isfinite(d)]
+            wall_w, wall_h = view[1] - view[0] - k, view[3] - view[2] - k
+            wide = max(float(np.ptp(d.real)) / wall_w, float(np.ptp(d.imag)) / wall_h)
+            if wide > 0 and spread * wide > 1.0:
+                spread = self._spread = max(1.0, 1.0 / wide)
+        if spread > 1.0:  # the placement, scaled about the target's centroid (see _spread_plan)
+            goals_all = goals_all + (spread - 1.0) * (target - self._target_mean) * Ad.conjugate()
+        self.fits_view = True
+        if box is not None:
             shift = shift_into_box(goals_all, box)
             if shift:
                 td -= shift * Ad  # goals = (w - t_d) conj(A_d): H^d still maps these goals

@@ -295,5 +295,35 @@ def test_a_dense_target_with_goals_inside_it_is_approached_spread_then_contracte
     assert_allclose(np.abs(res.goals_c - res.goals_c.mean()), np.abs(as_c(g / 5.0) - as_c(g / 5.0).mean()), atol=1e-9)
 
 
+def test_a_spread_target_is_spread_no_wider_than_the_view():
+    """An unseen case: 60 robots bound for a 12 x 5 grid at 1.6 safety radii under a camera at
+    5 m. Spread to 2.1 D the grid was wider than the image, so its goals were centred, off the
+    robots, turning with the image, and the crowd chased them to the border for good. The
+    spread is now capped where the placed shape fits the view."""
+    from skyherd.services.core.safety import SafetyParams
+
+    safety = SafetyParams(safety_m=0.15, lookahead_m=0.015, margin_m=0.0075)
+    g = np.stack(np.meshgrid(np.arange(12), np.arange(5)), -1).reshape(-1, 2) * 0.24
+    g = g - g.mean(axis=0)
+    ctl = FormationController(g / 5.0, 5.0, ControllerParams(safety=safety, view_margin=0.03))
+    assert ctl._spread > 1.5  # what the pitch alone asks for
+    view = (-0.64, 0.64, -0.4, 0.4)  # 6.4 x 4 m at 5 m
+    k = 0.03 * 0.8  # the margin: 3 % of the short side
+    bw, bh = 1.28 - k, 0.8 - k  # where the filter's walls stand: half the margin in
+    capped = 0
+    for turn in (0.0, 0.7, 1.6):
+        z = as_c(g / 5.0) * np.exp(1j * turn)  # the robots on the true shape, turned
+        ctl = FormationController(g / 5.0, 5.0, ControllerParams(safety=safety, view_margin=0.03))
+        full = ctl._spread
+        res = ctl.tick(np.column_stack([z.real, z.imag]), 5.0, np.zeros(60), view=view)
+        x0, y0 = np.ptp(z.real), np.ptp(z.imag)  # the true shape's extent at this turn
+        want = min(full, 1.0 / max(x0 / bw, y0 / bh))  # as spread as the view allows
+        capped += want < full
+        assert np.ptp(res.goals_c.real) == pytest.approx(want * x0) and np.ptp(res.goals_c.imag) == pytest.approx(want * y0)
+        assert np.ptp(res.goals_c.real) <= bw + 1e-9 and np.ptp(res.goals_c.imag) <= bh + 1e-9
+        assert res.goals_c.real.min() >= view[0] + k / 2 - 1e-9 and res.goals_c.imag.max() <= view[3] - k / 2 + 1e-9
+    assert capped == 2  # turned, it did not fit spread
+
+
 def as_c(p):
     return p[:, 0] + 1j * p[:, 1]
