@@ -218,6 +218,14 @@ def symmetric_lists(idx, valid):
                 missing[i, c] = True
                 extra[j] += 1
                 width = max(width, k + extra[j])
+    return _appended(idx, valid, missing, width)
+
+
+@_njit
+def _appended(idx, valid, missing, width):
+    """The lists (N, k) widened to ``width``, with ``i`` appended to row ``j`` wherever ``i``
+    lists ``j`` and ``missing`` says ``j`` does not list ``i``."""
+    n, k = idx.shape
     out = np.zeros((n, width), dtype=np.int64)
     ok = np.zeros((n, width), dtype=np.bool_)
     fill = np.empty(n, dtype=np.int64)
@@ -282,9 +290,25 @@ def _grid(x, y, c):
 
 
 @_njit
+def _keep_nearest(bd, bj, cnt, k, d2, j):
+    """Insert ``(d2, j)`` into the ``cnt`` best so far (``bd``, ``bj``: sorted by distance, then
+    index; at most ``k``) if it is among the ``k`` smallest in that order; the new count. The
+    order is total, so the lists do not depend on the order the points are visited in."""
+    if cnt == k and (d2 > bd[k - 1] or (d2 == bd[k - 1] and j > bj[k - 1])):
+        return cnt
+    t = cnt if cnt < k else k - 1
+    while t > 0 and (bd[t - 1] > d2 or (bd[t - 1] == d2 and bj[t - 1] > j)):
+        bd[t], bj[t] = bd[t - 1], bj[t - 1]
+        t -= 1
+    bd[t], bj[t] = d2, j
+    return cnt + 1 if cnt < k else cnt
+
+
+@_njit
 def knn_within(x, y, k, reach):
-    """The ``k`` nearest other points strictly within ``reach`` of each point, nearest first:
-    ``(idx (N, k), valid (N, k))``; the lists :func:`.safety.nearest_neighbours` gives."""
+    """The ``k`` nearest other points strictly within ``reach`` of each point, nearest first
+    (equal distances: lower index first): ``(idx (N, k), valid (N, k))``; the lists
+    :func:`.safety.nearest_neighbours` gives."""
     n = x.shape[0]
     idx = np.zeros((n, k), dtype=np.int64)
     valid = np.zeros((n, k), dtype=np.bool_)
@@ -307,16 +331,8 @@ def knn_within(x, y, k, reach):
                     continue
                 ex, ey = x[i] - x[j], y[i] - y[j]
                 d2 = ex * ex + ey * ey
-                if d2 >= r2 or (cnt == k and d2 >= bd[k - 1]):
-                    continue
-                # insert (d2, j) into the sorted list of the best k so far
-                t = cnt if cnt < k else k - 1
-                while t > 0 and (bd[t - 1] > d2 or (bd[t - 1] == d2 and bj[t - 1] > j)):
-                    bd[t], bj[t] = bd[t - 1], bj[t - 1]
-                    t -= 1
-                bd[t], bj[t] = d2, j
-                if cnt < k:
-                    cnt += 1
+                if d2 < r2:
+                    cnt = _keep_nearest(bd, bj, cnt, k, d2, j)
         for t in range(cnt):
             idx[i, t], valid[i, t] = bj[t], True
     return idx, valid
@@ -461,17 +477,8 @@ def symmetric_knn_in_lists(x, y, k, reach, start, cand):
             j = cand[s]
             ex, ey = x[i] - x[j], y[i] - y[j]
             d2 = ex * ex + ey * ey
-            if not d2 < r2:  # beyond reach, or not finite
-                continue
-            if c == k and (d2 > bd[k - 1] or (d2 == bd[k - 1] and j > bj[k - 1])):
-                continue
-            t = c if c < k else k - 1
-            while t > 0 and (bd[t - 1] > d2 or (bd[t - 1] == d2 and bj[t - 1] > j)):
-                bd[t], bj[t] = bd[t - 1], bj[t - 1]
-                t -= 1
-            bd[t], bj[t] = d2, j
-            if c < k:
-                c += 1
+            if d2 < r2:  # within reach (and finite)
+                c = _keep_nearest(bd, bj, c, k, d2, j)
         cnt[i] = c
     # i lists j; does j list i? (d_ij is the same number either way round)
     extra = np.zeros(n, dtype=np.int64)
@@ -485,20 +492,10 @@ def symmetric_knn_in_lists(x, y, k, reach, start, cand):
                 missing[i, t] = True
                 extra[j] += 1
                 width = max(width, k + extra[j])
-    out = np.zeros((n, width), dtype=np.int64)
-    ok = np.zeros((n, width), dtype=np.bool_)
-    fill = np.empty(n, dtype=np.int64)
+    valid = np.zeros((n, max(k, 0)), dtype=np.bool_)
     for i in range(n):
-        fill[i] = k
-        for t in range(cnt[i]):
-            out[i, t], ok[i, t] = idx[i, t], True
-    for i in range(n):  # by row, then column: the order safety.symmetric appends in
-        for t in range(cnt[i]):
-            if missing[i, t]:
-                j = idx[i, t]
-                out[j, fill[j]], ok[j, fill[j]] = i, True
-                fill[j] += 1
-    return out, ok
+        valid[i, :cnt[i]] = True
+    return _appended(idx, valid, missing, width)
 
 
 class NeighbourCache:

@@ -93,6 +93,14 @@ def test_neighbour_lists_kept_across_ticks_are_the_fresh_ones(rng):
         assert got[0].shape == want[0].shape
         assert (got[1] == want[1]).all() and (np.where(got[1], got[0], -1) == np.where(want[1], want[0], -1)).all()
     assert cache.listings < ticks / 3  # the point of the cache
+    # Robots standing on an exact grid: every list ends in a tie of equal distances, which both
+    # searches break by index whatever order they visit the points in.
+    g = np.stack(np.meshgrid(np.arange(12.0), np.arange(10.0)), -1).reshape(-1, 2)
+    x, y = g[:, 0].copy(), g[:, 1].copy()
+    for k in (3, 5, 6):
+        got = barrier_kernel.NeighbourCache().lists(x, y, k, 2.5)
+        want = barrier_kernel.symmetric_lists(*barrier_kernel.knn_within(x, y, k, 2.5))
+        assert (np.where(got[1], got[0], -1) == np.where(want[1], want[0], -1)).all()
 
 
 def test_coincident_robots_in_a_large_fleet_get_finite_commands(monkeypatch):
