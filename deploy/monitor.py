@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from skyherd.protocol.keys import Keys, camera_of
+from skyherd.protocol.keys import Keys, camera_of, status_service_of
 from skyherd.protocol.messages import CommandAck, DronePose, RobotStates, ServiceHealth
 from skyherd.sim.kinematics import pairwise_min_distance
 
@@ -85,7 +85,10 @@ class Monitor:
             self.obs.compute_ms.append(msg.header.compute_ns * 1e-6)
             self.obs.ack_seqs.append(msg.header.seq)
 
-    def _on_health(self, msg: ServiceHealth, _key: str) -> None:
+    def _on_health(self, msg: ServiceHealth, key: str) -> None:
+        if status_service_of(key) != msg.service:
+            self.rt.reject(key, f"a health report for {msg.service!r} on another service's key", "forged_health")
+            return
         with self._lock:
             self.obs.health[msg.service] = msg
 

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
-from skyherd.protocol.keys import service_role
+from skyherd.protocol.keys import service_role, status_service_of
 from skyherd.deploy.launcher import ZENOH_LESS, camera_plan, service_command, stack_services
 
 DEFAULT_RUN_DIR = ".skyherd"
@@ -364,9 +364,10 @@ def _zenoh_health(endpoint: str, fleet: str, listen_s: float, conf=None):
     def on_health(sample) -> None:
         try:
             msg = codec.decode(sample.payload.to_bytes())
-            health[msg.service] = msg
         except Exception:
-            pass
+            return
+        if status_service_of(str(sample.key_expr)) == msg.service:  # else forged: see status_service_of
+            health[msg.service] = msg
 
     try:
         session = zenoh.open(conf if conf is not None else client_config(endpoint))

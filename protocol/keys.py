@@ -141,6 +141,15 @@ class Keys:
         return f"{self.base}/status/*"
 
 
+def status_service_of(key: str) -> str | None:
+    """The service a ``.../status/<service>`` key speaks for (None: not a status key). A health
+    report counts only for the service its key names: under the ACL a service may publish its
+    own status key alone, so a report naming another service is forged (an attack kept a frozen
+    controller from being restarted with one)."""
+    head, _, name = key.rpartition("/")
+    return name if head.endswith("/status") and name else None
+
+
 def camera_of(key: str) -> str | None:
     """The camera name in a ``.../camera/<name>/detections`` (or ``/image``) or
     ``.../drone/<name>/pose`` key, None for a single camera's key or another key."""
@@ -162,7 +171,7 @@ PER_CAMERA: tuple[str, ...] = ("camera", "drone", "vehicle")  # one each per fly
 
 def estop_of(key: str) -> tuple[str, bool] | None:
     """``(source, engage)`` of a ``.../bridge/estop/<source>/<engage|release>`` key, None if not one."""
-    m = re.search(r"/bridge/estop/([A-Za-z0-9_\-]+)/(engage|release)$", key)
+    m = re.search(r"/bridge/estop/([A-Za-z0-9_\-]{1,64})/(engage|release)$", key)  # names as long as a payload's
     return (m.group(1), m.group(2) == "engage") if m else None
 
 

@@ -78,6 +78,7 @@ def write_latch(path: str, holding: set[str]) -> None:
 
 
 ESTOP_DETAIL = "e-stop engaged ("
+MAX_ESTOP_SOURCES = 32  # names of up to 64 characters: the list stays well inside a health detail
 
 
 def estop_detail(holding: set[str]) -> str:
@@ -192,6 +193,12 @@ class BridgeService:
             self.rt.reject(key, f"e-stop payload (engaged={msg.engaged}, source={msg.source!r}) contradicts its key")
             return
         with self._lock:
+            if msg.engaged and source not in self.estops and len(self.estops) >= MAX_ESTOP_SOURCES:
+                # Robots are held already; a 33rd name would only grow the latch and push the
+                # holders out of the health detail, where `skyherd estop` looks for its own.
+                self.rt.reject(key, f"e-stop already held by {MAX_ESTOP_SOURCES} sources, the most there may be",
+                               "estop_sources_full")
+                return
             changed = (source in self.estops) != msg.engaged
             if msg.engaged:
                 self.estops.add(source)

@@ -17,6 +17,7 @@ from the drone's pose (``--pose-from-drone``), else from ``--height-m``.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import threading
 import time
@@ -32,6 +33,8 @@ from skyherd.sim.scenario import World, camera_specs, load
 from .telemetry import Telemetry, log_camera_model, log_detections, log_image
 from .runtime import Runtime, add_camera_arg, add_common_args, log, one_camera, serve, setup_logging, zenoh_config
 from .simulation import frame_motion
+
+MIN_HEIGHT_M, MAX_HEIGHT_M = 1e-3, 1e5  # the heights a Detections message may carry
 
 
 class FrameSource(Protocol):
@@ -371,15 +374,31 @@ class CameraService:
         if isinstance(source, ProjectionSource):
             rt.subscribe(rt.keys.truth, RobotStates, source.on_truth)
             if source.pose_from_drone:
-                rt.subscribe(rt.keys.drone_pose, DronePose, source.on_drone_pose)
+                rt.subscribe(rt.keys.drone_pose, DronePose, self._checked(source.on_drone_pose))
             else:  # the camera flies the trajectory itself and says where it is
                 self._pose = rt.publisher(rt.keys.drone_pose, DronePose)
         else:
             heights = getattr(source, "heights", None)
             if heights is not None:
-                rt.subscribe(rt.keys.drone_pose, DronePose, heights.on_drone_pose)
+                rt.subscribe(rt.keys.drone_pose, DronePose, self._checked(heights.on_drone_pose))
             if isinstance(source, ZenohImageSource):
                 rt.subscribe(source.key, Image, source.on_image)
+
+    def _checked(self, on_pose):
+        """``on_pose`` for drone poses a camera can be posed at: one with a value not finite, or
+        on mission at a height outside (0.001, 1e5) m, is dropped and counted (``bad_pose``). A
+        forged height of 0 divided by zero in every frame; -20 m, NaN or 1e300 made detections
+        every controller refused, while the camera said nothing was wrong."""
+        def on_checked(msg: DronePose, key: str) -> None:
+            values = (msg.frame_time_s, msg.x, msg.y, msg.yaw, msg.height_m, *(msg.setpoint or ()))
+            if not all(map(math.isfinite, values)):
+                self.rt.reject(key, "a drone pose with a value that is not finite", "bad_pose")
+            elif msg.phase == "mission" and not MIN_HEIGHT_M <= msg.height_m <= MAX_HEIGHT_M:
+                self.rt.reject(key, f"a drone pose on mission at {msg.height_m:g} m (a camera flies "
+                                    f"{MIN_HEIGHT_M:g} to {MAX_HEIGHT_M:g} m up)", "bad_pose")
+            else:
+                on_pose(msg, key)
+        return on_checked
 
     def _camera_model(self):
         """The intrinsics overlays are drawn with: the detector's, or the simulated camera's."""

@@ -19,7 +19,7 @@ import threading
 import time
 from pathlib import Path
 
-from skyherd.protocol.keys import Keys, service_role
+from skyherd.protocol.keys import Keys, service_role, status_service_of
 from skyherd.protocol.messages import ServiceHealth
 
 from .runtime import Runtime, add_common_args, log, serve, setup_logging, zenoh_config
@@ -35,7 +35,9 @@ class HealthWatch:
         self.heard: dict[str, float] = {}  # service -> monotonic time of its last report
         self._lock = threading.Lock()
 
-    def on_health(self, msg: ServiceHealth, _key: str = "") -> None:
+    def on_health(self, msg: ServiceHealth, key: str = "") -> None:
+        if key and status_service_of(key) != msg.service:
+            return  # a report for another service than its key names: forged, not a sign of life
         with self._lock:
             self.heard[msg.service] = time.monotonic()
 

@@ -165,11 +165,16 @@ class _Rejects:
         self._last: dict[str, float] = {}
         self._suppressed: Counter = Counter()
         self._lock = threading.Lock()
+        self.total = 0  # every payload dropped so far, of any kind
+        self.latest = ""  # the last one's reason and key, for the health report
 
-    def __call__(self, key: str, reason: str) -> None:
+    def __call__(self, key: str, reason: str, bad: bool = True) -> None:
         now = time.monotonic()
         kind = _NUMBERED.sub("/*", key)
         with self._lock:
+            if bad:  # malformed or invalid, not a condition of the scene (see BAD_INPUT)
+                self.total += 1
+                self.latest = f"{reason[:160]} (on {key[:80]})"
             last = self._last.pop(kind, None)
             self._last[kind] = now  # re-inserted: the dict stays ordered by last use
             if len(self._last) > self.MAX_KINDS:
@@ -248,6 +253,12 @@ def write_atomically(path: str, data: bytes) -> None:
 
 
 ERRORS_WINDOW_S: float = 30.0  # handler errors this recent make health "degraded"
+REJECTS_WINDOW_S: float = 5.0  # dropped payloads this recent are named in the health detail...
+REJECTS_FLOOD: int = 50  # ...and this many in that window make it "degraded" (a flood, a broken peer)
+# The reject counters that mean malformed or invalid input (what a flood or a broken peer sends),
+# as against conditions of the scene or the start-up: a marker not in the fleet, a robot not in
+# the target, a frame out of order, a batch gone stale while a controller restarted.
+BAD_INPUT = frozenset({"rejected", "invalid", "bad_pose", "bad_stamp", "forged_health", "estop_sources_full"})
 ROUTER_WAIT_S: float = 60.0  # a service started before its router waits this long for it
 
 
@@ -299,6 +310,7 @@ class Runtime:
         self.degraded = False
         self._rates: dict[str, _Rate] = {}
         self._rejects = _Rejects(name)
+        self._reject_hist: deque = deque([(time.monotonic(), 0)])  # (time, total dropped) at each report
         self._subscribers: list = []
         self.subscribed: list[str] = []  # key expressions, in declaration order
         self._local = threading.local()
@@ -375,7 +387,7 @@ class Runtime:
     def reject(self, key: str, reason: str, counter: str = "rejected") -> None:
         """Count and log (once per burst) a message that decoded but cannot be used."""
         self.counters[counter] += 1
-        self._rejects(key, reason)
+        self._rejects(key, reason, counter in BAD_INPUT)
 
     def health(self) -> ServiceHealth:
         """The report. Handler errors in the last ERRORS_WINDOW_S make it ``degraded`` whatever
@@ -391,10 +403,21 @@ class Runtime:
         if recent:
             note = f"handler errors ({errors} so far, the last {now - self._errors_at:.0f} s ago; see the log)"
             detail = f"{detail}; {note}" if detail else note
+        # Bad input dropped lately (BAD_INPUT): said, and a flood of it is "degraded" -- garbage
+        # at 275k/s, or NaN commands zeroing every robot, once left every service "ok" (an attack).
+        hist = self._reject_hist
+        hist.append((now, self._rejects.total))
+        while len(hist) > 2 and hist[1][0] <= now - REJECTS_WINDOW_S:
+            hist.popleft()
+        dropped = self._rejects.total - hist[0][1]
+        if dropped:
+            note = f"dropped {dropped} input(s) in the last {REJECTS_WINDOW_S:.0f} s, the last: {self._rejects.latest}"
+            detail = f"{detail}; {note}" if detail else note
+        flood = dropped >= REJECTS_FLOOD
         return ServiceHealth(
             service=self.name, pid=os.getpid(), stamp_ns=time.time_ns(),
             uptime_s=round(now - self._started, 3),
-            state="degraded" if self.degraded or recent else "ok", detail=detail[:4096],
+            state="degraded" if self.degraded or recent or flood else "ok", detail=detail[:4096],
             rates={k: round(r.per_s(), 2) for k, r in list(self._rates.items())},
             counters=counters)
 
@@ -447,12 +470,19 @@ class RepeatFilter(logging.Filter):
     counted, and the next one let through says how many were dropped since. A service whose
     link is down must not write 400 MB of the same line (issue 13: a lost TCP autopilot did).
 
-    Lines are the same when their logger, level and text with its arguments filled in are;
-    distinct lines are remembered up to ``keep`` (the oldest forgotten first)."""
+    Lines are the same when their logger, level and text with its arguments filled in are,
+    numbers aside: "error capturing frame 812" and "... frame 813" are one line (a camera with
+    a bad pose logged the same traceback five times a second, each with its frame number).
+    Distinct lines are remembered up to ``keep`` (the oldest forgotten first). A line longer
+    than ``max_chars`` is cut there, saying how much was left out (a forged message with 100000
+    unknown ids made one line of 689 KB)."""
 
-    def __init__(self, every_s: float = 1.0, keep: int = 1024, clock: Callable[[], float] = time.monotonic):
+    _NUMBER = re.compile(r"\d+(\.\d+)?")
+
+    def __init__(self, every_s: float = 1.0, keep: int = 1024, clock: Callable[[], float] = time.monotonic,
+                 max_chars: int = 2000):
         super().__init__()
-        self.every_s, self.keep, self.clock = every_s, keep, clock
+        self.every_s, self.keep, self.clock, self.max_chars = every_s, keep, clock, max_chars
         self._seen: dict[tuple, list] = {}  # line -> [last let through, dropped since]
         self._lock = threading.Lock()
 
@@ -461,7 +491,10 @@ class RepeatFilter(logging.Filter):
             text = record.getMessage()
         except Exception:  # a malformed call: let logging report it as it does
             return True
-        key = (record.name, record.levelno, text)
+        if len(text) > self.max_chars:
+            text = f"{text[:self.max_chars]} ... ({len(text) - self.max_chars} more characters)"
+            record.msg, record.args = text, None
+        key = (record.name, record.levelno, self._NUMBER.sub("#", text))
         now = self.clock()
         with self._lock:
             seen = self._seen.get(key)

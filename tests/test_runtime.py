@@ -155,6 +155,69 @@ def test_a_line_repeated_in_a_tight_loop_is_logged_once_a_second_with_a_count():
         logger.removeHandler(handler)
 
 
+def test_dropped_input_is_named_in_health_and_a_flood_of_it_is_degraded():
+    """An attack on a live stack: garbage at 275k messages a second starved the control loop, and
+    NaN commands zeroed every robot, while every service's health said "ok"."""
+    import time
+
+    from skyherd.protocol.keys import Keys
+    from skyherd.protocol.messages import EStop
+    from skyherd.deploy.launcher import free_port, router_config
+    from skyherd.services.runtime import REJECTS_FLOOD, Runtime
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with Runtime("svc", Keys("f"), router_config(endpoint), connect_wait_s=0.0) as rt:
+        rt.subscribe(rt.keys.estop("t"), EStop, lambda msg, key: None)
+        time.sleep(0.3)
+        assert rt.health().state == "ok"
+
+        def garbage(count: int) -> None:
+            before = rt.counters["rejected"]
+            for _ in range(count):
+                rt.session.put(rt.keys.estop("t"), b"\x00garbage")
+            deadline = time.monotonic() + 5
+            while rt.counters["rejected"] < before + count and time.monotonic() < deadline:
+                time.sleep(0.02)
+
+        garbage(3)  # a few: said, not degraded
+        h = rt.health()
+        assert h.state == "ok" and "dropped 3 input(s) in the last 5 s" in h.detail and "not a valid EStop" in h.detail
+        garbage(REJECTS_FLOOD)
+        h = rt.health()
+        assert h.state == "degraded" and f"dropped {REJECTS_FLOOD + 3} input(s)" in h.detail
+
+
+def test_lines_differing_only_in_numbers_are_repeats_and_a_huge_line_is_cut():
+    """Found by an attack on a live stack: the camera logged one traceback five times a second,
+    each line with its own frame number; the controller logged 100000 unknown ids in one line."""
+    import logging
+
+    from skyherd.services.runtime import RepeatFilter
+
+    now = [0.0]
+    lines: list[str] = []
+
+    class Keep(logging.Handler):
+        def emit(self, record):
+            lines.append(record.getMessage())
+
+    logger = logging.getLogger("skyherd.test.numbers")
+    logger.propagate = False
+    handler = Keep()
+    handler.addFilter(RepeatFilter(clock=lambda: now[0], max_chars=100))
+    logger.addHandler(handler)
+    try:
+        for frame in range(50):  # 50 frames in one second, each failing
+            logger.error("error capturing frame %d", frame)
+            now[0] += 0.02
+        logger.error("error capturing frame %d", 50)
+        logger.warning("unknown robot id(s) %s", list(range(100000)))
+        assert lines[:2] == ["error capturing frame 0", "error capturing frame 50 (repeated 49 more times)"]
+        assert len(lines) == 3 and len(lines[2]) < 200 and lines[2].endswith("more characters)")
+    finally:
+        logger.removeHandler(handler)
+
+
 def test_ctrl_c_while_a_service_waits_for_its_router_is_a_clean_exit():
     """Ctrl-C on a service still waiting for its router was not heard until the wait (60 s) was
     over, and then it failed with a traceback: the wait now ends at once, exit status 0."""

@@ -356,6 +356,55 @@ def test_health_watch_picks_the_silent_service_only():
     assert hw.frozen(procs, now) == []
 
 
+def test_estop_sources_are_bounded_in_name_and_number_and_the_operator_still_sees_its_own(tmp_path):
+    """An attack: 80 sources of 64 characters and one of 3000 engaged the stop; the health
+    detail was cut before "operator", so `skyherd estop` said the bridge never confirmed, and
+    after a restart the bridge could not read its own latch."""
+    from skyherd.protocol.keys import Keys
+    from skyherd.protocol.messages import EStop
+    from skyherd.deploy.launcher import free_port, router_config
+    from skyherd.services.bridge import MAX_ESTOP_SOURCES, BridgeService, estop_holders, read_latch
+    from skyherd.services.runtime import Runtime
+
+    latch = str(tmp_path / "estop.json")
+    with Runtime("bridge", Keys("es"), router_config(f"tcp/127.0.0.1:{free_port()}"), connect_wait_s=0.0) as rt:
+        bridge = BridgeService(rt, [0, 1], 1.0, 3.0, latch=latch)
+        keys = rt.keys
+
+        def engage(source: str) -> None:
+            bridge.on_estop(EStop(engaged=True, source=""), f"{keys.base}/bridge/estop/{source}/engage")
+
+        engage("x" * 3000)  # longer than any name: not an e-stop key at all
+        assert rt.counters["rejected"] == 1 and not bridge.estop_engaged
+        engage("operator")
+        names = [f"s{i:02d}" + "y" * 60 for i in range(80)]
+        for name in names:
+            engage(name)
+        assert len(bridge.estops) == MAX_ESTOP_SOURCES and rt.counters["estop_sources_full"] == 80 - 31
+        bridge.watchdog()
+        assert "operator" in estop_holders(rt.health().detail)  # what `skyherd estop` looks for
+        assert estop_holders(rt.health().detail) == bridge.estops
+        assert read_latch(latch) == bridge.estops  # a restart reads back what was held
+        bridge.on_estop(EStop(engaged=False, source=""), f"{keys.base}/bridge/estop/operator/release")
+        assert "operator" not in bridge.estops and bridge.estop_engaged
+
+
+def test_a_health_report_counts_only_for_the_service_its_key_names():
+    """An attack: a frozen controller was kept from being restarted for as long as anyone put
+    ServiceHealth(service="controller", state="ok") on status/intruder."""
+    from skyherd.protocol.keys import Keys
+    from skyherd.protocol.messages import ServiceHealth
+    from skyherd.services.health_watch import HealthWatch
+
+    keys = Keys("f")
+    hw = HealthWatch(silent_s=5.0, grace_s=15.0)
+    forged = ServiceHealth(service="controller", pid=1, stamp_ns=1, uptime_s=1.0, state="ok", detail="all fine")
+    hw.on_health(forged, keys.status("intruder"))
+    assert "controller" not in hw.heard
+    hw.on_health(forged, keys.status("controller"))
+    assert "controller" in hw.heard
+
+
 def test_a_frozen_service_is_replaced(tmp_path):
     """Issue 11: a SIGSTOPped controller was never restarted (status said alive for ~10 s, then
     NO, forever). The stack's health watcher kills it after 5 s of silence; supervisord restarts

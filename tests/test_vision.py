@@ -262,3 +262,39 @@ def test_target_from_markers_requires_a_height():
     m = Markers(np.array([0, 1]), np.zeros((2, 2)) + [[0, 0], [0.1, 0]], np.zeros(2), np.zeros((2, 4, 2)))
     with pytest.raises(TargetError, match="height"):
         target_from_markers(m, 0.0, "x")
+
+
+def test_the_camera_drops_a_drone_pose_it_cannot_be_posed_at():
+    """An attack on a live stack: a forged pose at 0 m divided by zero in every frame; at -20 m,
+    NaN or 1e300 the camera published detections every controller refused, saying nothing."""
+    import time
+
+    from skyherd.protocol.keys import Keys
+    from skyherd.protocol.messages import Codec, DronePose
+    from skyherd.deploy.launcher import free_port, router_config
+    from skyherd.services.camera import CameraService, ProjectionSource
+    from skyherd.services.runtime import Runtime
+    from skyherd.sim.scenario import World, load
+
+    world = World.from_scenario(load("fig5"))
+    source = ProjectionSource(world, pose_from_drone=True)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with Runtime("camera", Keys("pose"), router_config(endpoint), connect_wait_s=0.0) as rt:
+        CameraService(rt, source, 30.0)
+        time.sleep(0.3)
+        codec = Codec(DronePose)
+
+        def put(**kw) -> None:
+            pose = dict(stamp_ns=time.time_ns(), frame_time_s=1.0, x=0.0, y=0.0, yaw=0.0, height_m=20.0)
+            rt.session.put(rt.keys.drone_pose, codec.encode(DronePose(**{**pose, **kw})))
+
+        for bad in (dict(height_m=0.0), dict(height_m=-20.0), dict(height_m=float("nan")), dict(height_m=1e300),
+                    dict(x=float("inf")), dict(setpoint=(0.0, float("nan")))):
+            put(**bad)
+        put(height_m=0.0, phase="takeoff")  # on the ground before take-off: a pose, not a fault
+        put(x=3.0)
+        deadline = time.monotonic() + 3
+        while (source.drone is None or source.drone.x != 3.0) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert rt.counters["bad_pose"] == 6 and source.drone.x == 3.0 and source.drone.height_m == 20.0
+        assert "a drone pose" in rt.health().detail
