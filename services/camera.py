@@ -172,7 +172,8 @@ class RenderSource(ProjectionSource):
 
 
 class HeightFromDrone:
-    """The camera height: the drone's reported height when fresh, else a fixed one."""
+    """The camera height: the drone's reported height when fresh and one a camera can fly at
+    (a drone on the ground reports ~0, which no detection may carry), else a fixed one."""
 
     def __init__(self, fixed_m: float | None, max_age_s: float = 0.5):
         self.fixed_m = fixed_m
@@ -184,7 +185,8 @@ class HeightFromDrone:
 
     def height(self) -> float | None:
         d = self.drone
-        if d is not None and time.time_ns() - d.stamp_ns <= self.max_age_s * 1e9:
+        if (d is not None and time.time_ns() - d.stamp_ns <= self.max_age_s * 1e9
+                and MIN_HEIGHT_M <= d.height_m <= MAX_HEIGHT_M):
             return d.height_m
         return self.fixed_m
 

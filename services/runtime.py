@@ -311,6 +311,7 @@ class Runtime:
         self._rates: dict[str, _Rate] = {}
         self._rejects = _Rejects(name)
         self._reject_hist: deque = deque([(time.monotonic(), 0)])  # (time, total dropped) at each report
+        self._health_lock = threading.Lock()
         self._subscribers: list = []
         self.subscribed: list[str] = []  # key expressions, in declaration order
         self._local = threading.local()
@@ -405,11 +406,12 @@ class Runtime:
             detail = f"{detail}; {note}" if detail else note
         # Bad input dropped lately (BAD_INPUT): said, and a flood of it is "degraded" -- garbage
         # at 275k/s, or NaN commands zeroing every robot, once left every service "ok" (an attack).
-        hist = self._reject_hist
-        hist.append((now, self._rejects.total))
-        while len(hist) > 2 and hist[1][0] <= now - REJECTS_WINDOW_S:
-            hist.popleft()
-        dropped = self._rejects.total - hist[0][1]
+        with self._health_lock:  # the health thread and report_now() from handlers
+            hist = self._reject_hist
+            hist.append((now, self._rejects.total))
+            while len(hist) > 2 and hist[1][0] <= now - REJECTS_WINDOW_S:
+                hist.popleft()
+            dropped = self._rejects.total - hist[0][1]
         if dropped:
             note = f"dropped {dropped} input(s) in the last {REJECTS_WINDOW_S:.0f} s, the last: {self._rejects.latest}"
             detail = f"{detail}; {note}" if detail else note

@@ -303,8 +303,8 @@ def _barrier_fitted(sc: Scenario, sc_given: Scenario) -> Scenario:
     ``margin_m`` to be derived, they shrink (margin to at most half the slack) until D is 98 %
     of the closest goal distance; set ones are kept (``_check`` then says what cannot work)."""
     a, given = sc.avoidance, sc_given.avoidance
-    if a.method != "cbf" or (given.lookahead_m is not None and given.margin_m is not None):
-        return sc
+    if given.lookahead_m is not None and given.margin_m is not None:
+        return sc  # (any method: `simulate --method cbf` runs a gyroscopic file with the filter)
     try:
         d_min = closest_pair(target_shape_m(sc))[0]
     except Exception:  # an incomplete target: _check names what is wrong with it
@@ -533,12 +533,14 @@ def _check(sc: Scenario, src: str) -> None:
     if not world.intrinsics.in_view(tgt_pix).all():
         fail(key, "some target points fall outside the target image")
     # Geometry that no controller can satisfy: say so now, not after a run that never converges.
+    # (Avoidance off keeps no safety radius: then these rules do not apply.)
     s_m, fp = a.safety_radius_m, r.footprint_radius_m
-    if s_m < 2.0 * fp:
-        fail("avoidance.safety_radius_m", f"must be at least twice robots.footprint_radius_m ({fp}): robots kept "
-                                          f"{s_m} m apart, centre to centre, would still overlap")
+    if a.enabled and s_m < 2.0 * fp:
+        fail("avoidance.safety_radius_m", f"must be at least twice robots.footprint_radius_m ({fp}; 0.25 unless set "
+                                          f"or given by a preset): robots kept {s_m} m apart, centre to centre, would "
+                                          "still overlap; set a smaller robots.footprint_radius_m")
     d, i, j = closest_pair(world.target_shape_m)
-    if d < s_m:
+    if a.enabled and d < s_m:
         fail(key, f"robots {i} and {j} are {d:.3g} m apart in the target, closer than avoidance.safety_radius_m "
                   f"({s_m}): no formation keeps both at their goals")
     radius = s_m + 2.0 * a.lookahead_m + a.margin_m
@@ -546,8 +548,11 @@ def _check(sc: Scenario, src: str) -> None:
         fail(key, f"robots {i} and {j} are {d:.3g} m apart in the target, closer than the barrier filter keeps their "
                   f"look-ahead points (safety_radius_m + 2 lookahead_m + margin_m = {radius:.3g} m): lower "
                   f"avoidance.lookahead_m or margin_m (left unset, they are fitted), or spread the target")
+    if a.enabled and r.random is not None and r.random.min_separation_m < s_m:
+        fail("robots.random.min_separation_m", f"must be at least avoidance.safety_radius_m ({s_m}), got "
+                                               f"{r.random.min_separation_m}: a run could begin in breach")
     d, i, j = closest_pair(world.initial_pose[:, :2])
-    if d < s_m:
+    if a.enabled and d < s_m:
         fail("robots", f"robots {i} and {j} start {d:.3g} m apart, closer than avoidance.safety_radius_m ({s_m}): "
                        "the run would begin in breach; move them apart")
 

@@ -115,7 +115,7 @@ def test_robots_placed_in_a_formation_closer_than_the_barrier_radius_stay_in_it(
     """An unseen case: 20 robots standing in their target, columns 0.889 m apart at s = 0.75.
     The filter kept look-ahead points s + 2 l + margin = 0.94 m apart, so it drove them out of
     the formation (3 m in the last 10 s, never converged); left unset, l and margin are now
-    fitted to the target's closest goals."""
+    fitted to the target's closest goals. Here 10 robots in columns 0.85 and 0.9 m apart."""
     from skyherd.sim.scenario import parse
 
     poses = [[x, i * pitch, 90.0] for x in (-3.0, 3.0) for i in range(5)]

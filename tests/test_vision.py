@@ -298,3 +298,21 @@ def test_the_camera_drops_a_drone_pose_it_cannot_be_posed_at():
             time.sleep(0.02)
         assert rt.counters["bad_pose"] == 6 and source.drone.x == 3.0 and source.drone.height_m == 20.0
         assert "a drone pose" in rt.health().detail
+
+
+def test_a_drone_on_the_ground_gives_no_camera_height():
+    """A review: pixel sources took the drone's height in any phase, ~0 on the ground, which
+    made detections no controller decodes."""
+    import time
+
+    from skyherd.protocol.messages import DronePose
+    from skyherd.services.camera import HeightFromDrone
+
+    heights = HeightFromDrone(None)
+    for phase, h in (("configuring", 0.0), ("takeoff", -0.02), ("lost", 1e300)):
+        heights.on_drone_pose(DronePose(stamp_ns=time.time_ns(), frame_time_s=0.0, x=0.0, y=0.0, yaw=0.0,
+                                        height_m=h, phase=phase))
+        assert heights.height() is None
+    heights.on_drone_pose(DronePose(stamp_ns=time.time_ns(), frame_time_s=0.0, x=0.0, y=0.0, yaw=0.0,
+                                    height_m=12.5, phase="takeoff"))
+    assert heights.height() == 12.5

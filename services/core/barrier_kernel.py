@@ -20,6 +20,8 @@ numba (:data:`AVAILABLE` False) the numpy path serves every size.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 try:
@@ -308,7 +310,8 @@ def _keep_nearest(bd, bj, cnt, k, d2, j):
 def knn_within(x, y, k, reach):
     """The ``k`` nearest other points strictly within ``reach`` of each point, nearest first
     (equal distances: lower index first): ``(idx (N, k), valid (N, k))``; the lists
-    :func:`.safety.nearest_neighbours` gives."""
+    :func:`.safety.nearest_neighbours` gives, up to the order of equal distances (it keeps
+    the pairs' order there)."""
     n = x.shape[0]
     idx = np.zeros((n, k), dtype=np.int64)
     valid = np.zeros((n, k), dtype=np.bool_)
@@ -520,7 +523,8 @@ class NeighbourCache:
 
     def lists(self, x: np.ndarray, y: np.ndarray, k: int, reach: float) -> tuple[np.ndarray, np.ndarray]:
         moved = largest_move(x, y, self._x0, self._y0)
-        if not reach + 2.0 * moved <= self._r * (1.0 - 1e-9):  # stale (or never listed)
+        if not (math.isfinite(self._r) and reach + 2.0 * moved <= self._r * (1.0 - 1e-9)):  # stale, never listed
+            # (an infinite reach lists every time: inf <= inf would have kept lists of another size)
             self._r = reach * (1.0 + self.skin)
             self._start, self._cand = candidate_lists(x, y, self._r)
             self._x0, self._y0 = x.copy(), y.copy()

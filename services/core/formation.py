@@ -406,7 +406,7 @@ class FormationController:
             if shift:
                 td -= shift * Ad  # goals = (w - t_d) conj(A_d): H^d still maps these goals
                 goals_all = goals_all + shift
-                g = goals_all[np.isfinite(goals_all)]
+                g = goals_all[np.isfinite(goals_all)] / spread  # the target's true size (spread scales it)
                 self.fits_view = bool(np.ptp(g.real) <= box[1] - box[0] and np.ptp(g.imag) <= box[3] - box[2])
         goals = goals_all if idx is None else goals_all[idx]
 

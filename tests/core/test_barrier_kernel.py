@@ -93,6 +93,15 @@ def test_neighbour_lists_kept_across_ticks_are_the_fresh_ones(rng):
         assert got[0].shape == want[0].shape
         assert (got[1] == want[1]).all() and (np.where(got[1], got[0], -1) == np.where(want[1], want[0], -1)).all()
     assert cache.listings < ticks / 3  # the point of the cache
+    # An infinite reach (an unbounded speed limit) lists every time: inf <= inf kept old lists
+    # of another size, and the compiled search then read out of bounds.
+    inf_cache = barrier_kernel.NeighbourCache()
+    for pts in ([0.0, 1.0, np.nan], [0.0, 1.0, 2.0], [0.0, 1.0, 2.0, 3.0]):
+        x = np.array(pts)
+        y = np.zeros_like(x)
+        got = inf_cache.lists(x, y, 2, np.inf)
+        want = barrier_kernel.symmetric_lists(*barrier_kernel.knn_within(x, y, 2, np.inf))
+        assert (np.where(got[1], got[0], -1) == np.where(want[1], want[0], -1)).all()
     # Robots standing on an exact grid: every list ends in a tie of equal distances, which both
     # searches break by index whatever order they visit the points in.
     g = np.stack(np.meshgrid(np.arange(12.0), np.arange(10.0)), -1).reshape(-1, 2)

@@ -321,6 +321,7 @@ def test_a_spread_target_is_spread_no_wider_than_the_view():
         capped += want < full
         assert np.ptp(res.goals_c.real) == pytest.approx(want * x0) and np.ptp(res.goals_c.imag) == pytest.approx(want * y0)
         assert np.ptp(res.goals_c.real) <= bw + 1e-9 and np.ptp(res.goals_c.imag) <= bh + 1e-9
+        assert ctl.fits_view  # the target fits; only its spread was capped (no warning to give)
         assert res.goals_c.real.min() >= view[0] + k / 2 - 1e-9 and res.goals_c.imag.max() <= view[3] - k / 2 + 1e-9
     assert capped == 2  # turned, it did not fit spread
 

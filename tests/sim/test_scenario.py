@@ -135,6 +135,20 @@ def test_the_barrier_radius_is_fitted_to_a_target_closer_than_it():
     assert a.margin_m == 0.02 and 0.75 + 2 * a.lookahead_m + 0.02 == pytest.approx(0.98 * 0.85)
 
 
+def test_the_fit_and_the_rules_follow_what_will_run():
+    """A review: a gyroscopic file run with `--method cbf` was not fitted; with avoidance off,
+    goals or starts closer than the safety radius are no fault; a random placement may not
+    start robots closer than it, whatever the seed."""
+    a = parse(_two_columns(0.85, 'method = "gyroscopic"\n'), "t.toml").avoidance
+    assert a.safety_radius_m + 2 * a.lookahead_m + a.margin_m == pytest.approx(0.98 * 0.85)
+    parse(_two_columns(1.0, "enabled = false\n", 0.5), "t.toml")  # loads
+    parse(_two_columns(0.6, "enabled = false\n", 1.0), "t.toml")  # loads
+    text = GOOD.replace("poses = [[0.0, 0.0, 0.0], [2.0, 0.0, 90.0]]",
+                        "random = { count = 2, size_m = [6.0, 2.0], min_separation_m = 0.5 }")
+    with pytest.raises(ScenarioError, match="robots.random.min_separation_m.*at least avoidance.safety_radius_m"):
+        parse(text.encode(), "x.toml")
+
+
 def test_gritsbot_preset_gives_the_wheel_model_and_its_limits():
     sc = parse(GOOD.replace("[robots]", "[robots]\npreset = \"gritsbot\"").encode(), "t.toml")
     r, c = sc.robots, sc.controller
