@@ -124,24 +124,37 @@ def test_handler_errors_make_health_degraded_with_the_reason():
         assert msgspec.msgpack.decode(Codec(type(h)).encode(h))["state"] == "degraded"
 
 
+class _Filtered:
+    """A logger whose lines pass a RepeatFilter on a clock the test sets (``now[0]``), kept in ``lines``."""
+
+    def __init__(self, name: str, **filter_kw):
+        import logging
+
+        from skyherd.services.runtime import RepeatFilter
+
+        self.now, self.lines = [0.0], []
+        lines = self.lines
+
+        class Keep(logging.Handler):
+            def emit(self, record):
+                lines.append(record.getMessage())
+
+        self.logger = logging.getLogger(name)
+        self.logger.propagate = False
+        self.handler = Keep()
+        self.handler.addFilter(RepeatFilter(clock=lambda: self.now[0], **filter_kw))
+        self.logger.addHandler(self.handler)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.logger.removeHandler(self.handler)
+
+
 def test_a_line_repeated_in_a_tight_loop_is_logged_once_a_second_with_a_count():
-    import logging
-
-    from skyherd.services.runtime import RepeatFilter
-
-    now = [0.0]
-    lines: list[str] = []
-
-    class Keep(logging.Handler):
-        def emit(self, record):
-            lines.append(record.getMessage())
-
-    logger = logging.getLogger("skyherd.test.repeats")
-    logger.propagate = False
-    handler = Keep()
-    handler.addFilter(RepeatFilter(clock=lambda: now[0]))
-    logger.addHandler(handler)
-    try:
+    with _Filtered("skyherd.test.repeats") as f:
+        logger, now, lines = f.logger, f.now, f.lines
         for _ in range(3):  # 3 s of a flood: 1000 lines a second, then another line
             for _ in range(1000):
                 logger.warning("link down: %s", "EOF")
@@ -151,8 +164,6 @@ def test_a_line_repeated_in_a_tight_loop_is_logged_once_a_second_with_a_count():
         assert lines == ["link down: EOF", "something else",
                          "link down: EOF (repeated 999 more times)", "something else",
                          "link down: EOF (repeated 999 more times)", "something else"]
-    finally:
-        logger.removeHandler(handler)
 
 
 def test_dropped_input_is_named_in_health_and_a_flood_of_it_is_degraded():
@@ -190,23 +201,8 @@ def test_dropped_input_is_named_in_health_and_a_flood_of_it_is_degraded():
 def test_lines_differing_only_in_numbers_are_repeats_and_a_huge_line_is_cut():
     """Found by an attack on a live stack: the camera logged one traceback five times a second,
     each line with its own frame number; the controller logged 100000 unknown ids in one line."""
-    import logging
-
-    from skyherd.services.runtime import RepeatFilter
-
-    now = [0.0]
-    lines: list[str] = []
-
-    class Keep(logging.Handler):
-        def emit(self, record):
-            lines.append(record.getMessage())
-
-    logger = logging.getLogger("skyherd.test.numbers")
-    logger.propagate = False
-    handler = Keep()
-    handler.addFilter(RepeatFilter(clock=lambda: now[0], max_chars=100))
-    logger.addHandler(handler)
-    try:
+    with _Filtered("skyherd.test.numbers", max_chars=100) as f:
+        logger, now, lines = f.logger, f.now, f.lines
         for frame in range(50):  # 50 frames in one second, each failing
             logger.error("error capturing frame %d", frame)
             now[0] += 0.02
@@ -214,8 +210,6 @@ def test_lines_differing_only_in_numbers_are_repeats_and_a_huge_line_is_cut():
         logger.warning("unknown robot id(s) %s", list(range(100000)))
         assert lines[:2] == ["error capturing frame 0", "error capturing frame 50 (repeated 49 more times)"]
         assert len(lines) == 3 and len(lines[2]) < 200 and lines[2].endswith("more characters)")
-    finally:
-        logger.removeHandler(handler)
 
 
 def test_ctrl_c_while_a_service_waits_for_its_router_is_a_clean_exit():
