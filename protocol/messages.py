@@ -28,7 +28,8 @@ class _Msg(msgspec.Struct, tag_field="type", forbid_unknown_fields=True, array_l
 
 # A camera height (m) a message may carry: from a hand-held target photo to a high drone. A
 # height of 5e-324 once made every frame raise (issue 11 M2, M4).
-Height = Annotated[float, msgspec.Meta(ge=1e-3, le=1e5)]
+MIN_HEIGHT_M, MAX_HEIGHT_M = 1e-3, 1e5  # a camera height: 1 mm to 100 km
+Height = Annotated[float, msgspec.Meta(ge=MIN_HEIGHT_M, le=MAX_HEIGHT_M)]
 MAX_CALIBRATED = 100.0  # |x|, |y| of a calibrated image point: 89.4 degrees off the axis
 # Strings are bounded too: each is copied into logs, health and reasons.
 Name = Annotated[str, msgspec.Meta(max_length=64)]  # a service, a source of an e-stop

@@ -25,7 +25,7 @@ from typing import Protocol
 
 import numpy as np
 
-from skyherd.protocol.messages import Detections, DronePose, FrameHeader, Image, RobotStates
+from skyherd.protocol.messages import MAX_HEIGHT_M, MIN_HEIGHT_M, Detections, DronePose, FrameHeader, Image, RobotStates
 from skyherd.sim.camera import CameraPose
 from skyherd.sim.detection import detect, frame_dropped
 from skyherd.sim.scenario import World, camera_specs, load
@@ -33,8 +33,6 @@ from skyherd.sim.scenario import World, camera_specs, load
 from .telemetry import Telemetry, log_camera_model, log_detections, log_image
 from .runtime import Runtime, add_camera_arg, add_common_args, log, one_camera, serve, setup_logging, zenoh_config
 from .simulation import frame_motion
-
-MIN_HEIGHT_M, MAX_HEIGHT_M = 1e-3, 1e5  # the heights a Detections message may carry
 
 
 class FrameSource(Protocol):

@@ -153,7 +153,7 @@ class CdrTwist:
     """A ``Twist`` or ``TwistStamped`` serialised as rclpy would (CDR, little endian), for
     ``Publisher.publish(bytes)``: the adapter fills three numbers into a fixed layout instead of
     having rclpy convert a Python message and serialise it (the per-command cost, which a
-    fleet's later commands of a frame wait behind: ~33 -> ~23 us a command). The bytes are
+    fleet's later commands of a frame wait behind: 10-13 -> ~5 us a command here). The bytes are
     pinned against ``rclpy.serialization.serialize_message`` by the tests.
 
     Layout: the 4-byte encapsulation header (CDR_LE), then for TwistStamped ``int32 sec,

@@ -165,7 +165,7 @@ class _Rejects:
         self._last: dict[str, float] = {}
         self._suppressed: Counter = Counter()
         self._lock = threading.Lock()
-        self.total = 0  # every payload dropped so far, of any kind
+        self.total = 0  # bad payloads dropped so far (malformed or invalid, see BAD_INPUT)
         self.latest = ""  # the last one's reason and key, for the health report
 
     def __call__(self, key: str, reason: str, bad: bool = True) -> None:

@@ -42,17 +42,23 @@ def step_unicycle(pose: np.ndarray, v: np.ndarray, omega: np.ndarray, dt: float)
     return out
 
 
-def pairwise_min_distance(xy: np.ndarray) -> float:
-    """Smallest centre-to-centre distance among N >= 2 robots (metres); inf for fewer."""
+def closest_pair(xy: np.ndarray) -> tuple[float, int, int]:
+    """``(distance, i, j)`` of the two closest of N >= 2 points ``xy`` (N, 2), ``i < j``."""
     n = xy.shape[0]
-    if n < 2:
-        return float("inf")
     if n <= 64:
         d = xy[:, None, :] - xy[None, :, :]
         dist2 = np.einsum("ijk,ijk->ij", d, d)
-        dist2[np.diag_indices(n)] = np.inf
-        return float(np.sqrt(dist2.min()))
+        dist2[np.tril_indices(n)] = np.inf
+        i, j = np.unravel_index(int(np.argmin(dist2)), dist2.shape)
+        return float(np.sqrt(dist2[i, j])), int(i), int(j)
     from scipy.spatial import cKDTree
 
-    dist, _ = cKDTree(xy).query(xy, k=2)
-    return float(dist[:, 1].min())
+    dist, near = cKDTree(xy).query(xy, k=2)
+    i = int(np.argmin(dist[:, 1]))
+    j = int(near[i, 1])
+    return float(dist[i, 1]), min(i, j), max(i, j)
+
+
+def pairwise_min_distance(xy: np.ndarray) -> float:
+    """Smallest centre-to-centre distance among N >= 2 robots (metres); inf for fewer."""
+    return closest_pair(xy)[0] if xy.shape[0] >= 2 else float("inf")

@@ -17,6 +17,7 @@ import numpy as np
 
 from .camera import CameraPose, Intrinsics, project
 from .detection import DetectionNoise
+from .kinematics import closest_pair
 from .trajectory import Trajectory
 
 Pos = Annotated[float, msgspec.Meta(gt=0)]
@@ -392,48 +393,36 @@ def _explain(msg: str) -> str:
     return f"key `{path}`: {what.replace('Expected', 'expected')}"
 
 
+def _table_at(parts) -> type | None:
+    """The :class:`Scenario` table (a Struct type) at the dotted key ``parts``; None if none."""
+    t: type = Scenario
+    for part in parts:
+        field = {f.name: f for f in msgspec.structs.fields(t)}.get(part)
+        tables = [c for c in getattr(field.type, "__args__", (field.type,)) if isinstance(c, type)
+                  and issubclass(c, msgspec.Struct)] if field else []
+        if not tables:
+            return None
+        t = tables[0]
+    return t
+
+
 def _choices_at(path: str) -> list:
     """The values a Literal key at a dotted path of :class:`Scenario` allows (for error messages)."""
     import typing
 
     parent, _, name = re.sub(r"\[\d+\]", "", path).rpartition(".")
-    t: type = Scenario
-    for part in filter(None, parent.split(".")):
-        field = {f.name: f for f in msgspec.structs.fields(t)}.get(part)
-        nxt = None
-        for cand in getattr(field.type, "__args__", (field.type,)) if field else ():
-            if isinstance(cand, type) and issubclass(cand, msgspec.Struct):
-                nxt = cand
-        if nxt is None:
-            return []
-        t = nxt
-    field = {f.name: f for f in msgspec.structs.fields(t)}.get(name)
+    t = _table_at(filter(None, parent.split(".")))
+    field = {f.name: f for f in msgspec.structs.fields(t)}.get(name) if t is not None else None
     if field is None:
         return []
-    out = []
-    for cand in (field.type, *getattr(field.type, "__args__", ())):
-        if typing.get_origin(cand) is typing.Literal:
-            out += list(typing.get_args(cand))
-    return out
+    return [v for c in (field.type, *getattr(field.type, "__args__", ())) if typing.get_origin(c) is typing.Literal
+            for v in typing.get_args(c)]
 
 
 def _fields_at(path: str) -> list[str]:
     """Field names of the table at a dotted path of :class:`Scenario` (for error messages)."""
-    t: type = Scenario
-    for part in filter(None, re.sub(r"\[\d+\]", "", path).split(".")):
-        hints = {f: a for f, a in zip(t.__struct_fields__, msgspec.structs.fields(t))}
-        field = hints.get(part)
-        if field is None:
-            return []
-        typ = field.type
-        for cand in getattr(typ, "__args__", (typ,)):
-            if isinstance(cand, type) and issubclass(cand, msgspec.Struct):
-                typ = cand
-                break
-        if not (isinstance(typ, type) and issubclass(typ, msgspec.Struct)):
-            return []
-        t = typ
-    return list(t.__struct_fields__)
+    t = _table_at(filter(None, re.sub(r"\[\d+\]", "", path).split(".")))
+    return list(t.__struct_fields__) if t is not None else []
 
 
 def _check(sc: Scenario, src: str) -> None:
@@ -583,26 +572,14 @@ def _target_image(sc: Scenario, intr: Intrinsics) -> tuple[np.ndarray, float]:
     return intr.to_calibrated(np.array(t.image_points_px, dtype=float)), float(t.height_m)
 
 
-def target_shape_m(sc: Scenario) -> np.ndarray:
-    """(N, 2) the target formation in metres, plan frame (as :attr:`World.target_shape_m`)."""
-    target, height = _target_image(sc, _lens(camera_specs(sc)[0]))
+def _plan_m(target: np.ndarray, height: float) -> np.ndarray:
+    """Calibrated image points taken from ``height`` as metres in the plan frame."""
     return np.column_stack([target[:, 0], -target[:, 1]]) * height
 
 
-def closest_pair(xy: np.ndarray) -> tuple[float, int, int]:
-    """``(distance, i, j)`` of the two closest points of ``xy`` (N >= 2, 2), ``i < j``."""
-    n = xy.shape[0]
-    if n <= 256:
-        d = np.hypot(xy[:, None, 0] - xy[None, :, 0], xy[:, None, 1] - xy[None, :, 1])
-        d[np.tril_indices(n)] = np.inf
-        i, j = np.unravel_index(int(np.argmin(d)), d.shape)
-        return float(d[i, j]), int(i), int(j)
-    from scipy.spatial import cKDTree  # here: services load scenarios, most never need it
-
-    dd, jj = cKDTree(xy).query(xy, k=2)
-    i = int(np.argmin(dd[:, 1]))
-    j = int(jj[i, 1])
-    return float(dd[i, 1]), min(i, j), max(i, j)
+def target_shape_m(sc: Scenario) -> np.ndarray:
+    """(N, 2) the target formation in metres, plan frame (as :attr:`World.target_shape_m`)."""
+    return _plan_m(*_target_image(sc, _lens(camera_specs(sc)[0])))
 
 
 @dataclass(frozen=True)
@@ -682,7 +659,7 @@ class World:
         else:
             pose = _placed(sc.robots.random, sc.seed if seed is None else seed)
         target, height = _target_image(sc, intr)
-        shape = np.column_stack([target[:, 0], -target[:, 1]]) * height  # plan frame, metres
+        shape = _plan_m(target, height)
         nz = sc.noise
         noise = DetectionNoise(nz.pixel_std, nz.heading_std_deg, nz.dropout, nz.outlier, nz.swap, nz.margin_px,
                                nz.frame_drop)

@@ -471,8 +471,8 @@ def symmetric_knn_in_lists(x, y, k, reach, start, cand):
     dist = np.zeros((n, k))
     cnt = np.zeros(n, dtype=np.int64)
     r2 = reach * reach
-    for i in range(n):
-        if n < 2 or k <= 0 or not (np.isfinite(x[i]) and np.isfinite(y[i])):
+    for i in range(n if n >= 2 and k > 0 else 0):
+        if not (np.isfinite(x[i]) and np.isfinite(y[i])):
             continue
         c = 0
         bd, bj = dist[i], idx[i]
