@@ -62,7 +62,8 @@ def bench_ros2(sizes=SIZES, seconds: float = SECONDS, progress: bool = False) ->
             bridge_rt = Runtime("bridge", keys, client_config(endpoint))
             bridge = BridgeService(bridge_rt, list(range(n)), 1.0, 3.0, timeout_s=1.0)
             stop = threading.Event()
-            threading.Thread(target=bridge.run, args=(stop,), daemon=True).start()
+            bridge_thread = threading.Thread(target=bridge.run, args=(stop,), daemon=True)
+            bridge_thread.start()
             out = os.path.join(tmp, "probe.json")
             common = ["--connect", endpoint, "--fleet", fleet, "--scenario", scenario, "--discovery", "localhost",
                       "--domain-id", env["ROS_DOMAIN_ID"]]
@@ -95,6 +96,7 @@ def bench_ros2(sizes=SIZES, seconds: float = SECONDS, progress: bool = False) ->
                         p.kill()
                     p.wait(5)
                 stop.set()
+                bridge_thread.join(5)  # its last zeros go out before its session closes
                 bridge_rt.close()
                 router.close()
         floor = np.asarray(_floor(python, n, seconds, env))
@@ -159,6 +161,8 @@ def _floor_process(argv: list[str]) -> int:
     from geometry_msgs.msg import TwistStamped
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
+    from skyherd.services.ros2_robots import CdrTwist
+
     p = argparse.ArgumentParser(prog="bench_ros2 floor")
     p.add_argument("--floor-pub", type=float)
     p.add_argument("--floor-sub")
@@ -171,20 +175,19 @@ def _floor_process(argv: list[str]) -> int:
         qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)  # as the adapter's
         pubs = [node.create_publisher(TwistStamped, t, qos) for t in topics]
         time.sleep(2.0)  # discovery, as the adapter's round waits
-        msg = TwistStamped()
+        cdr = CdrTwist("twist_stamped")  # serialised bytes, as the adapter publishes
         next_t = time.monotonic()
         for _ in range(int(args.floor_pub * RATE_HZ)):
             for pub in pubs:
-                msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(time.time_ns(), 1_000_000_000)
-                pub.publish(msg)
+                pub.publish(cdr.pack(0.1, 0.0, time.time_ns()))
             next_t += 1.0 / RATE_HZ
             time.sleep(max(0.0, next_t - time.monotonic()))
         return 0
     lat: list[float] = []
     qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)  # as the probe's
-    for t in topics:
-        node.create_subscription(TwistStamped, t, lambda m: lat.append(
-            (time.time_ns() - (m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec)) * 1e-6), qos)
+    for t in topics:  # raw, as the probe's
+        node.create_subscription(TwistStamped, t, lambda b: lat.append((time.time_ns() - CdrTwist.stamp_ns(b)) * 1e-6),
+                                 qos, raw=True)
     _spin_until_sigterm(node)
     with open(args.floor_sub, "w") as f:
         json.dump(lat, f)
@@ -228,10 +231,12 @@ def _probe(argv: list[str]) -> int:
     rclpy.init()
     node = rclpy.create_node("bench_probe")
 
+    from skyherd.services.ros2_robots import CdrTwist
+
     def on_ros(rid: int):
-        def cb(msg) -> None:
+        def cb(data: bytes) -> None:
             now = time.time_ns()
-            stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            stamp = CdrTwist.stamp_ns(data)
             with lock:
                 ros_at[(rid, stamp)] = now
         return cb
@@ -240,9 +245,12 @@ def _probe(argv: list[str]) -> int:
 
     # Reliable like a driver, and deep enough that the probe's own pace loses nothing: what is
     # lost is lost between the bridge and DDS, not in the measuring.
+    # Raw: a robot's driver (C++ mostly, one per robot) reads its own command in microseconds;
+    # this one Python process hears all of them, and deserialising each (~20 us) would measure
+    # the probe's queue, not the hop (floor at 100 robots 3.6 -> 1.6 ms when both went raw).
     qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
     for rid in range(args.robots):
-        node.create_subscription(TwistStamped, f"/robot{rid}/cmd_vel", on_ros(rid), qos)
+        node.create_subscription(TwistStamped, f"/robot{rid}/cmd_vel", on_ros(rid), qos, raw=True)
     _spin_until_sigterm(node)
     with lock:
         both = [k for k in zen_at if k in ros_at]

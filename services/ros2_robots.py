@@ -178,6 +178,15 @@ class CdrTwist:
         sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
         return self._struct.pack(self._HEADER, sec, nanosec, len(self._name), self._name, v, 0.0, 0.0, 0.0, 0.0, omega)
 
+    _STAMP = struct.Struct("<iI")
+
+    @classmethod
+    def stamp_ns(cls, data: bytes) -> int:
+        """The header stamp of a serialised TwistStamped, read where :meth:`pack` wrote it: what a
+        raw (``raw=True``) subscription needs, without deserialising the message."""
+        sec, nanosec = cls._STAMP.unpack_from(data, 4)
+        return sec * 1_000_000_000 + nanosec
+
 
 def message_type(kind: str):
     from geometry_msgs.msg import Twist, TwistStamped

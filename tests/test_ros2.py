@@ -327,3 +327,17 @@ def test_supervised_stack_runs_the_ros2_services_under_the_ros2_interpreter(tmp_
     adapter = next(line for line in conf.splitlines() if "skyherd.services.ros2_robots" in line)
     for line in (fleet, adapter):
         assert "/opt/ros-python -m" in line and "--domain-id 42 --discovery localhost" in line
+
+
+@needs_ros
+def test_bench_ros2_hears_every_command_on_both_sides():
+    """``skyherd bench ros2`` on a small fleet: every command the bridge fanned out on Zenoh comes
+    out of ROS 2 (raw subscriptions, the stamp read from the bytes), and the floor runs."""
+    from skyherd.bench.ros2 import RATE_HZ, bench_ros2
+
+    (row,) = bench_ros2(sizes=(3,), seconds=1.0)
+    assert row["robots"] == 3
+    assert row["commands"] >= 3 * int(RATE_HZ) * 0.9  # a frame or two may fall in the start-up
+    assert row["lost"] == 0 and row["ros_heard"] >= row["commands"]
+    assert 0.0 < row["zenoh_p50_ms"] < row["ros_p50_ms"] < 1000.0  # the ROS hop comes after the Zenoh one
+    assert row["floor_p50_ms"] is not None and 0.0 < row["floor_p50_ms"] < 1000.0

@@ -42,6 +42,8 @@ for kind in ("twist", "twist_stamped"):
                     if ours[end:end + pad] != bytes(pad):
                         bad.append({"kind": kind, "frame_id": frame_id, "padding": ours[end:end + pad].hex()})
                     ours, theirs = ours[:end] + ours[end + pad:], theirs[:end] + theirs[end + pad:]
+                if kind == "twist_stamped" and CdrTwist.stamp_ns(theirs) != stamp:  # what a raw reader takes
+                    bad.append({"kind": kind, "frame_id": frame_id, "stamp": stamp, "read": CdrTwist.stamp_ns(theirs)})
                 if ours != theirs:
                     bad.append({"kind": kind, "frame_id": frame_id, "v": v, "stamp": stamp,
                                 "ours": ours.hex(), "theirs": theirs.hex()})
