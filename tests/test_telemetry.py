@@ -247,9 +247,10 @@ def _screenshot(url: str, path, ready=None, wait_s: float = 10.0, timeout_s: flo
             "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-first-run",
             "--disable-background-networking", "--disable-component-update", "--disable-sync", "--disable-quic"])
         try:
-            # 1120 x 700: every view of the blueprint still has room, and a software-rendered
-            # frame costs half the pixels of 1600 x 1000 (the test took 85 s there, 55-63 here)
-            page = browser.new_page(viewport={"width": 1120, "height": 700})
+            # 880 x 550: every view of the blueprint still has room (titles, legends, the robots'
+            # paths), and a software-rendered frame costs 0.3 of 1600 x 1000's pixels (the test
+            # took 85 s there, 77 at 1120 x 700, 69 here)
+            page = browser.new_page(viewport={"width": 880, "height": 550})
             console: list[str] = []  # "type: text", and requests that failed
             page.on("console", lambda m: console.append(f"{m.type}: {m.text}"))
             page.on("requestfailed", lambda r: console.append(f"requestfailed: {r.url} ({r.failure})"))
@@ -291,7 +292,6 @@ def test_up_web_serves_the_viewer_and_down_writes_the_recording(tmp_path):
         url = up.stderr.split("web viewer: open ", 1)[1].split()[0]
         with urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=5) as page:
             assert page.status == 200
-        time.sleep(4.0)  # the formation starts to form
         if CHROMIUM is None:
             shot_reason = "Chromium is not installed (Debian package `chromium`): screenshot not taken"
         else:
@@ -317,7 +317,7 @@ def test_up_web_serves_the_viewer_and_down_writes_the_recording(tmp_path):
             if os.environ.get("SKYHERD_SCREENSHOT"):  # somewhere to look at it, when it fails
                 shutil.copy(shot, os.environ["SKYHERD_SCREENSHOT"])
             img = cv2.imread(str(shot))
-            assert img is not None and img.shape[:2] == (700, 1120)
+            assert img is not None and img.shape[:2] == (550, 880)
             camera_view, world_view, hd_view = views(img)
             assert sum(_fraction_near(world_view, c, 50) for c in robots) > 0.001, console[-5:]
             assert _fraction_near(hd_view, red, 50) > 0.001, console[-5:]
