@@ -162,6 +162,8 @@ class TickResult:
 # A robot drives backwards once its goal is this far (rad) beyond abeam, forwards again this far
 # inside it.
 REVERSE_HYSTERESIS: float = math.radians(15.0)
+# Parked robots it takes to fit the image's own motion on them rather than on everyone.
+MOTION_MIN_STILL: int = 3
 
 _NAN_PAIR: tuple[complex, complex] = (complex("nan"), complex("nan"))
 
@@ -206,6 +208,9 @@ class FormationController:
         self._noise_var = 0.0  # per-axis position noise, image units^2
         self._z_prev = np.full(self.n, np.nan, dtype=complex)
         self._still = np.zeros(self.n, dtype=bool)  # commanded exactly zero last frame
+        self._vel_img: np.ndarray | None = None  # the image velocity each robot was commanded last frame
+        self._frame_motion = None
+        self._cmd_heading, self._cmd_height = np.zeros(self.n), 1.0
         self._stuck_s = np.zeros(self.n)
         self._detour = np.zeros(self.n)
         self._neighbours = None  # the compiled filter's candidate lists, kept across ticks
@@ -339,6 +344,7 @@ class FormationController:
         if dt > 0:
             self._period_s = max(dt, 0.8 * self._period_s + 0.2 * dt) if self._period_s else dt
         self._latency_s = latency_s if latency_s > 0 and math.isfinite(latency_s) else 0.0
+        self._frame_motion = frame_motion
         if frame_motion is not None:
             A_f, t_f = frame_motion
             self._anchor = A_f * self._anchor + t_f
@@ -487,6 +493,8 @@ class FormationController:
         ef = np.where(np.isfinite(ef), ef + a * (err - ef), err)
         was_parked = self._parked if idx is None else self._parked[idx]
         still = self._still[sel] & was_parked
+        camera_motion = self._camera_motion(z, sel, still, image_motion, dt)
+        self._cmd_heading, self._cmd_height = heading, height_m  # what _finish's image velocities need
         if image_motion is not None and still.any():
             A_m, t_m = image_motion
             r = z[still] - (A_m * self._z_prev[sel][still] + t_m)
@@ -569,7 +577,7 @@ class FormationController:
         heading_all = heading_t
         rows = None  # robot of each row of q beyond the first m (-1: not one of ours)
         if idx is not None:
-            self._carry_unseen(image_motion, dt)
+            self._carry_unseen(camera_motion, dt)
             # Robots not usable now: where they were last seen, or where they are seen now when
             # they are not in the target (detected, held at zero, still in the way).
             stray = np.flatnonzero(np.isfinite(z_all) & ~self.in_target)
@@ -601,8 +609,8 @@ class FormationController:
                 prio[:m] *= ((0.2 * s + rho * height_m) / s) ** dl.distance_priority
         walls = drift = None
         if self._view is not None:
-            if image_motion is not None and dt > 0:
-                A_m, t_m = image_motion
+            if camera_motion is not None and dt > 0:
+                A_m, t_m = camera_motion
                 drift = ((A_m - 1.0) * q / height_m + t_m) * (height_m / dt)  # a still point's image velocity
                 if not np.isfinite(drift).all():
                     drift = None
@@ -720,6 +728,14 @@ class FormationController:
             full[idx] = speed
             self._sent.append((self._clock, full))
         still = (v_travel == 0.0) & (w_travel == 0.0)
+        # Image units a second along the chord of the coming frame's arc (the image turns the
+        # other way to the world: its heading changes by -omega dt); NaN: heading unknown.
+        vel = v * np.exp(1j * (self._cmd_heading - 0.5 * omega * self._period_s)) / self._cmd_height
+        if idx is None:
+            self._vel_img = vel
+        else:
+            self._vel_img = np.full(self.n, np.nan, dtype=complex)
+            self._vel_img[idx] = vel
         if idx is None:
             self._still = still
             self._backwards = v < 0.0
@@ -730,6 +746,32 @@ class FormationController:
             self._backwards[idx] = v < 0.0
         self._store_parked(parked, idx)
         return v, omega, code, (omega - omega_law) if omega_law is not None else np.zeros(v.shape[0])
+
+    def _camera_motion(self, z: np.ndarray, sel, still: np.ndarray, image_motion, dt: float):
+        """The image's own motion since the last frame, for what stays put in the world (robots
+        not seen, the view's walls). The gate's ``image_motion`` is fitted on every robot, and
+        their own driving biases it: a static camera over a contracting crowd "zoomed", and a
+        robot lost at the border was carried 3 m from where it stood while its neighbours drove
+        into it (a 40-robot line, 17 collisions). So, best first: a fit on robots parked and
+        commanded zero last frame (their image motion is the camera's alone), the drone's
+        reported motion, a fit on every robot seen last frame less the motion it was commanded,
+        and only then the gate's."""
+        prev = self._z_prev[sel]
+        ok = still & np.isfinite(prev)
+        if np.count_nonzero(ok) >= MOTION_MIN_STILL:
+            A, t, _ = fit_similarity_c(prev[ok], z[ok])
+            if A == A:
+                return A, t
+        if self._frame_motion is not None:
+            return self._frame_motion
+        if dt > 0 and self._vel_img is not None:
+            moved = prev + self._vel_img[sel] * dt  # where each would be had the image not moved
+            ok = (self._seen_age[sel] == 0.0) & np.isfinite(moved)
+            if np.count_nonzero(ok) >= MOTION_MIN_STILL:
+                A, t, _ = fit_similarity_c(moved[ok], z[ok])
+                if A == A:
+                    return A, t
+        return image_motion
 
     def _carry_unseen(self, image_motion, dt: float) -> None:
         """Robots not seen keep their last place, carried along by the image's own motion."""

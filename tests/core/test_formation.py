@@ -328,3 +328,40 @@ def test_a_spread_target_is_spread_no_wider_than_the_view():
 
 def as_c(p):
     return p[:, 0] + 1j * p[:, 1]
+
+
+def test_a_robot_out_of_sight_stays_an_obstacle_where_it_stands():
+    """Static camera, a crowd contracting towards its goals, one robot no longer seen (held at
+    zero, an obstacle at its last place). The motion the gate fits on the moving crowd is not
+    the image's own (it "zooms"); the lost robot's remembered place must not be carried by it
+    (it was carried 3 m off in a 40-robot line, and its neighbours drove into it)."""
+    from skyherd.services.core.gating import DetectionGate, GateParams
+    from skyherd.sim.kinematics import step_unicycle
+
+    rng = np.random.default_rng(3)
+    cam = CameraPose(0.0, 0.0, 0.0, 20.0)
+    ring = 3.0 * np.exp(2j * np.pi * np.arange(10) / 10)
+    target = project(np.column_stack([ring.real, ring.imag]), cam)
+    ctl = FormationController(target, cam.height, ControllerParams())
+    gate = DetectionGate(10, GateParams(v_max=1.0))
+    # Everyone starts twice as far out as the ring: the crowd contracts all along.
+    pose = np.column_stack([2.0 * ring.real + rng.normal(0, 0.2, 10), 2.0 * ring.imag + rng.normal(0, 0.2, 10),
+                            rng.uniform(-np.pi, np.pi, 10)])
+    dt = 1.0 / 30.0
+    lost_at = None
+    for k in range(150):
+        z, h = see(pose, cam)
+        if k >= 30:  # robot 0 is no longer detected (the gate coasts it 0.2 s, then it is held)
+            z[0], h[0] = np.nan, np.nan
+        if k == 40:
+            lost_at = pose[0, :2].copy()
+        g = gate.filter(z, cam.height, dt, h)
+        res = ctl.tick(g.points, cam.height, g.heading, dt, None, g.motion)
+        pose = step_unicycle(pose, res.v, res.omega, dt)
+    assert res.status[0] == Hold.NOT_DETECTED and res.v[0] == 0.0
+    assert np.allclose(pose[0, :2], lost_at)  # held: it did not move
+    remembered = ctl._seen_at[0]
+    truth = project(lost_at[None], cam)[0]
+    # metres: 2.2 m when carried by the gate's motion; what is left is the gate's own coasting
+    # of its first 0.2 s unseen, before the controller holds it
+    assert abs(remembered - complex(*truth)) * cam.height < 0.1
