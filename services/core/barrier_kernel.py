@@ -24,6 +24,8 @@ import math
 
 import numpy as np
 
+from .safety import INFEASIBLE
+
 try:
     import numba
 except ImportError:  # optional: the numpy path is complete on its own
@@ -143,6 +145,7 @@ def filter_rows(qx, qy, ux, uy, idx, valid, act, commanded, v, w, inflate, prior
             A[m, 0], A[m, 1] = -2.0 * du_re, coef * du_im
             b[m] = share * gamma * h
             m += 1
+        pairs = m  # rows before this are pairs, after it walls
         if use_walls:
             # The four sides, inward normals 1, -1, i, -i: conj(n) u and conj(n) drift.
             for s in range(4):
@@ -193,6 +196,25 @@ def filter_rows(qx, qy, ux, uy, idx, valid, act, commanded, v, w, inflate, prior
             xv, xw, vi = va - f * ax, wa - f * ay, 0.0
         else:
             xv, xw, vi = _solve(A, b, m, va, wa, live, cx, cy)
+            if vi > INFEASIBLE and m > pairs:
+                # No command keeps both the neighbours and the view: the neighbours win (a robot
+                # out of sight is held; two robots pressed together against a wall collide).
+                nl = 0
+                for k in range(pairs):
+                    if inside:
+                        on = A[k, 0] != 0.0 or A[k, 1] != 0.0
+                    else:
+                        on = ax0[k] + np.hypot(A[k, 0], A[k, 1]) * r0 > b[k]
+                    live[k] = 1 if on else 0
+                    if on:
+                        nl += 1
+                        one = k
+                if nl == 1:
+                    ax, ay = A[one, 0], A[one, 1]
+                    f = (ax * va + ay * wa - b[one]) / (ax * ax + ay * ay)
+                    xv, xw, vi = va - f * ax, wa - f * ay, 0.0
+                elif nl > 1:
+                    xv, xw, vi = _solve(A, b, pairs, va, wa, live, cx, cy)
         v[i], w[i] = xv, xw / lam
         active[i] = True
         violation[i] = vi

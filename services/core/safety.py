@@ -77,6 +77,10 @@ from .homography import as_real
 # fleets never import numba.
 KERNEL_MIN_ROBOTS = 16
 
+# A violation above this is a programme with no solution, not rounding (the numpy and the
+# compiled path round differently, at 1e-17).
+INFEASIBLE = 1e-9
+
 
 def compiled_kernel():
     """:mod:`.barrier_kernel` if numba is installed, else None; imported on first use, since
@@ -453,6 +457,31 @@ def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_
                     Am[pad] = 0.0
                     bm[pad] = 1.0
                     x[many], viol[many] = qp2_batch(Am, bm, x0[many])
+                if near_wall is not None:
+                    # No command keeps both the neighbours and the view: the neighbours win (a
+                    # robot out of sight is held; two robots pressed together against a wall
+                    # collide). The programme again on the pair rows alone, as the kernel does.
+                    K = idx.shape[1]
+                    redo = np.flatnonzero((viol > INFEASIBLE) & live[:, K:].any(axis=1))
+                    pair_live = live[redo, :K]
+                    n_live = pair_live.sum(axis=1)
+                    one = redo[n_live == 1]
+                    if one.size:
+                        k1 = np.argmax(live[one, :K], axis=1)
+                        a1, b1 = A[one, k1], b[one, k1]
+                        f = (np.einsum("rc,rc->r", a1, x0[one]) - b1) / np.einsum("rc,rc->r", a1, a1)
+                        x[one] = x0[one] - f[:, None] * a1
+                        viol[one] = 0.0
+                    many = redo[n_live > 1]
+                    if many.size:
+                        kk = int(n_live.max())
+                        order = np.argsort(~live[many, :K], axis=1, kind="stable")[:, :kk]
+                        Am = np.take_along_axis(A[many, :K], order[..., None], axis=1)
+                        bm = np.take_along_axis(b[many, :K], order, axis=1)
+                        pad = ~np.take_along_axis(live[many, :K], order, axis=1)
+                        Am[pad] = 0.0
+                        bm[pad] = 1.0
+                        x[many], viol[many] = qp2_batch(Am, bm, x0[many])
                 rows = act[bad]
                 v[rows], w[rows] = x[:, 0], x[:, 1] / lam
                 active[rows] = True

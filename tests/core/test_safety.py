@@ -263,3 +263,23 @@ def test_a_parked_robot_the_camera_drifts_past_is_driven_back_into_view():
     assert res.v[1] == 0.0  # far from every side: still
     still = barrier_filter(p, h, np.zeros(2), np.zeros(2), np.ones(2, bool), params, lim, walls=walls)
     assert still.v[0] == 0.0  # without the drift, at rest inside the view is fine
+
+
+@pytest.mark.parametrize("others", [0, 20])  # 2 robots: the numpy path; 22: the compiled one too
+def test_when_the_view_and_a_neighbour_conflict_the_neighbour_wins(others):
+    """A robot beyond the bottom wall (the view wants it in, +y) faces a parked neighbour closer
+    than the barrier radius (the pair wants it out): no command keeps both. Separation wins --
+    a robot out of sight is held, two pressed together collide (a 200-robot lab run against the
+    view's walls came to 0.131 m at a 0.15 m safety radius)."""
+    params = SafetyParams(safety_m=0.5, lookahead_m=0.05, margin_m=0.03)
+    lim = Limits(1.0, 3.0)
+    far = 20.0 + 3.0 * np.arange(others)  # idle robots well out of reach
+    p = np.concatenate([[0.0 - 0.05j, 0.0 + 0.3j], far + 10j])  # look-ahead points 0.3 m apart, D = 0.63
+    heading = np.concatenate([[np.pi / 2, np.nan], np.zeros(others)])  # robot 0 faces its neighbour (+y)
+    v_nom = np.concatenate([[0.5, 0.0], np.zeros(others)])
+    movable = np.concatenate([[True, False], np.ones(others, dtype=bool)])
+    res = barrier_filter(p, heading, v_nom, np.zeros(2 + others), movable, params, lim,
+                         walls=(-50.0, 100.0, 0.0, 50.0))
+    assert res.active[0]
+    # Moving along its heading +y closes on the neighbour: it backs away (out of view) instead.
+    assert res.v[0] <= 1e-12
