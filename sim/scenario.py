@@ -168,7 +168,11 @@ class VisionSpec(_Spec):
     """The pixel pipeline (``skyherd camera --source render``): markers, image faults, search."""
 
     dictionary: str = "DICT_4X4_250"
-    marker_size_m: Pos = 0.5  # side of the black square; a white margin of one cell goes round it
+    # Side of the black square (a white margin of one cell goes round it); default
+    # min(0.5, footprint / 0.6, safety radius / 1.5): 0.5 m on the paper's robots, sized to the
+    # robot on smaller ones (a GRITSBot's 0.092 m), never so wide that two robots at the safety
+    # radius have overlapping markers.
+    marker_size_m: Pos | None = None
     blur_px: NonNeg = 0.0
     noise_std: NonNeg = 0.0
     lighting: Annotated[float, msgspec.Meta(ge=0, le=0.9)] = 0.0
@@ -289,9 +293,13 @@ def derive_defaults(sc: Scenario) -> Scenario:
             influence_m=a.influence_m or 2.5 * s, eta=a.eta or k * k, k_ca=a.k_ca or 4.0,
             stop_margin_m=a.stop_margin_m if a.stop_margin_m is not None else 0.125 * s)
     m = rep(m, tolerance_m=m.tolerance_m or s / 8.0)
-    sc = rep(sc, robots=r, controller=c, avoidance=a, metrics=m, **_cameras_filled(sc))
+    vis = rep(sc.vision, marker_size_m=sc.vision.marker_size_m or min(MARKER_MAX_M, r.footprint_radius_m / 0.6, s / 1.5))
+    sc = rep(sc, robots=r, controller=c, avoidance=a, metrics=m, vision=vis, **_cameras_filled(sc))
     return _barrier_fitted(sc, sc_given=sc_in)
 
+
+# The marker side a scenario gets when it gives none and its robots are large enough (the paper's).
+MARKER_MAX_M = 0.5
 
 # The share of the target's closest goal distance the barrier radius may take when it is fitted.
 FIT_SHARE = 0.98
@@ -491,6 +499,14 @@ def _check(sc: Scenario, src: str) -> None:
     elif size < n:
         fail("vision.dictionary", f"{v.dictionary} has {size} ids but there are {n} robots; pick a larger one "
                                   f"(or \"none\" for a fleet only ever simulated without pixels)")
+    if v.dictionary != "none" and v.marker_size_m * math.sqrt(2.0) > a.safety_radius_m:
+        # Turned 45 degrees a marker spans its diagonal: two robots at the safety radius would
+        # have their markers run into each other, and the detector finds neither (a 0.5 m
+        # marker on lab robots 0.15 m apart: 1 of 12 found, the rest held or driven blind).
+        fail("vision.marker_size_m", f"a {v.marker_size_m:g} m marker spans {v.marker_size_m * math.sqrt(2.0):.3g} m "
+                                     f"turned 45 degrees, more than the safety radius {a.safety_radius_m:g} m: "
+                                     f"neighbours' markers would overlap; at most "
+                                     f"{a.safety_radius_m / math.sqrt(2.0):.3g} m (unset, it is sized to the robots)")
     for i, rig in enumerate(cams):
         at = "trajectory" if len(cams) == 1 else f"cameras[{i}].trajectory"
         tr = rig.trajectory

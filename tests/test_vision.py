@@ -316,3 +316,47 @@ def test_a_drone_on_the_ground_gives_no_camera_height():
     heights.on_drone_pose(DronePose(stamp_ns=time.time_ns(), frame_time_s=0.0, x=0.0, y=0.0, yaw=0.0,
                                     height_m=12.5, phase="takeoff"))
     assert heights.height() == 12.5
+
+
+LAB_RING = """
+name = "lab_ring"
+duration_s = 20.0
+[camera]
+height_m = 2.5
+[trajectory]
+kind = "static"
+[robots]
+preset = "gritsbot"
+poses = [[-0.6, -0.3, 0.0], [-0.3, -0.3, 90.0], [0.0, -0.3, 180.0], [0.3, -0.3, 0.0], [0.6, -0.3, 45.0],
+         [-0.6, 0.3, 0.0], [-0.3, 0.3, 30.0], [0.0, 0.3, 60.0], [0.3, 0.3, 90.0], [0.6, 0.3, 120.0]]
+[target]
+world_points = [[0.55, 0.0], [0.445, 0.323], [0.17, 0.523], [-0.17, 0.523], [-0.445, 0.323], [-0.55, 0.0],
+                [-0.445, -0.323], [-0.17, -0.523], [0.17, -0.523], [0.445, -0.323]]
+camera = { x = 0.0, y = 0.0, yaw_deg = 0.0, height_m = 2.5 }
+[avoidance]
+safety_radius_m = 0.15
+"""
+
+
+def test_markers_are_sized_to_lab_robots_and_every_one_is_found():
+    """Lab robots (a GRITSBot's 0.055 m radius) 0.3 m apart: the markers are sized to the robots
+    unless the file says otherwise. At the paper's 0.5 m default they ran into each other and
+    1 of 10 was found (the rest held, or driven blind into a breach)."""
+    from skyherd.sim.scenario import parse
+
+    sc = parse(LAB_RING.encode(), "lab_ring.toml")
+    assert sc.vision.marker_size_m == pytest.approx(0.055 / 0.6)
+    assert load("fig5").vision.marker_size_m == 0.5  # the paper's robots keep theirs
+    world = World.from_scenario(sc)
+    v = sc.vision
+    frame = Renderer(world.intrinsics, np.arange(world.n), v.dictionary, v.marker_size_m,
+                     sc.robots.footprint_radius_m).render(world.initial_pose, world.camera_pose(0.0), 0.0)
+    found = MarkerDetector(CameraModel.from_intrinsics(world.intrinsics), range(world.n), v.dictionary).detect(frame)
+    assert sorted(found.ids.tolist()) == list(range(world.n))
+
+
+def test_markers_too_wide_for_the_safety_radius_are_a_load_error():
+    from skyherd.sim.scenario import ScenarioError, parse
+
+    with pytest.raises(ScenarioError, match=r"vision.marker_size_m.*overlap.*at most 0.106"):
+        parse((LAB_RING + "[vision]\nmarker_size_m = 0.5\n").encode(), "lab_ring.toml")
