@@ -37,6 +37,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         if not args.duration > 0:
             raise SystemExit(f"skyherd simulate: --duration must be > 0, got {args.duration}")
         sc = msgspec.structs.replace(sc, duration_s=args.duration)
+    frame_at = _frame_spec(args.frame, sc) if args.frame else None  # before a run that may be long
     avoidance = False if args.no_avoidance else None
     progress = not args.json and sys.stderr.isatty()
     result = simulate(sc, avoidance=avoidance, seed=args.seed, progress=progress, started=started,
@@ -50,7 +51,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         if not args.json:
             print(f"plot written to {path}", file=sys.stderr)
     if args.frame:
-        path = _camera_frame(result, args.frame)
+        path = _camera_frame(result, *frame_at)
         if not args.json:
             print(f"camera frame written to {path}", file=sys.stderr)
     summary = result.summary()
@@ -61,9 +62,30 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _camera_frame(result, spec: str) -> str:
-    """``T:FILE.png``: the camera's view at simulated time T, rendered, with the markers found in
-    it and each robot's goal p^d drawn over them."""
+def _frame_spec(spec: str, sc) -> tuple[float, str]:
+    """``--frame T:FILE.png`` checked before the run: ``(T, FILE)``, or a clear error."""
+    import cv2
+
+    t_text, colon, path = spec.partition(":")
+    try:
+        t = float(t_text)
+    except ValueError:
+        t = float("nan")
+    if not colon or not path or not t == t:
+        raise SystemExit(f"skyherd: --frame {spec!r}: expected T:FILE.png, e.g. 6:out/frame.png")
+    if not 0.0 <= t <= sc.duration_s:
+        raise SystemExit(f"skyherd: --frame {spec!r}: T must be within the run, 0 to {sc.duration_s:g} s")
+    if not cv2.haveImageWriter(path):
+        raise SystemExit(f"skyherd: --frame {spec!r}: OpenCV cannot write {path!r} (give .png or .jpg)")
+    if sc.vision.dictionary == "none":
+        raise SystemExit(f"skyherd: --frame: {sc.name} has no markers (vision.dictionary = \"none\"): "
+                         "there is no camera image to render")
+    return t, path
+
+
+def _camera_frame(result, t: float, path: str) -> str:
+    """The camera's view at simulated time ``t``, rendered, with the markers found in it and
+    each robot's goal p^d drawn over them, written to ``path``."""
     import cv2
     import numpy as np
 
@@ -71,11 +93,6 @@ def _camera_frame(result, spec: str) -> str:
 
     from .vision import CameraModel, MarkerDetector, annotate
 
-    t_text, _, path = spec.partition(":")
-    try:
-        t = float(t_text)
-    except ValueError:
-        raise SystemExit(f"skyherd: --frame {spec!r}: expected T:FILE.png, e.g. 6:out/frame.png") from None
     tr, world = result.trace, result.world
     k = int(np.clip(np.searchsorted(tr.t, t), 0, len(tr.goals) - 1))
     sc = world.scenario
@@ -504,39 +521,57 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_watch(args: argparse.Namespace) -> int:
-    """Observe any running stack through its router for a while and report like ``run``."""
-    import time
+class _LinkError(Exception):
+    def __init__(self, message: str, code: int):
+        super().__init__(message)
+        self.code = code
+
+
+def _stack_link(args: argparse.Namespace, verb: str) -> tuple[dict, str, object]:
+    """``(stack info, endpoint, zenoh config or None)`` of the stack a command talks to:
+    ``--connect`` if given; else the stack up in ``--run-dir`` (through its site's router over
+    mutual TLS, with an operator's certificate, when it is a site's host); else the default
+    router. A ``--run-dir`` named but empty is an error, not a quiet fall back to another stack."""
     from pathlib import Path
 
-    from skyherd.sim.scenario import World, load
-
-    from skyherd.deploy.monitor import observe
-    from .runtime import DEFAULT_ROUTER
-    from skyherd.deploy.stack_run import Progress
     from skyherd.deploy.supervisor import DEFAULT_RUN_DIR, RunDir
+
+    from .runtime import DEFAULT_ROUTER
 
     run = RunDir(Path(args.run_dir).resolve())
     info = json.loads(run.stack.read_text()) if run.stack.is_file() and run.supervisord_pid() else {}
     conf = None
-    site_file = args.site or info.get("site")
-    if site_file:  # through the site's router, with an operator's certificate
+    site_file = getattr(args, "site", None) or info.get("site")
+    if site_file:
         from skyherd.deploy.site import SiteError, load as load_site
 
         from skyherd.deploy.supervisor import _site_conf
 
         try:
             site = load_site(site_file)
-            conf = _site_conf(site, args.identity)
+            conf = _site_conf(site, getattr(args, "identity", None))
         except SiteError as exc:
-            print(f"skyherd: {exc}", file=sys.stderr)
-            return 2
+            raise _LinkError(str(exc), 2) from None
         info = {**info, "endpoint": site.endpoint, "fleet": site.fleet, "scenario": site.scenario}
     if not info and args.run_dir != DEFAULT_RUN_DIR and not args.connect:
-        print(f"skyherd: no stack is up in {run.path} (--connect ENDPOINT watches one started elsewhere)",
-              file=sys.stderr)
-        return 1
-    endpoint = (args.connect or [info.get("endpoint") or DEFAULT_ROUTER])[0]
+        raise _LinkError(f"no stack is up in {run.path} (--connect ENDPOINT {verb} one started elsewhere)", 1)
+    return info, (args.connect or [info.get("endpoint") or DEFAULT_ROUTER])[0], conf
+
+
+def _cmd_watch(args: argparse.Namespace) -> int:
+    """Observe any running stack through its router for a while and report like ``run``."""
+    import time
+
+    from skyherd.sim.scenario import World, load
+
+    from skyherd.deploy.monitor import observe
+    from skyherd.deploy.stack_run import Progress
+
+    try:
+        info, endpoint, conf = _stack_link(args, "watches")
+    except _LinkError as exc:
+        print(f"skyherd: {exc}", file=sys.stderr)
+        return exc.code
     fleet = args.fleet or info.get("fleet") or "default"
     scenario = args.scenario or info.get("scenario") or "fig5"
     sc = load(scenario)
@@ -618,14 +653,30 @@ def _cmd_estop(args: argparse.Namespace) -> int:
 
     from .runtime import zenoh_config
 
-    keys = Keys(args.fleet)
+    try:
+        info, endpoint, conf = _stack_link(args, "stops")
+    except _LinkError as exc:
+        print(f"skyherd: {exc}", file=sys.stderr)
+        return exc.code
+    fleet = args.fleet or info.get("fleet") or "default"
+    keys = Keys(fleet)
     if not 0 < len(args.source) <= 64:  # the schema's bound: a longer name would be refused unseen
         raise SystemExit(f"skyherd: --source must be 1 to 64 characters, got {len(args.source)}")
     if not Keys.valid_name(args.source):
         raise SystemExit(f"skyherd: --source {args.source!r}: letters, digits, '_' or '-' only (it is part of the key)")
     key = keys.estop(args.source, engage=not args.release)
     msg = EStop(engaged=not args.release, source=args.source, stamp_ns=time.time_ns())
-    with zenoh.open(zenoh_config(args)) as session:
+    if conf is None:
+        args.connect = [endpoint]
+        conf = zenoh_config(args)
+    try:
+        session = zenoh.open(conf)
+    except zenoh.ZError as exc:
+        why = str(exc).split(" at /", 1)[0].rstrip(". ")  # zenoh appends its own source path
+        print(f"skyherd: no router answers at {endpoint} ({why}): the e-stop was NOT sent; is the stack up? "
+              "(--run-dir D, or --connect ENDPOINT)", file=sys.stderr)
+        return 1
+    with session:
         # Blocking congestion control and the highest priority: a release sent with the default
         # (drop) was once lost silently.
         pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
@@ -642,12 +693,26 @@ def _cmd_estop(args: argparse.Namespace) -> int:
         while not pub.matching_status.matching and time.monotonic() < end:
             time.sleep(0.005)
         matched = pub.matching_status.matching
+        from .bridge import estop_holders
+
+        if args.release and matched:
+            # A release is no race: first the bridge's word on who holds the stop, so that a
+            # mistyped source is not "released" while the stop it meant stays on.
+            end = time.monotonic() + 1.5
+            while not reports and time.monotonic() < end:
+                time.sleep(0.01)
+            if reports and args.source not in (holders := estop_holders(reports[-1].detail)):
+                sub.undeclare()
+                if holders:
+                    print(f"skyherd: {args.source!r} does not hold the e-stop of fleet {fleet!r}: it is held by "
+                          f"{', '.join(sorted(holders))}, and stays on (--source NAME releases NAME's)", file=sys.stderr)
+                    return 1
+                print(f"skyherd: the e-stop of fleet {fleet!r} is not engaged: nothing to release", file=sys.stderr)
+                return 0
         sent_at = time.time_ns()
         for _ in range(3):  # a stop must not hinge on one datagram
             pub.put(Codec(EStop).encode(msg))
             time.sleep(0.02)
-
-        from .bridge import estop_holders
 
         def confirms(h) -> bool:  # the bridge's own word on the state it now holds
             return h.stamp_ns >= sent_at and (args.source in estop_holders(h.detail)) != args.release
@@ -663,8 +728,9 @@ def _cmd_estop(args: argparse.Namespace) -> int:
               f"check `skyherd status`", file=sys.stderr)
         return 1
     if not matched:
-        print(f"skyherd: e-stop {what} on {key}, but no bridge is listening there (is the stack up, and "
-              f"--fleet right?): not delivered, and a bridge that starts later will not know of it", file=sys.stderr)
+        print(f"skyherd: e-stop {what} on {key} through {endpoint}, but no bridge is listening there (is the "
+              f"stack up, and --fleet right?): not delivered, and a bridge that starts later will not know of it",
+              file=sys.stderr)
         return 1
     print(f"skyherd: e-stop {what} on {key} (confirmed by the bridge)", file=sys.stderr)
     return 0
@@ -889,6 +955,11 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     from .runtime import add_common_args
 
     add_common_args(p, scenario=False)
+    p.set_defaults(fleet=None)  # the run dir's stack's, else default
+    stack_args(p, scenario=False)
+    p.add_argument("--site", metavar="SITE.toml", help="a site's stack, through its router over mutual TLS")
+    p.add_argument("--as", dest="identity", default=None, metavar="NAME",
+                   help="with --site: the certificate to stop with (default: the site's first operator)")
     p.add_argument("--release", action="store_true", help="release instead of engage")
     p.add_argument("--source", default="operator",
                    help="who holds the stop (default operator); a release only lifts that source's stop")

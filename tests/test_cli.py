@@ -169,6 +169,19 @@ def test_up_status_down_through_the_cli(tmp_path):
         # No bridge on that fleet: said, and a failure, not a silent success.
         nobody = run("estop", "--fleet", "nosuchfleet", "--connect", f"tcp/127.0.0.1:{port}", check=False)
         assert nobody.returncode == 1 and "no bridge is listening" in nobody.stderr
+        # A source that holds nothing releases nothing, and says who does hold it.
+        typo = run("estop", "--release", "--source", "operater", "--run-dir", rd, check=False)
+        assert typo.returncode == 1 and "held by operator" in typo.stderr
+        # The stack in the run dir, its router and its fleet: not whatever listens on 7447.
+        released = run("estop", "--release", "--run-dir", rd)
+        assert "confirmed by the bridge" in released.stderr and "/cli/" in released.stderr
+        with open(f"{rd}/estop.json") as f:
+            assert json.load(f)["holding"] == []
+        elsewhere = run("estop", "--run-dir", str(tmp_path / "nothing-up-here"), check=False)
+        assert elsewhere.returncode == 1 and "no stack is up" in elsewhere.stderr
+        unrouted = run("estop", "--connect", f"tcp/127.0.0.1:{free_port()}", check=False)
+        assert unrouted.returncode == 1 and "no router answers" in unrouted.stderr
+        assert "Traceback" not in unrouted.stderr and "NOT sent" in unrouted.stderr
     finally:
         run("down", "--run-dir", rd)
         flying.set()
@@ -204,3 +217,18 @@ def test_help_texts_show_no_rest_markup():
     helps = list(texts(build_parser()))
     assert len(helps) > 15
     assert not [h.splitlines()[0] for h in helps if "``" in h or ":func:" in h or ":class:" in h]
+
+
+def test_simulate_frame_is_written_and_a_bad_one_refused_before_the_run(tmp_path):
+    out = tmp_path / "frames" / "f.png"
+    proc = run("simulate", "fig5", "--duration", "2", "--json", "--frame", f"1:{out}")
+    import cv2
+
+    img = cv2.imread(str(out))
+    assert img is not None and img.shape[:2] == (720, 1280)
+    # Refused before the run: 3000 s of fig5 would take minutes, the test's 60 s would time out.
+    for spec, why in [(str(out), "expected T:FILE.png"), (f"4:{tmp_path}/noext", "cannot write"),
+                      (f"4000:{out}", "within the run"), (f"-1:{out}", "within the run")]:
+        proc = subprocess.run([sys.executable, "-m", "skyherd.services.cli", "simulate", "fig5", "--duration", "3000",
+                               f"--frame={spec}"], capture_output=True, text=True, timeout=60)
+        assert proc.returncode != 0 and why in proc.stderr and "Traceback" not in proc.stderr, (spec, proc.stderr)
