@@ -124,3 +124,44 @@ def test_robots_placed_in_a_formation_closer_than_the_barrier_radius_stay_in_it(
             f'camera = {{ x = 0.0, y = 0.0, height_m = 20.0 }}\n[avoidance]\nsafety_radius_m = 0.75\n')
     res = simulate(parse(text.encode(), "cols.toml"))
     assert res.converged_s == 0.0 and res.settled_path_m < 1e-6 and res.min_distance_m == pytest.approx(pitch)
+
+
+HIGH_CAMERA_RING = """
+name = "ring15_h50"
+duration_s = 60.0
+seed = 0
+[camera]
+height_m = 50.0
+[trajectory]
+kind = "static"
+[robots]
+random = { count = 15, center = [0, 0], size_m = [14.0, 9.0], min_separation_m = 1.2 }
+footprint_radius_m = 0.275
+wheel_base_m = 0.55
+wheel_max_mps = 1.0
+[target]
+world_points = [[4.0, 0.0], [3.6542, 1.6269], [2.6765, 2.9726], [1.2361, 3.8042], [-0.4181, 3.9781],
+                [-2.0, 3.4641], [-3.2361, 2.3511], [-3.9126, 0.8316], [-3.9126, -0.8316], [-3.2361, -2.3511],
+                [-2.0, -3.4641], [-0.4181, -3.9781], [1.2361, -3.8042], [2.6765, -2.9726], [3.6542, -1.6269]]
+camera = { x = 0.0, y = 0.0, yaw_deg = 0.0, height_m = 50.0 }
+[controller]
+v_max_mps = 1.0
+[avoidance]
+safety_radius_m = 0.75
+[noise]
+pixel_std = 1.0
+[vision]
+dictionary = "none"
+"""
+
+
+def test_a_noise_band_twice_the_tolerance_still_converges(tmp_path):
+    """1 px at 50 m is 5.6 cm: the raw noise band (3 sigma, 17 cm) is twice the tolerance (9.4 cm).
+    Robots that parked on the raw error stood up to 17 cm out and the formation never converged;
+    parking on the low-passed error against its own noise, it does, and stays still."""
+    path = tmp_path / "ring15_h50.toml"
+    path.write_text(HIGH_CAMERA_RING)
+    r = simulate(load(path))
+    assert r.converged_s is not None and r.formation_error_m < r.tolerance_m
+    assert r.collisions == 0 and r.min_distance_m >= r.safety_radius_m
+    assert r.settled_path_m < 0.05

@@ -520,9 +520,18 @@ class FormationController:
         # stuck at 22 mm against a tolerance of 18.75 mm). The low-passed error lags an
         # approach, so the robot drives on until it is close on average, and parks there.
         # Without noise the band is the constant goal_deadband_m and the raw error is exact.
+        # A moving robot parks on its low-passed error alone once noise sets the band, against
+        # that error's own noise (the band scaled by sqrt(a / (2 - a)), 0.24 at 30 Hz): judged
+        # by the raw error against the raw band it stopped up to 3 sigma out, 17 cm under a
+        # camera at 50 m with 1 px of noise -- twice the tolerance, and never converged.
         noisy = band_m > gains.goal_deadband_m
-        judged = np.where(was_parked, np.abs(ef), np.maximum(rho, np.abs(ef)) if noisy else rho)
-        v, omega, parked = aligned_law(rho, travel, height_m, gains, was_parked, band_m, judged)
+        judged = np.where(was_parked, np.abs(ef), np.abs(ef) if noisy else rho)
+        if noisy:
+            band_lp_m = max(gains.goal_deadband_m, band_m * math.sqrt(a / (2.0 - a)))
+            bands = np.where(was_parked, band_m, band_lp_m)  # parked: twice the raw band to leave
+        else:
+            bands = band_m
+        v, omega, parked = aligned_law(rho, travel, height_m, gains, was_parked, bands, judged)
         moving = ~parked
         speed = np.minimum((gains.k_v * height_m) * rho, gains.v_max)
         code = parked.astype(np.int8)  # Hold.ACTIVE = 0, Hold.AT_GOAL = 1
