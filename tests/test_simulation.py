@@ -128,7 +128,7 @@ def test_robots_placed_in_a_formation_closer_than_the_barrier_radius_stay_in_it(
 
 HIGH_CAMERA_RING = """
 name = "ring15_h50"
-duration_s = 60.0
+duration_s = 30.0
 seed = 0
 [camera]
 height_m = 50.0
@@ -164,4 +164,37 @@ def test_a_noise_band_twice_the_tolerance_still_converges(tmp_path):
     r = simulate(load(path))
     assert r.converged_s is not None and r.formation_error_m < r.tolerance_m
     assert r.collisions == 0 and r.min_distance_m >= r.safety_radius_m
+    assert r.settled_path_m < 0.05
+
+
+def test_a_robot_its_neighbours_hold_near_its_goal_stands_still(tmp_path):
+    """30 GRITSBots to a line 0.2 m apart (the barrier fitted to 98 % of that): one robot ends
+    1-2 cm from its goal, held there by its parked neighbours. Its deadlock detour swung it up
+    to 80 degrees off and back for ever (13 cm driven in the last 10 s); near its goal there is
+    no detour, and it stands."""
+    xs = ", ".join(f"[{-2.9 + 0.2 * i:.1f}, 0.0]" for i in range(30))
+    path = tmp_path / "line30.toml"
+    path.write_text(f"""
+name = "line30"
+duration_s = 60.0
+seed = 0
+[camera]
+height_m = 5.0
+[trajectory]
+kind = "static"
+[robots]
+random = {{ count = 30, center = [0, 0], size_m = [6.0, 3.4], min_separation_m = 0.23 }}
+preset = "gritsbot"
+[target]
+world_points = [{xs}]
+camera = {{ x = 0.0, y = 0.0, yaw_deg = 0.0, height_m = 5.0 }}
+[controller]
+v_max_mps = 0.2
+[avoidance]
+safety_radius_m = 0.15
+[vision]
+dictionary = "none"
+""")
+    r = simulate(load(path))
+    assert r.converged_s is not None and r.collisions == 0 and r.min_distance_m >= r.safety_radius_m
     assert r.settled_path_m < 0.05

@@ -643,9 +643,13 @@ class FormationController:
             clear[neighbours_of(q, k, float(np.nextafter(gap, np.inf)))[0]] = False  # a neighbour at <= gap blocks
             v_f[k], w_f[k] = np.where(clear, v[k], 0.0), 0.0
         if dl.enabled and dt > 0:
-            held = moving & (v_nom > 1e-3) & (v_f < dl.slow * v_nom)
             # Progress: constrained, and no closer to the goal by a tenth of s for stall_s.
             way = rho * height_m
+            # Held: slowed by the filter, and not within a quarter safety radius of its goal --
+            # there the robot is where its neighbours let it be, and its detour (up to 80 degrees
+            # off and back) was chatter: 13 cm driven in the last 10 s, 1 cm from its goal, in a
+            # line of robots 0.2 m apart.
+            held = moving & (v_nom > 1e-3) & (v_f < dl.slow * v_nom) & (way > 0.25 * p.safety.safety_m)
             best = self._best_m[sel]
             gained = way < best - 0.1 * p.safety.safety_m
             # Only a robot the filter lets drive at half its speed or more (a slower one is held
