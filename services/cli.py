@@ -160,11 +160,14 @@ def _format_summary(s: dict) -> str:
         + ("" if s["limit_ratio"] is None else f", {s['limit_ratio']:.2f}x the physical limit {s['limit_s']:.2f} s"),
         f"at goal           {s['at_goal']} of {s['robots']} robots" + (" (deadlocked)" if s["deadlocked"] else ""),
         f"settled           {100 * s['settled_path_m']:.1f} cm driven by the busiest robot in the last 10 s",
-        f"min distance      {s['min_distance_m']:.3f} m (safety radius {s['safety_radius_m']} m)",
+        f"min distance      {s['min_distance_m']:.3f} m (safety radius {s['safety_radius_m']} m)"
+        + ("  BREACH: closer than the safety radius" if s['min_distance_m'] < s['safety_radius_m'] else ""),
         f"collisions        {s['collisions']}",
         f"faults            {s['frames_dropped']} frames lost, {s['detections_rejected']} detections rejected "
         f"by the outlier gate",
-        f"path length       {', '.join(f'{x:.1f}' for x in s['path_length_m'])} m",
+        "path length       " + (f"{', '.join(f'{x:.1f}' for x in s['path_length_m'])} m" if len(s['path_length_m']) <= 20
+                                  else f"{min(s['path_length_m']):.1f} to {max(s['path_length_m']):.1f} m "
+                                       f"({len(s['path_length_m'])} robots; --json lists each)"),
     ]
     if s.get("cameras", 1) > 1 or s.get("robots_ever_unseen"):
         lines.append(f"cameras           {s['cameras']}: {s['handovers']} handovers between views, "
@@ -401,14 +404,17 @@ def _cmd_up(args: argparse.Namespace) -> int:
     except PlanError as exc:
         print(f"skyherd: {exc}", file=sys.stderr)
         return 2
-    print(f"skyherd: {args.scenario} is up (run dir {args.run_dir}); `skyherd status` watches it, "
-          "`skyherd down` stops it", file=sys.stderr)
+    from skyherd.deploy.supervisor import DEFAULT_RUN_DIR
+
+    rd = "" if args.run_dir == DEFAULT_RUN_DIR else f" --run-dir {args.run_dir}"
+    print(f"skyherd: {args.scenario} is up (run dir {args.run_dir}); `skyherd status{rd}` watches it, "
+          f"`skyherd estop{rd}` stops the robots, `skyherd down{rd}` stops it", file=sys.stderr)
     from .bridge import read_latch
 
     holding = read_latch(str(Path(args.run_dir).resolve() / "estop.json"))
     if holding:
         print(f"skyherd: the e-stop is LATCHED (held by {', '.join(sorted(holding))}): the robots stay at zero "
-              f"until `skyherd estop --release --source NAME` for each", file=sys.stderr)
+              f"until `skyherd estop --release --source NAME{rd}` for each", file=sys.stderr)
     if url:
         print(f"skyherd: Rerun {'web viewer: open ' if args.web else 'viewer on '}{url}", file=sys.stderr)
     if plan is not None and plan.save_to:

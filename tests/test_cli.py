@@ -232,3 +232,15 @@ def test_simulate_frame_is_written_and_a_bad_one_refused_before_the_run(tmp_path
         proc = subprocess.run([sys.executable, "-m", "skyherd.services.cli", "simulate", "fig5", "--duration", "3000",
                                f"--frame={spec}"], capture_output=True, text=True, timeout=60)
         assert proc.returncode != 0 and why in proc.stderr and "Traceback" not in proc.stderr, (spec, proc.stderr)
+
+
+def test_simulate_text_summary_flags_a_breach_and_keeps_large_fleets_short():
+    from skyherd.services.cli import _format_summary
+
+    row = json.loads(run("simulate", "fig5", "--duration", "20", "--no-avoidance", "--json").stdout)
+    assert row["min_distance_m"] < row["safety_radius_m"]  # without avoidance fig5 breaches
+    text = _format_summary(row)
+    assert "BREACH" in text
+    assert "BREACH" not in _format_summary({**row, "min_distance_m": row["safety_radius_m"]})
+    many = _format_summary({**row, "path_length_m": [1.0] * 29 + [2.5]})
+    assert "1.0 to 2.5 m (30 robots" in many
