@@ -48,9 +48,9 @@ def bench_formation(cases: list[suite.Case], methods=METHODS, assignment: bool =
     workers = workers or min(len(jobs), os.cpu_count() or 1)
     bar = None
     if progress:
-        from tqdm import tqdm
+        from skyherd.services.progress import progress_bar
 
-        bar = tqdm(total=len(jobs), unit="run", desc="bench formation", leave=False)
+        bar = progress_bar(total=len(jobs), unit="run", desc="bench formation", leave=False)
     rows: list[dict | None] = [None] * len(jobs)
     with ProcessPoolExecutor(max_workers=workers) as pool:
         futures = {pool.submit(run_case, j): k for k, j in enumerate(jobs)}

@@ -60,9 +60,9 @@ def bench_vision(resolutions: tuple[str, ...] = ("720p", "1080p"), sizes: tuple[
     cv2.setNumThreads(1)
     bar = None
     if progress:
-        from tqdm import tqdm
+        from skyherd.services.progress import progress_bar
 
-        bar = tqdm(total=len(resolutions) * len(sizes), unit="case", desc="bench vision", leave=False)
+        bar = progress_bar(total=len(resolutions) * len(sizes), unit="case", desc="bench vision", leave=False)
     rows = []
     try:
         for res in resolutions:

@@ -26,9 +26,10 @@ class Progress:
         self._last_line = -float("inf")
         self.bar = None
         if tty:
-            from tqdm import tqdm
+            from skyherd.services.progress import progress_bar
 
-            self.bar = tqdm(total=round(duration_s), unit="s", desc=f"run {name}", leave=False, file=self.out)
+            self.bar = progress_bar(total=round(duration_s), unit="s", desc=f"run {name}", leave=False, file=self.out,
+                                    bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} s [{elapsed}<{remaining}]{postfix}")
 
     def phase(self) -> tuple[str, float | None]:
         o = self.mon.obs

@@ -747,6 +747,11 @@ def _cmd_scenarios(args: argparse.Namespace) -> int:
 
     for name in builtin_names():
         print(f"{name:10s} {load(name).description}")
+    from skyherd.sim.suite import CASES, MULTI_CASES
+
+    print(f"\nAlso: suite:CASE[/lab|paper][/static|circle|spiral][/faults][/sN][/assign] -- the formation "
+          f"suite's cases ({', '.join(c for c in CASES if c not in MULTI_CASES)}), and scale:N -- N robots headless "
+          "(see README, \"Scale\"); or any scenario .toml path.")
     return 0
 
 
@@ -786,7 +791,8 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
                         "raw Zenoh; cameras: latency and frames with 1, 2 and 3 cameras; codec: the wire encoding; vision: marker detection vs the bare ArUco detector; "
                         "telemetry: the control processes' CPU with Rerun telemetry on vs off; formation: the "
                         "crowded/crossing suite, one row per case x method; scale: 100-3000 robots headless, end "
-                        "to end; robustness: a live stack under bad input, kills and freezes; hosts: frame -> "
+                        "to end; ros2: what the ROS 2 hop adds to a command at 4, 20, 100 robots vs the bare rclpy "
+                        "hop; robustness: a live stack under bad input, kills and freezes; hosts: frame -> "
                         "bridge across three network-namespace hosts over mutual TLS vs loopback TCP (root)")
     p.add_argument("--json", action="store_true", help="print a JSON list of rows")
     g = p.add_argument_group("formation suite")

@@ -199,9 +199,9 @@ def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = Non
     tr = Trace()
     bar = None
     if progress:
-        from tqdm import tqdm
+        from skyherd.services.progress import progress_bar
 
-        bar = tqdm(total=steps, unit="step", desc=f"simulate {sc.name}", leave=False, mininterval=0.25)
+        bar = progress_bar(total=steps, unit="step", desc=f"simulate {sc.name}", leave=False, mininterval=0.25)
     t0 = time.perf_counter()
     known_motion = sc.controller.camera_motion == "known"
     gate = DetectionGate(n, gate_params(sc), seed=run_seed)
@@ -376,9 +376,9 @@ def simulate_cameras(sc: Scenario, world: World, avoidance: bool | None, seed: i
     tr = Trace()
     bar = None
     if progress:
-        from tqdm import tqdm
+        from skyherd.services.progress import progress_bar
 
-        bar = tqdm(total=steps, unit="step", desc=f"simulate {sc.name}", leave=False, mininterval=0.25)
+        bar = progress_bar(total=steps, unit="step", desc=f"simulate {sc.name}", leave=False, mininterval=0.25)
     t0 = time.perf_counter()
     v, omega = np.zeros(n), np.zeros(n)
     latency = sc.noise.latency_s

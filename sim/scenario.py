@@ -225,8 +225,11 @@ def load(name_or_path: str | Path) -> Scenario:
     if isinstance(name_or_path, str) and name_or_path.startswith("scale:"):
         from .scale import scale_scenario
 
+        count = name_or_path[len("scale:"):]
+        if not count.isdigit():
+            raise ScenarioError(f"{name_or_path}: expected scale:N, N a whole number of robots (e.g. scale:1000)")
         try:
-            return scale_scenario(int(name_or_path[len("scale:"):]))
+            return scale_scenario(int(count))
         except ValueError as exc:
             raise ScenarioError(f"{name_or_path}: {exc} (scale:N, N robots)") from None
     if isinstance(name_or_path, str) and name_or_path.startswith("suite:"):
@@ -244,6 +247,8 @@ def load(name_or_path: str | Path) -> Scenario:
             raise ScenarioError(f"no scenario {str(name_or_path)!r}: not a file, and the built-in ones are "
                                 f"{', '.join(builtin_names())}")
         return parse(candidate.read_bytes(), f"{name_or_path}.toml (built-in)")
+    if path.is_dir():
+        raise ScenarioError(f"{path}: a directory, not a scenario file (give the .toml inside it)")
     if not path.is_file():
         raise ScenarioError(f"{path}: no such scenario file")
     return parse(path.read_bytes(), str(path))

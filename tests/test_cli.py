@@ -244,3 +244,27 @@ def test_simulate_text_summary_flags_a_breach_and_keeps_large_fleets_short():
     assert "BREACH" not in _format_summary({**row, "min_distance_m": row["safety_radius_m"]})
     many = _format_summary({**row, "path_length_m": [1.0] * 29 + [2.5]})
     assert "1.0 to 2.5 m (30 robots" in many
+
+
+def test_progress_bars_show_on_a_terminal_that_reports_no_size():
+    """A pseudo-terminal of 0 x 0 (``script``, some CI runners, a fresh pty): tqdm hid every bar
+    (the position is below the screen's last row); the project's bars fall back to 80 x 24."""
+    import os
+    import pty
+
+    master, slave = pty.openpty()  # a new pty reports 0 rows, 0 columns
+    code = ("from skyherd.services.progress import progress_bar\n"
+            "b = progress_bar(total=3, desc='probe-bar')\nb.update(3)\nb.close()\n")
+    proc = subprocess.run([sys.executable, "-c", code], stdout=slave, stderr=slave, timeout=60)
+    os.close(slave)
+    out = b""
+    while True:
+        try:
+            chunk = os.read(master, 4096)
+        except OSError:  # the other end closed
+            break
+        if not chunk:
+            break
+        out += chunk
+    os.close(master)
+    assert proc.returncode == 0 and b"probe-bar" in out, out
