@@ -527,17 +527,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-class _LinkError(Exception):
-    def __init__(self, message: str, code: int):
-        super().__init__(message)
-        self.code = code
-
-
 def _stack_link(args: argparse.Namespace, verb: str) -> tuple[dict, str, object]:
     """``(stack info, endpoint, zenoh config or None)`` of the stack a command talks to:
     ``--connect`` if given; else the stack up in ``--run-dir`` (through its site's router over
     mutual TLS, with an operator's certificate, when it is a site's host); else the default
-    router. A ``--run-dir`` named but empty is an error, not a quiet fall back to another stack."""
+    router. A ``--run-dir`` named but empty is an error, not a quiet fall back to another stack
+    (said, then SystemExit 1; a bad site file: 2)."""
     from pathlib import Path
 
     from skyherd.deploy.supervisor import DEFAULT_RUN_DIR, RunDir
@@ -557,10 +552,13 @@ def _stack_link(args: argparse.Namespace, verb: str) -> tuple[dict, str, object]
             site = load_site(site_file)
             conf = _site_conf(site, getattr(args, "identity", None))
         except SiteError as exc:
-            raise _LinkError(str(exc), 2) from None
+            print(f"skyherd: {exc}", file=sys.stderr)
+            raise SystemExit(2) from None
         info = {**info, "endpoint": site.endpoint, "fleet": site.fleet, "scenario": site.scenario}
     if not info and args.run_dir != DEFAULT_RUN_DIR and not args.connect:
-        raise _LinkError(f"no stack is up in {run.path} (--connect ENDPOINT {verb} one started elsewhere)", 1)
+        print(f"skyherd: no stack is up in {run.path} (--connect ENDPOINT {verb} one started elsewhere)",
+              file=sys.stderr)
+        raise SystemExit(1)
     return info, (args.connect or [info.get("endpoint") or DEFAULT_ROUTER])[0], conf
 
 
@@ -573,11 +571,7 @@ def _cmd_watch(args: argparse.Namespace) -> int:
     from skyherd.deploy.monitor import observe
     from skyherd.deploy.stack_run import Progress
 
-    try:
-        info, endpoint, conf = _stack_link(args, "watches")
-    except _LinkError as exc:
-        print(f"skyherd: {exc}", file=sys.stderr)
-        return exc.code
+    info, endpoint, conf = _stack_link(args, "watches")
     fleet = args.fleet or info.get("fleet") or "default"
     scenario = args.scenario or info.get("scenario") or "fig5"
     sc = load(scenario)
@@ -659,11 +653,7 @@ def _cmd_estop(args: argparse.Namespace) -> int:
 
     from .runtime import zenoh_config
 
-    try:
-        info, endpoint, conf = _stack_link(args, "stops")
-    except _LinkError as exc:
-        print(f"skyherd: {exc}", file=sys.stderr)
-        return exc.code
+    info, endpoint, conf = _stack_link(args, "stops")
     fleet = args.fleet or info.get("fleet") or "default"
     keys = Keys(fleet)
     if not 0 < len(args.source) <= 64:  # the schema's bound: a longer name would be refused unseen

@@ -107,6 +107,34 @@ def _solve(A, b, m, x0x, x0y, live, cx, cy):
 
 
 @_njit
+def _mark_live(A, b, ax0, r0, inside, live, rows):
+    """Mark in ``live`` which of the first ``rows`` constraints can be active at the optimum:
+    ``(how many, the last of them)``. Zero is feasible (every b >= 0), so the optimum lies within
+    ``|x0| = r0`` of x0 and a constraint that holds on that disc cannot be active; a robot
+    already ``inside`` a barrier keeps every non-degenerate one."""
+    nl = 0
+    one = -1
+    for k in range(rows):
+        if inside:
+            on = A[k, 0] != 0.0 or A[k, 1] != 0.0
+        else:
+            on = ax0[k] + np.hypot(A[k, 0], A[k, 1]) * r0 > b[k]
+        live[k] = 1 if on else 0
+        if on:
+            nl += 1
+            one = k
+    return nl, one
+
+
+@_njit
+def _project(A, b, k, va, wa):
+    """``x0 = (va, wa)`` projected on the line of constraint ``k`` (it is violated): ``(x, y, 0)``."""
+    ax, ay = A[k, 0], A[k, 1]
+    f = (ax * va + ay * wa - b[k]) / (ax * ax + ay * ay)
+    return va - f * ax, wa - f * ay, 0.0
+
+
+@_njit
 def filter_rows(qx, qy, ux, uy, idx, valid, act, commanded, v, w, inflate, priority, use_priority,
                 D, l, lam, gamma, walls, use_walls, reach, driftx, drifty, active, violation):
     """Filter the commands ``v, w`` of the robots ``act`` in place (see :func:`.safety.barrier_filter`
@@ -174,45 +202,20 @@ def filter_rows(qx, qy, ux, uy, idx, valid, act, commanded, v, w, inflate, prior
                 inside = True
         if not bad:
             continue
-        # Zero is feasible (every b >= 0), so the optimum lies within |x0| of x0: a constraint
-        # that holds on that disc cannot be active. A robot already inside a barrier keeps all.
         r0 = np.hypot(va, wa)
-        nl = 0
-        one = -1
-        for k in range(m):
-            if inside:
-                on = A[k, 0] != 0.0 or A[k, 1] != 0.0
-            else:
-                on = ax0[k] + np.hypot(A[k, 0], A[k, 1]) * r0 > b[k]
-            live[k] = 1 if on else 0
-            if on:
-                nl += 1
-                one = k
+        nl, one = _mark_live(A, b, ax0, r0, inside, live, m)
         if nl == 0:  # only degenerate constraints (coincident points): keep x0
             xv, xw, vi = va, wa, max(worst, 0.0)
         elif nl == 1:  # the projection on the one live line (it is violated)
-            ax, ay = A[one, 0], A[one, 1]
-            f = (ax * va + ay * wa - b[one]) / (ax * ax + ay * ay)
-            xv, xw, vi = va - f * ax, wa - f * ay, 0.0
+            xv, xw, vi = _project(A, b, one, va, wa)
         else:
             xv, xw, vi = _solve(A, b, m, va, wa, live, cx, cy)
             if vi > INFEASIBLE and m > pairs:
                 # No command keeps both the neighbours and the view: the neighbours win (a robot
                 # out of sight is held; two robots pressed together against a wall collide).
-                nl = 0
-                for k in range(pairs):
-                    if inside:
-                        on = A[k, 0] != 0.0 or A[k, 1] != 0.0
-                    else:
-                        on = ax0[k] + np.hypot(A[k, 0], A[k, 1]) * r0 > b[k]
-                    live[k] = 1 if on else 0
-                    if on:
-                        nl += 1
-                        one = k
+                nl, one = _mark_live(A, b, ax0, r0, inside, live, pairs)
                 if nl == 1:
-                    ax, ay = A[one, 0], A[one, 1]
-                    f = (ax * va + ay * wa - b[one]) / (ax * ax + ay * ay)
-                    xv, xw, vi = va - f * ax, wa - f * ay, 0.0
+                    xv, xw, vi = _project(A, b, one, va, wa)
                 elif nl > 1:
                     xv, xw, vi = _solve(A, b, pairs, va, wa, live, cx, cy)
         v[i], w[i] = xv, xw / lam
