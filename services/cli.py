@@ -615,8 +615,9 @@ def _cmd_watch(args: argparse.Namespace) -> int:
         print(json.dumps(report))
     else:
         print(_format_run(report))
+        width = max((len(n) for n in services), default=0)
         for name, h in services.items():
-            print(f"  {name:<11} {h['state']:<9} {h['detail']}")
+            print(f"  {name:<{width}} {h['state']:<9} {h['detail']}")
     return 0 if all(h["state"] == "ok" for h in services.values()) else 1
 
 
@@ -624,7 +625,8 @@ def _format_run(r: dict) -> str:
     def f(x, fmt):
         return "-" if x is None else format(x, fmt)
 
-    conv = "never" if r["converged_s"] is None else f"{r['converged_s']:.2f} s (simulated)"
+    conv = ("never" if r["converged_s"] is None else "in formation from the first frame seen"
+            if r["converged_s"] == 0.0 else f"{r['converged_s']:.2f} s (simulated)")
     return "\n".join([
         f"scenario          {r['scenario']} for {r['duration_s']:.0f} s wall, {r['sim_s']:.1f} s simulated",
         *([f"drone phase       {r['drone_phase']}: {r.get('drone_detail') or ''}"]
@@ -635,9 +637,11 @@ def _format_run(r: dict) -> str:
         f"latency           p50 {f(r['latency_p50_ms'], '.2f')} ms, p99 {f(r['latency_p99_ms'], '.2f')} ms "
         f"(frame capture -> accepted by the bridge; compute p50 {f(r['compute_p50_ms'], '.2f')} ms)",
         f"frames            {r['frames_commanded']} commanded, {r['frames_missing']} missing",
-        f"drone             {r['drone']}, tracking error {f(r['drone_tracking_error_m'], '.3f')} m RMS on mission"
+        f"drone             {r['drone']}"
+        + (f", tracking error {r['drone_tracking_error_m']:.3f} m RMS on mission"
+           if r.get("drone_tracking_error_m") is not None else "")
         + (f" (transit {r['drone_transit_s']:.1f} s apart)" if r.get("drone_transit_s") else ""),
-        f"camera            {r.get('camera', '-')}",
+        *([f"camera            {r['camera']}"] if r.get("camera") not in (None, "-") else []),
         *([f"recording         {r['recording']} (`rerun {r['recording']}` replays it)"] if r.get("recording") else []),
         f"rejected          {', '.join(f'{k}={v}' for k, v in r['rejected'].items())}",
     ])
