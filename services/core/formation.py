@@ -162,6 +162,8 @@ class TickResult:
 # A robot drives backwards once its goal is this far (rad) beyond abeam, forwards again this far
 # inside it.
 REVERSE_HYSTERESIS: float = math.radians(15.0)
+# Turns of the target tried when it fits the view only turned (half a degree apart).
+FIT_TURNS: int = 720
 # Parked robots it takes to fit the image's own motion on them rather than on everyone.
 MOTION_MIN_STILL: int = 3
 
@@ -211,6 +213,7 @@ class FormationController:
         self._vel_img: np.ndarray | None = None  # the image velocity each robot was commanded last frame
         self._frame_motion = None
         self._cmd_heading, self._cmd_height = np.zeros(self.n), 1.0
+        self._fit_extent = None  # (angles, x extent, y extent) of the target turned, unit height
         self._stuck_s = np.zeros(self.n)
         self._detour = np.zeros(self.n)
         self._neighbours = None  # the compiled filter's candidate lists, kept across ticks
@@ -389,6 +392,14 @@ class FormationController:
         if self._view is not None:
             k = self.params.view_margin * min(view[1] - view[0], view[3] - view[2])
             box = (view[0] + k, view[1] - k, view[2] + k, view[3] - k)
+        if box is not None and self._all_in_target:
+            turned = self._turned_to_fit(Ad, target, height_m, box)
+            if turned is not None:
+                # The placement turned about the goals' centroid: H^d still maps these goals.
+                c = complex(np.mean(goals_all))
+                Ad = turned
+                td = self._target_mean - c * Ad
+                goals_all = goal_points_c(Ad, td, target)
         spread = self._spread
         if spread > 1.0 and box is not None:
             # Spread no wider than the view holds at this turn of the placement: a spread star or
@@ -759,6 +770,31 @@ class FormationController:
             self._backwards[idx] = v < 0.0
         self._store_parked(parked, idx)
         return v, omega, code, (omega - omega_law) if omega_law is not None else np.zeros(v.shape[0])
+
+    def _turned_to_fit(self, Ad: complex, target: np.ndarray, height_m: float, box) -> complex | None:
+        """The rotation nearest eq. (7)'s ``Ad`` at which the placed target fits ``box``, when it
+        does not fit at ``Ad`` but would turned (None otherwise). Eq. (7) turns the placement
+        to the robots' least-squares fit, however that lies in the image: a line 31 m long was
+        placed across a 20 m short side under a camera whose long side holds 35 m, its ends held
+        at the walls for good while the crowd pressed against them."""
+        if self._fit_extent is None:
+            # Extent of the target at unit height, turned by each of FIT_TURNS angles: the box
+            # check is then two comparisons per angle, at any height.
+            u = (self._target_c - self._target_c.mean()) * self.target_height_m
+            psi = np.arange(FIT_TURNS) * (2.0 * np.pi / FIT_TURNS)
+            r = u[None, :] * np.exp(1j * psi)[:, None]
+            self._fit_extent = (psi, np.ptp(r.real, axis=1), np.ptp(r.imag, axis=1))
+        psi, wx, wy = self._fit_extent
+        bw, bh = (box[1] - box[0]) * height_m, (box[3] - box[2]) * height_m  # metres
+        d = (target - self._target_mean) * Ad.conjugate()  # the goals about their centroid, image units
+        if np.ptp(d.real) * height_m <= bw and np.ptp(d.imag) * height_m <= bh:
+            return None
+        fits = (wx <= bw) & (wy <= bh)
+        if not fits.any():
+            return None  # too large at every turn: shift_into_box centres it
+        now = float(np.angle(Ad.conjugate()))  # the turn that eq. (7) gives
+        gap = np.abs(np.angle(np.exp(1j * (psi[fits] - now))))
+        return complex(np.exp(-1j * psi[fits][int(np.argmin(gap))]))
 
     def _camera_motion(self, z: np.ndarray, sel, still: np.ndarray, image_motion, dt: float):
         """The image's own motion since the last frame, for what stays put in the world (robots

@@ -365,3 +365,31 @@ def test_a_robot_out_of_sight_stays_an_obstacle_where_it_stands():
     # metres: 2.2 m when carried by the gate's motion; what is left is the gate's own coasting
     # of its first 0.2 s unseen, before the controller holds it
     assert abs(remembered - complex(*truth)) * cam.height < 0.1
+
+
+def test_a_target_that_fits_the_view_only_turned_is_placed_turned():
+    """A line 1.6 units long in a view 2.0 x 1.2 (calibrated): robots lined up across the short
+    side put eq. (7)'s placement there, where it cannot fit; the placement turns to the nearest
+    rotation that fits, inside the view, and keeps the robots' centroid."""
+    n = 9
+    line = np.column_stack([np.linspace(-0.8, 0.8, n), np.zeros(n)])
+    cam = CameraPose(0.0, 0.0, 0.0, 10.0)
+    target = line  # calibrated image points at the target's height
+    ctl = FormationController(target, cam.height, ControllerParams())
+    view = (-1.0, 1.0, -0.6, 0.6)
+    # the robots along the image's y axis, the short side: the least-squares turn is 90 degrees
+    z = np.column_stack([np.full(n, 0.05), np.linspace(-0.5, 0.5, n)])
+    res = ctl.tick(z, cam.height, np.zeros(n), 1 / 30, view=view)
+    g = res.goals
+    k = ctl.params.view_margin * 1.2
+    assert ctl.fits_view
+    assert (g[:, 0] >= view[0] + k - 1e-9).all() and (g[:, 0] <= view[1] - k + 1e-9).all()
+    assert (g[:, 1] >= view[2] + k - 1e-9).all() and (g[:, 1] <= view[3] - k + 1e-9).all()
+    assert np.allclose(g.mean(axis=0), z.mean(axis=0), atol=1e-9)
+    # in the view already: eq. (7)'s own placement, untouched
+    z2 = np.column_stack([np.linspace(-0.6, 0.6, n), np.full(n, 0.1)])
+    res2 = FormationController(target, cam.height, ControllerParams()).tick(z2, cam.height, np.zeros(n), 1 / 30,
+                                                                            view=view)
+    res3 = FormationController(target, cam.height, ControllerParams(goals_in_view=False)).tick(
+        z2, cam.height, np.zeros(n), 1 / 30, view=view)
+    assert np.allclose(res2.goals, res3.goals)
