@@ -525,16 +525,13 @@ class FormationController:
         travel = beta.copy()  # goal angle off the travel direction (wrapped only where it differs)
         travel[back] = wrap_angle(beta[back] + np.pi)
         heading_t = np.where(back, heading + np.pi, heading)
-        # A moving robot parks only when its low-passed error is inside a noise-driven band too:
-        # on the raw error alone it stopped the first frame noise showed it inside, anywhere up
-        # to the band from its goal (25 robots, 1 px at 6.5 m: a 22 mm band, the formation
-        # stuck at 22 mm against a tolerance of 18.75 mm). The low-passed error lags an
+        # Once noise sets the band, a moving robot parks on its low-passed error, against that
+        # error's own noise (the band scaled by sqrt(a / (2 - a)), 0.24 at 30 Hz). On the raw
+        # error it stopped the first frame noise showed it inside the band, anywhere up to 3
+        # sigma out: 22 mm against an 18.75 mm tolerance (1 px at 6.5 m), 17 cm against 9.4 cm
+        # (1 px at 50 m), and neither formation converged. The low-passed error lags an
         # approach, so the robot drives on until it is close on average, and parks there.
         # Without noise the band is the constant goal_deadband_m and the raw error is exact.
-        # A moving robot parks on its low-passed error alone once noise sets the band, against
-        # that error's own noise (the band scaled by sqrt(a / (2 - a)), 0.24 at 30 Hz): judged
-        # by the raw error against the raw band it stopped up to 3 sigma out, 17 cm under a
-        # camera at 50 m with 1 px of noise -- twice the tolerance, and never converged.
         noisy = band_m > gains.goal_deadband_m
         judged = np.where(was_parked, np.abs(ef), np.abs(ef) if noisy else rho)
         if noisy:
