@@ -210,7 +210,7 @@ class FormationController:
         self._noise_var = 0.0  # per-axis position noise, image units^2
         self._z_prev = np.full(self.n, np.nan, dtype=complex)
         self._still = np.zeros(self.n, dtype=bool)  # commanded exactly zero last frame
-        self._vel_img: np.ndarray | None = None  # the image velocity each robot was commanded last frame
+        self._cmd = None  # last frame's (v, omega, heading, height, idx, period): _commanded_motion
         self._frame_motion = None
         self._cmd_heading, self._cmd_height = np.zeros(self.n), 1.0
         self._fit_extent = None  # (angles, x extent, y extent) of the target turned, unit height
@@ -749,14 +749,8 @@ class FormationController:
             full[idx] = speed
             self._sent.append((self._clock, full))
         still = (v_travel == 0.0) & (w_travel == 0.0)
-        # Image units a second along the chord of the coming frame's arc (the image turns the
-        # other way to the world: its heading changes by -omega dt); NaN: heading unknown.
-        vel = v * np.exp(1j * (self._cmd_heading - 0.5 * omega * self._period_s)) / self._cmd_height
-        if idx is None:
-            self._vel_img = vel
-        else:
-            self._vel_img = np.full(self.n, np.nan, dtype=complex)
-            self._vel_img[idx] = vel
+        # What was commanded, for _commanded_motion (only computed when the next frame needs it).
+        self._cmd = (v.copy(), omega.copy(), self._cmd_heading, self._cmd_height, idx, self._period_s)
         if idx is None:
             self._still = still
             self._backwards = v < 0.0
@@ -810,14 +804,26 @@ class FormationController:
                 return A, t
         if self._frame_motion is not None:
             return self._frame_motion
-        if dt > 0 and self._vel_img is not None:
-            moved = prev + self._vel_img[sel] * dt  # where each would be had the image not moved
+        if dt > 0 and self._cmd is not None:
+            moved = prev + self._commanded_motion()[sel] * dt  # where each would be had the image not moved
             ok = (self._seen_age[sel] == 0.0) & np.isfinite(moved)
             if np.count_nonzero(ok) >= MOTION_MIN_STILL:
                 A, t, _ = fit_similarity_c(moved[ok], z[ok])
                 if A == A:
                     return A, t
         return image_motion
+
+    def _commanded_motion(self) -> np.ndarray:
+        """(n,) image velocity (image units a second) each robot was commanded last frame, along
+        the chord of the frame's arc (the image turns the other way to the world: its heading
+        changes by -omega dt); NaN: heading unknown or not commanded."""
+        v, omega, heading, height_m, idx, period_s = self._cmd
+        vel = v * np.exp(1j * (heading - 0.5 * omega * period_s)) / height_m
+        if idx is None:
+            return vel
+        full = np.full(self.n, np.nan, dtype=complex)
+        full[idx] = vel
+        return full
 
     def _carry_unseen(self, image_motion, dt: float) -> None:
         """Robots not seen keep their last place, carried along by the image's own motion."""
