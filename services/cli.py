@@ -658,7 +658,8 @@ def _cmd_estop(args: argparse.Namespace) -> int:
     from .runtime import zenoh_config
 
     info, endpoint, conf = _stack_link(args, "stops")
-    fleet = args.fleet or info.get("fleet") or "default"
+    # --connect names another router: its fleet is --fleet's (default), not the run dir stack's
+    fleet = args.fleet or (None if args.connect else info.get("fleet")) or "default"
     keys = Keys(fleet)
     if not 0 < len(args.source) <= 64:  # the schema's bound: a longer name would be refused unseen
         raise SystemExit(f"skyherd: --source must be 1 to 64 characters, got {len(args.source)}")
