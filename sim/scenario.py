@@ -554,6 +554,11 @@ def _check(sc: Scenario, src: str) -> None:
         fail(key, f"robots {i} and {j} are {d:.3g} m apart in the target, closer than avoidance.safety_radius_m "
                   f"({s_m}): no formation keeps both at their goals")
     radius = s_m + 2.0 * a.lookahead_m + a.margin_m
+    if a.method == "cbf" and a.enabled and d < radius and d * FIT_SHARE <= s_m:
+        # No look-ahead fits at all: the fit (see _barrier_fitted) needs the goals more than s / 0.98 apart.
+        fail(key, f"robots {i} and {j} are {d:.3g} m apart in the target: the barrier filter needs goals more than "
+                  f"avoidance.safety_radius_m / {FIT_SHARE} = {s_m / FIT_SHARE:.4g} m apart, room for its look-ahead "
+                  f"points and margin; spread the target or lower the safety radius")
     if a.method == "cbf" and a.enabled and d < radius:
         fail(key, f"robots {i} and {j} are {d:.3g} m apart in the target, closer than the barrier filter keeps their "
                   f"look-ahead points (safety_radius_m + 2 lookahead_m + margin_m = {radius:.3g} m): lower "

@@ -114,6 +114,9 @@ def _two_columns(pitch: float, extra: str = "", target_pitch: float | None = Non
      "twice robots.footprint_radius_m"),
     (_two_columns(0.85, "lookahead_m = 0.1\nmargin_m = 0.05\n"), "target.world_points",
      "closer than the barrier filter keeps their look-ahead points"),
+    # between s and s / 0.98: no look-ahead fits, and nothing was fitted (a helper's goals at 1.01 s)
+    (_two_columns(1.0, "", 0.7575), "target.world_points",
+     "needs goals more than avoidance.safety_radius_m / 0.98 = 0.7653 m apart"),
 ])
 def test_geometry_no_controller_can_satisfy_is_a_load_error(text, key, words):
     """Found by trying unseen scenarios: each of these loaded, then never converged (or began
