@@ -527,6 +527,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _zenoh_why(exc: Exception) -> str:
+    """A zenoh error's message without the source path zenoh appends to it."""
+    return str(exc).split(" at /", 1)[0].rstrip(". ")
+
+
 def _stack_link(args: argparse.Namespace, verb: str) -> tuple[dict, str, object]:
     """``(stack info, endpoint, zenoh config or None)`` of the stack a command talks to:
     ``--connect`` if given; else the stack up in ``--run-dir`` (through its site's router over
@@ -542,7 +547,7 @@ def _stack_link(args: argparse.Namespace, verb: str) -> tuple[dict, str, object]
     run = RunDir(Path(args.run_dir).resolve())
     info = json.loads(run.stack.read_text()) if run.stack.is_file() and run.supervisord_pid() else {}
     conf = None
-    site_file = getattr(args, "site", None) or info.get("site")
+    site_file = args.site or info.get("site")
     if site_file:
         from skyherd.deploy.site import SiteError, load as load_site
 
@@ -550,7 +555,7 @@ def _stack_link(args: argparse.Namespace, verb: str) -> tuple[dict, str, object]
 
         try:
             site = load_site(site_file)
-            conf = _site_conf(site, getattr(args, "identity", None))
+            conf = _site_conf(site, args.identity)
         except SiteError as exc:
             print(f"skyherd: {exc}", file=sys.stderr)
             raise SystemExit(2) from None
@@ -587,8 +592,8 @@ def _cmd_watch(args: argparse.Namespace) -> int:
     try:
         rt, mon = observe(endpoint, fleet, shape, connect_wait_s=3.0, conf=conf)
     except zenoh.ZError as exc:
-        why = str(exc).split(" at /", 1)[0].rstrip(". ")  # zenoh appends its own source path
-        print(f"skyherd: no router answers at {endpoint} ({why}); is a stack up? (--connect ENDPOINT)", file=sys.stderr)
+        print(f"skyherd: no router answers at {endpoint} ({_zenoh_why(exc)}); is a stack up? (--connect ENDPOINT)",
+              file=sys.stderr)
         return 1
     try:
         if not mon.wait_for(lambda o: o.health, min(5.0, args.duration)):
@@ -655,7 +660,7 @@ def _cmd_estop(args: argparse.Namespace) -> int:
     from skyherd.protocol.keys import Keys
     from skyherd.protocol.messages import Codec, EStop
 
-    from .runtime import zenoh_config
+    from .runtime import HEALTH_PERIOD_S, zenoh_config
 
     info, endpoint, conf = _stack_link(args, "stops")
     # --connect names another router: its fleet is --fleet's (default), not the run dir stack's
@@ -673,8 +678,7 @@ def _cmd_estop(args: argparse.Namespace) -> int:
     try:
         session = zenoh.open(conf)
     except zenoh.ZError as exc:
-        why = str(exc).split(" at /", 1)[0].rstrip(". ")  # zenoh appends its own source path
-        print(f"skyherd: no router answers at {endpoint} ({why}): the e-stop was NOT sent; is the stack up? "
+        print(f"skyherd: no router answers at {endpoint} ({_zenoh_why(exc)}): the e-stop was NOT sent; is the stack up? "
               "(--run-dir D, or --connect ENDPOINT)", file=sys.stderr)
         return 1
     with session:
@@ -697,9 +701,10 @@ def _cmd_estop(args: argparse.Namespace) -> int:
         from .bridge import estop_holders
 
         if args.release and matched:
-            # A release is no race: first the bridge's word on who holds the stop, so that a
-            # mistyped source is not "released" while the stop it meant stays on.
-            end = time.monotonic() + 1.5
+            # A release is no race: first the bridge's word on who holds the stop (its health
+            # report, once a second: three periods' grace on a busy machine), so that a mistyped
+            # source is not "released" while the stop it meant stays on.
+            end = time.monotonic() + 3.0 * HEALTH_PERIOD_S
             while not reports and time.monotonic() < end:
                 time.sleep(0.01)
             if reports and args.source not in (holders := estop_holders(reports[-1].detail)):
@@ -852,6 +857,13 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         p.add_argument("--run-dir", default=DEFAULT_RUN_DIR, help=f"where config, socket, pid and logs live "
                        f"(default {DEFAULT_RUN_DIR})")
 
+    def link_args(p, verb: str) -> None:
+        """Which running stack a command talks to (see _stack_link)."""
+        p.add_argument("--site", metavar="SITE.toml", help="a site's stack, through its router over mutual TLS")
+        p.add_argument("--as", dest="identity", default=None, metavar="NAME",
+                       help=f"with --site: the certificate to {verb} with (default: the site's first operator)")
+        stack_args(p, scenario=False)
+
     def vision_args(p) -> None:
         p.add_argument("--jpeg-rate", type=float, default=None, metavar="HZ",
                        help="camera frames per second sent to telemetry as JPEG, 0 for none (default: the "
@@ -952,21 +964,15 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--target", default=None, metavar="FILE.json", help="...or this target file")
     p.add_argument("--duration", type=float, default=10.0, metavar="S", help="seconds to watch (default 10)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--site", metavar="SITE.toml", help="a site's stack, through its router over mutual TLS")
-    p.add_argument("--as", dest="identity", default=None, metavar="NAME",
-                   help="with --site: the certificate to watch with (default: the site's first operator)")
-    stack_args(p, scenario=False)
+    link_args(p, "watch")
     p.set_defaults(func=_cmd_watch)
 
     p = sub.add_parser("estop", help="engage (or --release) the emergency stop of a fleet")
     from .runtime import add_common_args
 
-    add_common_args(p, scenario=False)
+    add_common_args(p, scenario=False, telemetry=False)
     p.set_defaults(fleet=None)  # the run dir's stack's, else default
-    stack_args(p, scenario=False)
-    p.add_argument("--site", metavar="SITE.toml", help="a site's stack, through its router over mutual TLS")
-    p.add_argument("--as", dest="identity", default=None, metavar="NAME",
-                   help="with --site: the certificate to stop with (default: the site's first operator)")
+    link_args(p, "stop")
     p.add_argument("--release", action="store_true", help="release instead of engage")
     p.add_argument("--source", default="operator",
                    help="who holds the stop (default operator); a release only lifts that source's stop")

@@ -38,8 +38,8 @@ BURST_QUIET_S: float = 5.0  # a reject after this much quiet starts a new burst 
 log = logging.getLogger("skyherd")
 
 
-def add_common_args(parser: argparse.ArgumentParser, scenario: bool = True) -> None:
-    """The flags every service takes."""
+def add_common_args(parser: argparse.ArgumentParser, scenario: bool = True, telemetry: bool = True) -> None:
+    """The flags every service takes (``telemetry=False``: a command that logs nothing to Rerun)."""
     g = parser.add_argument_group("zenoh")
     g.add_argument("--mode", choices=["client", "peer", "router"], default="client",
                    help="Zenoh session mode (default client: talk through the router)")
@@ -53,9 +53,10 @@ def add_common_args(parser: argparse.ArgumentParser, scenario: bool = True) -> N
     if scenario:
         parser.add_argument("--scenario", default="fig5", help="built-in scenario name or .toml path (default fig5)")
     parser.add_argument("--log-level", default=os.environ.get("SKYHERD_LOG", "INFO"), help="logging level")
-    from .telemetry import add_telemetry_args
+    if telemetry:
+        from .telemetry import add_telemetry_args
 
-    add_telemetry_args(parser)
+        add_telemetry_args(parser)
 
 
 def add_camera_arg(parser: argparse.ArgumentParser) -> None:

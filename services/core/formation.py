@@ -392,14 +392,17 @@ class FormationController:
         if self._view is not None:
             k = self.params.view_margin * min(view[1] - view[0], view[3] - view[2])
             box = (view[0] + k, view[1] - k, view[2] + k, view[3] - k)
+        d = None  # each goal from the goals' centroid (image units), where the view needs it
         if box is not None and self._all_in_target:
-            turned = self._turned_to_fit(Ad, target, height_m, box)
+            d = (target - self._target_mean) * Ad.conjugate()
+            turned = self._turned_to_fit(Ad, d, height_m, box)
             if turned is not None:
                 # The placement turned about the goals' centroid: H^d still maps these goals.
                 c = complex(np.mean(goals_all))
                 Ad = turned
                 td = self._target_mean - c * Ad
                 goals_all = goal_points_c(Ad, td, target)
+                d = (target - self._target_mean) * Ad.conjugate()
         spread = self._spread
         if spread > 1.0 and box is not None:
             # Spread no wider than the view holds at this turn of the placement: a spread star or
@@ -409,14 +412,14 @@ class FormationController:
             # The bound is where the filter's walls stand (half the goals' margin in): goals past
             # them cannot be reached; short of that, goals_in_view's centring copes (crowd50_grid
             # exceeds the goals' box while spread, and converges faster for it).
-            d = (target - self._target_mean) * Ad.conjugate()  # each goal from the centroid
-            d = d[np.isfinite(d)]
+            # (a spread target has every robot in it: d is set)
             wall_w, wall_h = view[1] - view[0] - k, view[3] - view[2] - k
             wide = max(float(np.ptp(d.real)) / wall_w, float(np.ptp(d.imag)) / wall_h)
             if wide > 0 and spread * wide > 1.0:
                 spread = self._spread = max(1.0, 1.0 / wide)
         if spread > 1.0:  # the placement, scaled about the target's centroid (see _spread_plan)
-            goals_all = goals_all + (spread - 1.0) * (target - self._target_mean) * Ad.conjugate()
+            goals_all = goals_all + (spread - 1.0) * (d if d is not None else
+                                                      (target - self._target_mean) * Ad.conjugate())
         self.fits_view = True
         if box is not None:
             shift = shift_into_box(goals_all, box)
@@ -504,8 +507,10 @@ class FormationController:
         ef = np.where(np.isfinite(ef), ef + a * (err - ef), err)
         was_parked = self._parked if idx is None else self._parked[idx]
         still = self._still[sel] & was_parked
-        camera_motion = self._camera_motion(z, sel, still, image_motion, dt)
-        self._cmd_heading, self._cmd_height = heading, height_m  # what _finish's image velocities need
+        # The image's own motion, for robots not seen and the view's walls (before _z_prev moves on).
+        camera_motion = (self._camera_motion(z, sel, still, image_motion, dt)
+                         if idx is not None or self._view is not None else None)
+        self._cmd_heading, self._cmd_height = heading, height_m  # what _finish keeps for the next frame
         if image_motion is not None and still.any():
             A_m, t_m = image_motion
             r = z[still] - (A_m * self._z_prev[sel][still] + t_m)
@@ -762,12 +767,15 @@ class FormationController:
         self._store_parked(parked, idx)
         return v, omega, code, (omega - omega_law) if omega_law is not None else np.zeros(v.shape[0])
 
-    def _turned_to_fit(self, Ad: complex, target: np.ndarray, height_m: float, box) -> complex | None:
+    def _turned_to_fit(self, Ad: complex, d: np.ndarray, height_m: float, box) -> complex | None:
         """The rotation nearest eq. (7)'s ``Ad`` at which the placed target fits ``box``, when it
-        does not fit at ``Ad`` but would turned (None otherwise). Eq. (7) turns the placement
-        to the robots' least-squares fit, however that lies in the image: a line 31 m long was
-        placed across a 20 m short side under a camera whose long side holds 35 m, its ends held
-        at the walls for good while the crowd pressed against them."""
+        does not fit at ``Ad`` (``d``: the goals about their centroid there, image units) but
+        would turned; None otherwise. Eq. (7) turns the placement to the robots' least-squares
+        fit, however that lies in the image: a line 31 m long was placed across a 20 m short
+        side under a camera whose long side holds 35 m, its ends held at the walls for good
+        while the crowd pressed against them."""
+        if np.ptp(d.real) <= box[1] - box[0] and np.ptp(d.imag) <= box[3] - box[2]:
+            return None
         if self._fit_extent is None:
             # Extent of the target at unit height, turned by each of FIT_TURNS angles: the box
             # check is then two comparisons per angle, at any height.
@@ -777,9 +785,6 @@ class FormationController:
             self._fit_extent = (psi, np.ptp(r.real, axis=1), np.ptp(r.imag, axis=1))
         psi, wx, wy = self._fit_extent
         bw, bh = (box[1] - box[0]) * height_m, (box[3] - box[2]) * height_m  # metres
-        d = (target - self._target_mean) * Ad.conjugate()  # the goals about their centroid, image units
-        if np.ptp(d.real) * height_m <= bw and np.ptp(d.imag) * height_m <= bh:
-            return None
         fits = (wx <= bw) & (wy <= bh)
         if not fits.any():
             return None  # too large at every turn: shift_into_box centres it

@@ -302,6 +302,39 @@ class FilterResult:
     violation: np.ndarray  # (N,) > 0 when no command met every constraint
 
 
+def _solve_live(A: np.ndarray, b: np.ndarray, x0: np.ndarray, live: np.ndarray, x: np.ndarray,
+                viol: np.ndarray) -> None:
+    """``min |x - x0|^2 s.t. A[r, k] . x <= b[r, k]`` over the ``live`` constraints of each row
+    ``r``, written into ``x`` and ``viol`` for the rows with at least one (the others are left
+    as given)."""
+    count = live.sum(axis=1)
+    # Most robots have one live constraint: the optimum is then the projection on its line (it
+    # is violated, or the robot would not be here).
+    one = np.flatnonzero(count == 1)
+    if one.size:
+        k1 = np.argmax(live[one], axis=1)
+        a1, b1 = A[one, k1], b[one, k1]
+        f = (np.einsum("rc,rc->r", a1, x0[one]) - b1) / np.einsum("rc,rc->r", a1, a1)
+        x[one] = x0[one] - f[:, None] * a1
+        viol[one] = 0.0
+    # The candidate search grows with K^2: rows go in bands of live counts, so one robot with
+    # many live constraints does not make every other robot pay for them.
+    lo = 1
+    for hi in (2, 4, int(count.max(initial=0))):
+        many = np.flatnonzero((count > lo) & (count <= hi))
+        lo = max(lo, hi)
+        if not many.size:
+            continue
+        kk = int(count[many].max())
+        order = np.argsort(~live[many], axis=1, kind="stable")[:, :kk]  # live ones first
+        Am = np.take_along_axis(A[many], order[..., None], axis=1)
+        bm = np.take_along_axis(b[many], order, axis=1)
+        pad = ~np.take_along_axis(live[many], order, axis=1)
+        Am[pad] = 0.0
+        bm[pad] = 1.0
+        x[many], viol[many] = qp2_batch(Am, bm, x0[many])
+
+
 def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_nom: np.ndarray,
                    movable: np.ndarray, params: SafetyParams, limits: Limits,
                    reach_m: float | None = None, priority: np.ndarray | None = None,
@@ -429,59 +462,20 @@ def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_
                 inside = (b < 0).any(axis=1)
                 if inside.any():
                     live[inside] = (A[inside] != 0).any(axis=-1)
-                count = live.sum(axis=1)
                 # Rows with no live constraint (only degenerate ones: coincident points) keep x0.
                 x, viol = x0.copy(), np.maximum((ax0 - b).max(axis=1), 0.0)
-                # Most robots have one live constraint: the optimum is then the projection on its
-                # line (it is violated, or the robot would not be here).
-                one = np.flatnonzero(count == 1)
-                if one.size:
-                    k1 = np.argmax(live[one], axis=1)
-                    a1, b1 = A[one, k1], b[one, k1]
-                    f = (np.einsum("rc,rc->r", a1, x0[one]) - b1) / np.einsum("rc,rc->r", a1, a1)
-                    x[one] = x0[one] - f[:, None] * a1
-                    viol[one] = 0.0
-                # The candidate search grows with K^2: rows go in bands of live counts, so one
-                # robot with many live constraints does not make every other robot pay for them.
-                lo = 1
-                for hi in (2, 4, int(count.max())):
-                    many = np.flatnonzero((count > lo) & (count <= hi))
-                    lo = max(lo, hi)
-                    if not many.size:
-                        continue
-                    kk = int(count[many].max())
-                    order = np.argsort(~live[many], axis=1, kind="stable")[:, :kk]  # live ones first
-                    Am = np.take_along_axis(A[many], order[..., None], axis=1)
-                    bm = np.take_along_axis(b[many], order, axis=1)
-                    pad = ~np.take_along_axis(live[many], order, axis=1)
-                    Am[pad] = 0.0
-                    bm[pad] = 1.0
-                    x[many], viol[many] = qp2_batch(Am, bm, x0[many])
+                _solve_live(A, b, x0, live, x, viol)
                 if near_wall is not None:
                     # No command keeps both the neighbours and the view: the neighbours win (a
                     # robot out of sight is held; two robots pressed together against a wall
                     # collide). The programme again on the pair rows alone, as the kernel does.
                     K = idx.shape[1]
                     redo = np.flatnonzero((viol > INFEASIBLE) & live[:, K:].any(axis=1))
-                    pair_live = live[redo, :K]
-                    n_live = pair_live.sum(axis=1)
-                    one = redo[n_live == 1]
-                    if one.size:
-                        k1 = np.argmax(live[one, :K], axis=1)
-                        a1, b1 = A[one, k1], b[one, k1]
-                        f = (np.einsum("rc,rc->r", a1, x0[one]) - b1) / np.einsum("rc,rc->r", a1, a1)
-                        x[one] = x0[one] - f[:, None] * a1
-                        viol[one] = 0.0
-                    many = redo[n_live > 1]
-                    if many.size:
-                        kk = int(n_live.max())
-                        order = np.argsort(~live[many, :K], axis=1, kind="stable")[:, :kk]
-                        Am = np.take_along_axis(A[many, :K], order[..., None], axis=1)
-                        bm = np.take_along_axis(b[many, :K], order, axis=1)
-                        pad = ~np.take_along_axis(live[many, :K], order, axis=1)
-                        Am[pad] = 0.0
-                        bm[pad] = 1.0
-                        x[many], viol[many] = qp2_batch(Am, bm, x0[many])
+                    redo = redo[live[redo, :K].any(axis=1)]
+                    if redo.size:
+                        xr, vr = x[redo], viol[redo]
+                        _solve_live(A[redo, :K], b[redo, :K], x0[redo], live[redo, :K], xr, vr)
+                        x[redo], viol[redo] = xr, vr
                 rows = act[bad]
                 v[rows], w[rows] = x[:, 0], x[:, 1] / lam
                 active[rows] = True
