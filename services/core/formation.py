@@ -166,6 +166,10 @@ REVERSE_HYSTERESIS: float = math.radians(15.0)
 FIT_TURNS: int = 720
 # Parked robots it takes to fit the image's own motion on them rather than on everyone.
 MOTION_MIN_STILL: int = 3
+# A spread target contracts with its outermost goal at this share of v_max: the robots follow
+# their goals near full speed, and the rest leaves room to steer (at 0.5 crowd50_grid spent
+# 6 s of its 33 contracting; 3.4 s at 0.9).
+CONTRACT_SPEED: float = 0.9
 
 _NAN_PAIR: tuple[complex, complex] = (complex("nan"), complex("nan"))
 
@@ -253,7 +257,7 @@ class FormationController:
         pitch of 1.8 safety radii no robot can. So a target with interior goals packed closer
         than that is first placed scaled about its centroid until its pitch is ``2.1 D``; once
         every robot is within one pitch of its goal it contracts to its true size at a rate that
-        moves the outermost goal at half the speed limit."""
+        moves the outermost goal at ``CONTRACT_SPEED`` of the speed limit."""
         p = self.params
         if not (p.spread and p.method == "cbf" and p.avoidance.enabled and p.assignment == "fixed"
                 and self._all_in_target and self.n >= 4):
@@ -273,7 +277,7 @@ class FormationController:
         if not inside.any() or scale <= 1.0:
             return 1.0, 0.0, 0.0
         r_max = float(np.abs(w - w.mean()).max())
-        return scale, pitch, 0.5 * p.gains.v_max / r_max
+        return scale, pitch, CONTRACT_SPEED * p.gains.v_max / r_max
 
     def target_at(self, height_m: float) -> np.ndarray:
         """The target (complex image points) as it would look from ``height_m``."""

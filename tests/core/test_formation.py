@@ -288,10 +288,17 @@ def test_a_dense_target_with_goals_inside_it_is_approached_spread_then_contracte
     for _ in range(100):
         ctl.tick(z, 5.0, np.zeros(50), dt=0.1)  # the robots stay put: the goals move off them...
     assert 1.0 < ctl._spread < scale  # ...and contraction waits for the robots
+    speeds, r_max = [], np.abs(as_c(g) - as_c(g).mean()).max()
     for _ in range(1000):
         z = np.column_stack([res.goals_c.real, res.goals_c.imag])  # robots that keep up
+        before = ctl._spread
         res = ctl.tick(z, 5.0, np.zeros(50), dt=0.1)
+        speeds.append((before - ctl._spread) * r_max / 0.1)  # the outermost goal's inward speed
     assert ctl._spread == 1.0
+    # Near full speed: the outermost goal contracts at 0.9 v_max (at 0.5 crowd50_grid spent 6 s
+    # of its 33 contracting).
+    v_max = ctl.params.gains.v_max
+    assert max(speeds) == pytest.approx(0.9 * v_max, rel=0.02)
     assert_allclose(np.abs(res.goals_c - res.goals_c.mean()), np.abs(as_c(g / 5.0) - as_c(g / 5.0).mean()), atol=1e-9)
 
 
