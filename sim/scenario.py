@@ -282,9 +282,15 @@ def derive_defaults(sc: Scenario) -> Scenario:
     v_max = c.v_max_mps or pre.get("v_max_mps", 1.0)
     if r.wheel_max_mps is not None:
         v_max = min(v_max, r.wheel_max_mps)
-    omega_max = c.omega_max_rps or pre.get("omega_max_rps", 3.0)
-    if r.wheel_max_mps is not None and r.wheel_base_m is not None:
-        omega_max = min(omega_max, 2.0 * r.wheel_max_mps / r.wheel_base_m)
+    # The turn rate: as given, else what the wheels allow (a differential drive turns on the spot
+    # at 2 wheel_max / base), else 3 rad/s. The wheels bound a given rate too. (Left at 3 rad/s
+    # with wheels stated, a GRITSBot scaled x5 turned slower than the wheels allow and took
+    # 1.55x its limit where the GRITSBot took 1.38x.)
+    wheel_turn = (2.0 * r.wheel_max_mps / r.wheel_base_m
+                  if r.wheel_max_mps is not None and r.wheel_base_m is not None else None)
+    omega_max = c.omega_max_rps or pre.get("omega_max_rps") or wheel_turn or 3.0
+    if wheel_turn is not None:
+        omega_max = min(omega_max, wheel_turn)
     # Gains: turn at full rate from ~1 rad off; k_v = 0.8 k_omega keeps k_omega > k_v (see
     # services/core/control.py) with the fastest approach that allows.
     k_omega = c.k_omega or min(omega_max, 4.0)

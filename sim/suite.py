@@ -170,7 +170,9 @@ def build(case: Case, method: str = "cbf", assignment: str = "fixed", duration_s
         "target": {"world_points": (target * k).tolist(), "camera": {"x": 0.0, "y": 0.0, "yaw_deg": 0.0,
                                                                        "height_m": height},
                    "assignment": assignment},
-        "controller": {"v_max_mps": LAB["v_max"] * k},
+        # the paper's robots turn at 3 rad/s (fig5.toml), below what these wheels allow (3.64): a
+        # second robot, not the GRITSBot scaled
+        "controller": {"v_max_mps": LAB["v_max"] * k, **({} if case.scale == "lab" else {"omega_max_rps": 3.0})},
         "avoidance": {"method": method, "safety_radius_m": LAB["safety"] * k},
         "vision": {"dictionary": "DICT_4X4_100"},
     }

@@ -159,6 +159,21 @@ def test_gritsbot_preset_gives_the_wheel_model_and_its_limits():
     assert c.v_max_mps == 0.2 and c.omega_max_rps == pytest.approx(3.636, abs=1e-3)
 
 
+def test_stated_wheels_set_the_turn_rate_when_none_is_given():
+    """A differential drive turns on the spot at 2 wheel_max / base. A file stating its wheels
+    but no turn rate got 3 rad/s: a GRITSBot scaled x5 (3.64 rad/s) turned slower than its wheels
+    allow and took 1.55x its limit on a line where the GRITSBot took 1.38x."""
+    wheels = "[robots]\nwheel_base_m = 0.55\nwheel_max_mps = 1.0\nfootprint_radius_m = 0.25"
+    c = parse(GOOD.replace("[robots]", wheels).encode(), "t.toml").controller
+    assert c.omega_max_rps == pytest.approx(2 * 1.0 / 0.55)
+    assert c.k_omega == pytest.approx(2 * 1.0 / 0.55)  # the gains follow
+    given = parse((GOOD.replace("[robots]", wheels) + "[controller]\nomega_max_rps = 2.0\n").encode(), "t.toml").controller
+    assert given.omega_max_rps == 2.0  # a stated rate is kept...
+    fast = parse((GOOD.replace("[robots]", wheels) + "[controller]\nomega_max_rps = 9.0\n").encode(), "t.toml").controller
+    assert fast.omega_max_rps == pytest.approx(2 * 1.0 / 0.55)  # ...within what the wheels allow
+    assert parse(GOOD.encode(), "t.toml").controller.omega_max_rps == 3.0  # no wheels: 3 rad/s
+
+
 @pytest.mark.parametrize("seed", [0, 7, 20])
 def test_grid_dart_throwing_places_exactly_what_the_all_pairs_check_did(seed):
     """Same darts, same order, same verdicts: a seed's placement did not change with the grid."""
