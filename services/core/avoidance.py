@@ -42,7 +42,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .homography import as_real
 
@@ -105,6 +104,8 @@ def neighbour_pairs_ij(z: np.ndarray, r0: float) -> tuple[np.ndarray, np.ndarray
         dist[:: n + 1] = np.inf  # the diagonal: a robot is not its own neighbour
         k = (dist < r0).nonzero()[0]
         return k // n, k % n, diff[k], dist[k]
+    from scipy.spatial import cKDTree  # here: scipy.spatial takes ~0.3 s to import, and most runs never get here
+
     pairs = cKDTree(as_real(z)).query_pairs(r0, output_type="ndarray")
     i, j = pairs[:, 0], pairs[:, 1]
     d = z[i] - z[j]
