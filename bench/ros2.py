@@ -42,63 +42,14 @@ def _scenario(n: int, folder: str) -> str:
 
 
 def bench_ros2(sizes=SIZES, seconds: float = SECONDS, progress: bool = False) -> list[dict]:
-    import tempfile
-
-    from skyherd.services.bridge import BridgeService
-    from skyherd.deploy.launcher import free_port, router_config
-
     python = ros2_python()
     if python is None:
         raise SystemExit(f"skyherd bench ros2: {INSTALL_HINT}")
     rows = []
     for n in sizes:
-        with tempfile.TemporaryDirectory(prefix="skyherd-bench-ros2-") as tmp:
-            scenario = _scenario(n, tmp)
-            env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=str(private_domain_id()))
-            endpoint = f"tcp/127.0.0.1:{free_port()}"
-            fleet = f"benchros{n}"
-            keys = Keys(fleet)
-            router = Runtime("router", keys, router_config(endpoint), connect_wait_s=0.0)
-            bridge_rt = Runtime("bridge", keys, client_config(endpoint))
-            bridge = BridgeService(bridge_rt, list(range(n)), 1.0, 3.0, timeout_s=1.0)
-            stop = threading.Event()
-            bridge_thread = threading.Thread(target=bridge.run, args=(stop,), daemon=True)
-            bridge_thread.start()
-            out = os.path.join(tmp, "probe.json")
-            common = ["--connect", endpoint, "--fleet", fleet, "--scenario", scenario, "--discovery", "localhost",
-                      "--domain-id", env["ROS_DOMAIN_ID"]]
-            adapter = subprocess.Popen([python, "-m", "skyherd.services.ros2_robots", *common, "--type", "twist_stamped",
-                                        "--timeout", "5"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            probe = subprocess.Popen([python, "-m", "skyherd.bench.ros2", "--probe", out, "--robots", str(n),
-                                      *common], env=env, stdout=subprocess.PIPE, text=True)
-            try:
-                probe.stdout.readline()  # "ready": subscribed on both sides
-                time.sleep(2.0)  # DDS discovery between the adapter's writers and the probe's readers
-                ctl = Runtime("controller", keys, client_config(endpoint))
-                pub = ctl.publisher(keys.commands, CommandBatch)
-                ids = list(range(n))
-                frames = int(seconds * RATE_HZ)
-                next_t = time.monotonic()
-                for seq in range(1, frames + 1):
-                    pub.put(CommandBatch(header=FrameHeader(seq=seq, stamp_ns=time.time_ns()), ids=ids, v=[0.1] * n,
-                                         omega=[0.0] * n, status=[0] * n))
-                    next_t += 1.0 / RATE_HZ
-                    time.sleep(max(0.0, next_t - time.monotonic()))
-                time.sleep(1.0)
-                ctl.close()
-                probe.terminate()
-                probe.wait(20)
-                with open(out) as f:
-                    r = json.load(f)
-            finally:
-                for p in (adapter, probe):
-                    if p.poll() is None:
-                        p.kill()
-                    p.wait(5)
-                stop.set()
-                bridge_thread.join(5)  # its last zeros go out before its session closes
-                bridge_rt.close()
-                router.close()
+        env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=str(private_domain_id()))
+        r = _round(n, seconds, "dds", python, env)
+        zb = _round(n, seconds, "zenoh-bridge", sys.executable, env)
         floor = np.asarray(_floor(python, n, seconds, env))
         zen, ros, added = (np.asarray(r[k]) for k in ("zenoh_ms", "ros_ms", "added_ms"))
         rows.append({"robots": n, "commands": int(r["zenoh_heard"]), "ros_heard": int(r["ros_heard"]),
@@ -107,10 +58,71 @@ def bench_ros2(sizes=SIZES, seconds: float = SECONDS, progress: bool = False) ->
                      "added_p50_ms": float(np.percentile(added, 50)), "added_p99_ms": float(np.percentile(added, 99)),
                      "floor_p50_ms": float(np.percentile(floor, 50)) if floor.size else None,
                      "over_floor_p50_ms": float(np.percentile(added, 50) - np.percentile(floor, 50)) if floor.size
-                     else None})
+                     else None,
+                     # the same commands through --via zenoh-bridge: adapter -> the bridge's Zenoh key
+                     "bridge_heard": int(zb["ros_heard"]), "bridge_lost": int(zb["lost"]),
+                     "bridge_added_p50_ms": float(np.percentile(zb["added_ms"], 50)),
+                     "bridge_added_p99_ms": float(np.percentile(zb["added_ms"], 99))})
         if progress:
             print(f"bench ros2: {n} robots done", file=sys.stderr)
     return rows
+
+
+def _round(n: int, seconds: float, via: str, python: str, env: dict) -> dict:
+    """One round at n robots: a bridge in this process, the adapter (``via``) and a probe hearing
+    each command on Zenoh and where the adapter puts it; the probe's figures."""
+    import tempfile
+
+    from skyherd.services.bridge import BridgeService
+    from skyherd.deploy.launcher import free_port, router_config
+
+    with tempfile.TemporaryDirectory(prefix="skyherd-bench-ros2-") as tmp:
+        scenario = _scenario(n, tmp)
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        fleet = f"benchros{n}"
+        keys = Keys(fleet)
+        router = Runtime("router", keys, router_config(endpoint), connect_wait_s=0.0)
+        bridge_rt = Runtime("bridge", keys, client_config(endpoint))
+        bridge = BridgeService(bridge_rt, list(range(n)), 1.0, 3.0, timeout_s=1.0)
+        stop = threading.Event()
+        bridge_thread = threading.Thread(target=bridge.run, args=(stop,), daemon=True)
+        bridge_thread.start()
+        out = os.path.join(tmp, "probe.json")
+        common = ["--connect", endpoint, "--fleet", fleet, "--scenario", scenario]
+        ros = ["--discovery", "localhost", "--domain-id", env["ROS_DOMAIN_ID"]] if via == "dds" else []
+        adapter = subprocess.Popen([python, "-m", "skyherd.services.ros2_robots", *common, *ros, "--via", via,
+                                    "--type", "twist_stamped", "--timeout", "5"], env=env,
+                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        probe = subprocess.Popen([python, "-m", "skyherd.bench.ros2", "--probe", out, "--robots", str(n), "--via", via,
+                                  *common, *ros], env=env, stdout=subprocess.PIPE, text=True)
+        try:
+            probe.stdout.readline()  # "ready": subscribed on both sides
+            time.sleep(2.0 if via == "dds" else 0.5)  # discovery: DDS between the writers and readers; Zenoh is quick
+            ctl = Runtime("controller", keys, client_config(endpoint))
+            pub = ctl.publisher(keys.commands, CommandBatch)
+            ids = list(range(n))
+            frames = int(seconds * RATE_HZ)
+            next_t = time.monotonic()
+            for seq in range(1, frames + 1):
+                pub.put(CommandBatch(header=FrameHeader(seq=seq, stamp_ns=time.time_ns()), ids=ids, v=[0.1] * n,
+                                     omega=[0.0] * n, status=[0] * n))
+                next_t += 1.0 / RATE_HZ
+                time.sleep(max(0.0, next_t - time.monotonic()))
+            time.sleep(1.0)
+            ctl.close()
+            probe.terminate()
+            probe.wait(20)
+            with open(out) as f:
+                return json.load(f)
+        finally:
+            for p in (adapter, probe):
+                if p.poll() is None:
+                    p.kill()
+                p.wait(5)
+            stop.set()
+            bridge_thread.join(5)  # its last zeros go out before its session closes
+            bridge_rt.close()
+            router.close()
 
 
 def _floor(python: str, n: int, seconds: float, env: dict) -> list[float]:
@@ -204,17 +216,17 @@ def _probe(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="bench_ros2 probe")
     p.add_argument("--probe", required=True)
     p.add_argument("--robots", type=int, required=True)
+    p.add_argument("--via", default="dds")
     add_common_args(p)
     add_ros_args(p)
     args = p.parse_args(argv)
-    require_ros2("skyherd.bench.ros2", argv)
-    apply_discovery(args.domain_id, args.discovery)
-
-    import rclpy
-    from geometry_msgs.msg import TwistStamped
+    if args.via == "dds":
+        require_ros2("skyherd.bench.ros2", argv)
+        apply_discovery(args.domain_id, args.discovery)
 
     from skyherd.protocol.keys import robot_id_of
     from skyherd.protocol.messages import VelocityCommand
+    from skyherd.services.ros2_robots import CdrTwist
 
     zen_at: dict[tuple[int, int], int] = {}
     ros_at: dict[tuple[int, int], int] = {}
@@ -228,10 +240,50 @@ def _probe(argv: list[str]) -> int:
                 zen_at[(robot_id_of(key), cmd.header.stamp_ns)] = now
 
     rt.subscribe(rt.keys.robot_cmd_all, VelocityCommand, on_zenoh)
-    rclpy.init()
-    node = rclpy.create_node("bench_probe")
+    if args.via == "dds":
+        node = _ros_side(args.robots, ros_at, lock)
+    else:  # where a robot's zenoh-bridge-ros2dds would take it: robot<i>/cmd_vel, the same CDR bytes
+        def on_bridge_key(sample) -> None:
+            now = time.time_ns()
+            rid = int(str(sample.key_expr).split("/", 1)[0][len("robot"):])
+            with lock:
+                ros_at[(rid, CdrTwist.stamp_ns(sample.payload.to_bytes()))] = now
+
+        sub = rt.session.declare_subscriber("*/cmd_vel", on_bridge_key)
+        import signal
+
+        done = threading.Event()
+        signal.signal(signal.SIGTERM, lambda *_: done.set())
+        print("ready", flush=True)
+        done.wait()
+        sub.undeclare()
+    with lock:
+        both = [k for k in zen_at if k in ros_at]
+        lost = [k for k in zen_at if k not in ros_at and k[1] > 0]
+        result = {"zenoh_heard": len(zen_at), "ros_heard": len(ros_at), "lost": len(lost),
+                  "zenoh_ms": [(zen_at[k] - k[1]) * 1e-6 for k in both],
+                  "ros_ms": [(ros_at[k] - k[1]) * 1e-6 for k in both],
+                  "added_ms": [(ros_at[k] - zen_at[k]) * 1e-6 for k in both]}
+    with open(args.probe, "w") as f:
+        json.dump(result, f)
+    rt.close()
+    if args.via == "dds":
+        import rclpy
+
+        node.destroy_node()
+        rclpy.shutdown()
+    return 0
+
+
+def _ros_side(robots: int, ros_at: dict, lock: threading.Lock):
+    """The probe's rclpy subscriptions, one per robot topic; spins until SIGTERM, returns the node."""
+    import rclpy
+    from geometry_msgs.msg import TwistStamped
 
     from skyherd.services.ros2_robots import CdrTwist
+
+    rclpy.init()
+    node = rclpy.create_node("bench_probe")
 
     def on_ros(rid: int):
         def cb(data: bytes) -> None:
@@ -249,22 +301,10 @@ def _probe(argv: list[str]) -> int:
     # this one Python process hears all of them, and deserialising each (~20 us) would measure
     # the probe's queue, not the hop (floor at 100 robots 3.6 -> 1.6 ms when both went raw).
     qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
-    for rid in range(args.robots):
+    for rid in range(robots):
         node.create_subscription(TwistStamped, f"/robot{rid}/cmd_vel", on_ros(rid), qos, raw=True)
     _spin_until_sigterm(node)
-    with lock:
-        both = [k for k in zen_at if k in ros_at]
-        lost = [k for k in zen_at if k not in ros_at and k[1] > 0]
-        result = {"zenoh_heard": len(zen_at), "ros_heard": len(ros_at), "lost": len(lost),
-                  "zenoh_ms": [(zen_at[k] - k[1]) * 1e-6 for k in both],
-                  "ros_ms": [(ros_at[k] - k[1]) * 1e-6 for k in both],
-                  "added_ms": [(ros_at[k] - zen_at[k]) * 1e-6 for k in both]}
-    with open(args.probe, "w") as f:
-        json.dump(result, f)
-    rt.close()
-    node.destroy_node()
-    rclpy.shutdown()
-    return 0
+    return node
 
 
 if __name__ == "__main__":

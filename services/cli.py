@@ -250,9 +250,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         rows = bench_ros2(progress=not args.json and sys.stderr.isatty())
         title = ("the ROS 2 hop: bridge -> Zenoh -> ros2 adapter -> DDS -> rclpy callback, against the same commands "
                  "heard on Zenoh by the same process; added = ROS arrival - Zenoh arrival; floor = bare rclpy -> rclpy, same "
-                 "topics and rate (30 Hz, localhost DDS)")
+                 "topics and rate (30 Hz, localhost DDS); bridge_: the same through --via zenoh-bridge, the adapter "
+                 "putting the CDR on zenoh-bridge-ros2dds's keys (up to the bridge: its DDS hop on the robot not counted)")
         cols = [("robots", "d"), ("commands", "d"), ("lost", "d"), ("zenoh_p50_ms", ".3f"), ("ros_p50_ms", ".3f"),
-                ("added_p50_ms", ".3f"), ("added_p99_ms", ".3f"), ("floor_p50_ms", ".3f"), ("over_floor_p50_ms", ".3f")]
+                ("added_p50_ms", ".3f"), ("added_p99_ms", ".3f"), ("floor_p50_ms", ".3f"), ("over_floor_p50_ms", ".3f"),
+                ("bridge_lost", "d"), ("bridge_added_p50_ms", ".3f"), ("bridge_added_p99_ms", ".3f")]
     elif args.what == "controller":
         from skyherd.bench.controller import bench_controller
 

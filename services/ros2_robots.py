@@ -19,6 +19,13 @@ map (``--map robots.toml`` or the scenario's ``[ros2]`` table)::
     topic = "/tb3_0/cmd_vel"
     type = "twist_stamped"
 
+Two ways out (``--via``): ``dds`` (default) publishes with rclpy, as any ROS 2 node; ``zenoh-bridge``
+puts the same CDR bytes on the Zenoh key zenoh-bridge-ros2dds routes each topic on (the topic's
+name without its leading slash: ``/tb3_0/cmd_vel`` -> ``tb3_0/cmd_vel``), for robots that run that
+bridge -- no ROS 2 on skyherd's side, and the commands stay on Zenoh (and its TLS) up to the robot.
+Only the bytes and keys are checked here (no bridge binary can run on this machine): see the
+README's "Real robots over ROS 2".
+
 QoS: reliable, volatile, keep-last 1. Reliable because a reliable writer matches both
 reliable and best-effort readers (TurtleBot, Nav2 and ros2_control subscribe reliable with the
 default profile; a best-effort writer would match none of them); depth 1 because only the newest
@@ -194,45 +201,124 @@ def message_type(kind: str):
     return Twist if kind == "twist" else TwistStamped
 
 
-class Ros2RobotsService:
-    """Zenoh ``robot/<id>/cmd`` -> one rclpy publisher per robot."""
+class _DdsSink:
+    """One rclpy publisher per robot: the commands go out over DDS, as a ROS 2 node's would."""
 
-    name = "ros2"
-
-    def __init__(self, rt: Runtime, ids: list[int], topics: TopicMap, timeout_s: float = TIMEOUT_S):
+    def __init__(self, ids: list[int], topics: TopicMap):
         import rclpy
 
-        self.rt = rt
-        self.ids = ids
-        self.topics = topics
-        self.timeout_s = timeout_s
         self._rclpy = rclpy
         self._context = rclpy.context.Context()
         rclpy.init(context=self._context)
         self.node = rclpy.create_node("skyherd_robots", context=self._context)
         qos = command_qos()
-        self._pubs = {}
+        self._pubs = {rid: self.node.create_publisher(message_type(topics.topic(rid)[1]), topics.topic(rid)[0], qos)
+                      for rid in ids}
+
+    def put(self, rid: int, data: bytes) -> None:
+        self._pubs[rid].publish(data)  # serialised bytes: rclpy publishes them as they are
+
+    def unheard(self) -> list[int]:
+        return [rid for rid, pub in self._pubs.items() if pub.get_subscription_count() == 0]
+
+    def close(self) -> None:
+        self.node.destroy_node()
+        self._rclpy.shutdown(context=self._context)
+
+
+def bridge_key(topic: str, prefix: str = "") -> str:
+    """The Zenoh key zenoh-bridge-ros2dds routes a ROS 2 topic on: the topic's name without its
+    leading slash (``/tb3_0/cmd_vel`` -> ``tb3_0/cmd_vel``), after ``prefix/`` if one is given.
+    A node-relative name (``~/...``) has no node to be relative to here: an error."""
+    if topic.startswith("~"):
+        raise TopicMapError(f"{topic!r}: a node-relative topic cannot be reached through the Zenoh bridge; "
+                            "give the absolute name")
+    key = topic.lstrip("/")
+    return f"{prefix.strip('/')}/{key}" if prefix.strip("/") else key
+
+
+class _ZenohBridgeSink:
+    """One Zenoh publisher per robot on zenoh-bridge-ros2dds's key for its topic: the same CDR
+    bytes, no ROS 2 on this side (the bridge on the robot writes them to its DDS reader)."""
+
+    def __init__(self, session, ids: list[int], topics: TopicMap, prefix: str = ""):
+        import zenoh
+
+        # Reliable, as the DDS writer is; dropped, not blocking, when the link is congested (a
+        # command 33 ms old is worth nothing, and the next is on its way). Not express: batched
+        # with the frame's other commands. Measured at 100 robots, 30 Hz (skyherd bench ros2):
+        # express lost 13 % of the commands (2360 of 18000) at 4.1 ms; batched lost none at 2.1.
+        self._pubs = {rid: session.declare_publisher(bridge_key(topics.topic(rid)[0], prefix),
+                                                     reliability=zenoh.Reliability.RELIABLE,
+                                                     congestion_control=zenoh.CongestionControl.DROP)
+                      for rid in ids}
+        self.keys = {rid: str(pub.key_expr) for rid, pub in self._pubs.items()}
+
+    def put(self, rid: int, data: bytes) -> None:
+        self._pubs[rid].put(data)
+
+    def unheard(self) -> list[int]:
+        """Robots whose key no subscriber matches (no bridge routing that topic)."""
+        return [rid for rid, pub in self._pubs.items() if not pub.matching_status.matching]
+
+    def close(self) -> None:
+        for pub in self._pubs.values():
+            pub.undeclare()
+
+
+VIAS = ("dds", "zenoh-bridge")
+
+
+def _check_key(key: str) -> None:
+    """A key Zenoh accepts for a publisher: no wildcards, no empty chunks; TopicMapError if not."""
+    import zenoh
+
+    if any(c in key for c in "*$?#") or "//" in key or not key or key.endswith("/"):
+        raise TopicMapError(f"{key!r} is not a Zenoh key a publisher can use")
+    try:
+        zenoh.KeyExpr(key)
+    except Exception as exc:  # zenoh raises its own error type for a malformed key
+        raise TopicMapError(f"{key!r} is not a valid Zenoh key ({exc})") from None
+
+
+class Ros2RobotsService:
+    """Zenoh ``robot/<id>/cmd`` -> each robot's cmd_vel: over DDS (``via="dds"``, rclpy) or as the
+    same CDR bytes on zenoh-bridge-ros2dds's Zenoh keys (``via="zenoh-bridge"``, no ROS here)."""
+
+    name = "ros2"
+
+    def __init__(self, rt: Runtime, ids: list[int], topics: TopicMap, timeout_s: float = TIMEOUT_S,
+                 via: str = "dds", key_prefix: str = ""):
+        if via not in VIAS:
+            raise ValueError(f"via must be one of {', '.join(VIAS)}, got {via!r}")
+        self.rt = rt
+        self.ids = ids
+        self.topics = topics
+        self.timeout_s = timeout_s
+        self.via = via
+        self.sink = _DdsSink(ids, topics) if via == "dds" else _ZenohBridgeSink(rt.session, ids, topics, key_prefix)
         cdr = {kind: CdrTwist(kind, topics.frame_id) for kind in KINDS}
-        for rid in ids:
-            topic, kind = topics.topic(rid)
-            self._pubs[rid] = (self.node.create_publisher(message_type(kind), topic, qos), cdr[kind])
+        self._cdr = {rid: cdr[topics.topic(rid)[1]] for rid in ids}
         self._lock = threading.Lock()
         self._last_at = {rid: -float("inf") for rid in ids}  # monotonic time of the last command
         self._zeroed = {rid: True for rid in ids}  # the last thing sent was a zero
         self.zeros_sent = 0
         self._stopping = False
         rt.subscribe(rt.keys.robot_cmd_all, VelocityCommand, self._on_command)
-        log.info("ros2: %d robots, %s", len(ids),
-                 ", ".join(f"{rid}->{self.topics.topic(rid)[0]}" for rid in ids[:4]) + (" ..." if len(ids) > 4 else ""))
+        log.info("ros2 (%s): %d robots, %s", via, len(ids),
+                 ", ".join(f"{rid}->{self._where(rid)}" for rid in ids[:4]) + (" ..." if len(ids) > 4 else ""))
+
+    def _where(self, rid: int) -> str:
+        """The robot's topic, or under the Zenoh bridge its key."""
+        return self.sink.keys[rid] if isinstance(self.sink, _ZenohBridgeSink) else self.topics.topic(rid)[0]
 
     def _publish(self, rid: int, v: float, omega: float, stamp_ns: int) -> None:
-        pub, cdr = self._pubs[rid]
-        pub.publish(cdr.pack(v, omega, stamp_ns))  # serialised bytes: rclpy publishes them as they are
+        self.sink.put(rid, self._cdr[rid].pack(v, omega, stamp_ns))
         self.rt.counters["published"] += 1
 
     def _on_command(self, cmd: VelocityCommand, key: str) -> None:
         rid = robot_id_of(key)
-        if rid != cmd.robot or rid not in self._pubs:
+        if rid != cmd.robot or rid not in self._cdr:
             self.rt.reject(key, f"command for robot {cmd.robot} on the key of robot {rid}, or a robot with no topic",
                            "unknown_robot")
             return
@@ -270,8 +356,9 @@ class Ros2RobotsService:
         return stale
 
     def unheard(self) -> list[int]:
-        """Robots whose topic has no subscriber: a driver not running, or a wrong namespace."""
-        return [rid for rid, (pub, _) in self._pubs.items() if pub.get_subscription_count() == 0]
+        """Robots whose topic has no subscriber: a driver not running, or a wrong namespace (under
+        the Zenoh bridge: no bridge routing their key)."""
+        return self.sink.unheard()
 
     def run(self, stop: threading.Event) -> None:
         started = time.monotonic()
@@ -286,11 +373,14 @@ class Ros2RobotsService:
                 self.rt.degraded = bool(deaf) or (stale > 0 and self.rt.counters["published"] > 0)
                 parts = []
                 if deaf:
-                    parts.append(f"no subscriber on the topic of robots {deaf[:8]}{' ...' if len(deaf) > 8 else ''} "
-                                 f"(e.g. {self.topics.topic(deaf[0])[0]}): driver not running, or another name?")
+                    what = "Zenoh key" if self.via == "zenoh-bridge" else "topic"
+                    why = "no bridge routing it" if self.via == "zenoh-bridge" else "driver not running"
+                    parts.append(f"no subscriber on the {what} of robots {deaf[:8]}{' ...' if len(deaf) > 8 else ''} "
+                                 f"(e.g. {self._where(deaf[0])}): {why}, or another name?")
                 if stale:
                     parts.append(f"no commands from the bridge for {stale} of {len(self.ids)} robots: held at zero")
-                self.rt.detail = "; ".join(parts) or f"{len(self.ids)} robots on ROS 2"
+                self.rt.detail = "; ".join(parts) or (f"{len(self.ids)} robots on ROS 2"
+                                                      + (" through the Zenoh bridge" if self.via != "dds" else ""))
                 stop.wait(0.05)
         finally:
             with self._lock:
@@ -299,8 +389,7 @@ class Ros2RobotsService:
             for _ in range(3):  # reliable, but a driver that just joined may miss the first
                 self.zero_all()
                 time.sleep(0.05)
-            self.node.destroy_node()
-            self._rclpy.shutdown(context=self._context)
+            self.sink.close()
 
 
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
@@ -309,6 +398,12 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     add_topic_args(parser)
     parser.add_argument("--timeout", type=float, default=TIMEOUT_S, metavar="S",
                         help=f"zero a robot whose commands stop for this long (default {TIMEOUT_S} s)")
+    parser.add_argument("--via", choices=VIAS, default="dds",
+                        help="dds (default): rclpy publishers on each topic; zenoh-bridge: the same CDR bytes on "
+                             "the Zenoh key zenoh-bridge-ros2dds routes each topic on (the topic without its "
+                             "leading slash), for robots that run the bridge: no ROS 2 installed here")
+    parser.add_argument("--key-prefix", default="", metavar="P",
+                        help="with --via zenoh-bridge: put P/ before every key (a bridge whose keys are prefixed)")
     add_ros_args(parser)
     return parser
 
@@ -351,15 +446,22 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
     sc = load(args.scenario)
     try:
         topics = resolve_topics(args, sc)  # a bad map fails here, before anything starts
+        if args.via == "zenoh-bridge":
+            keys = [bridge_key(topics.topic(rid)[0], args.key_prefix) for rid in range(_fleet_size(sc))]
+            for key in keys:
+                _check_key(key)
+        elif args.key_prefix:
+            raise TopicMapError("--key-prefix is for --via zenoh-bridge")
     except TopicMapError as exc:
         raise SystemExit(f"skyherd ros2 robots: {exc}") from None
-    require_ros2("skyherd.services.ros2_robots", argv)
-    apply_discovery(args.domain_id, args.discovery)
+    if args.via == "dds":  # the Zenoh bridge needs no ROS 2 on this side
+        require_ros2("skyherd.services.ros2_robots", argv)
+        apply_discovery(args.domain_id, args.discovery)
     n = _fleet_size(sc)
 
     def run(stop: threading.Event) -> None:
         with Runtime("ros2", Keys(args.fleet), zenoh_config(args)) as rt:
-            Ros2RobotsService(rt, list(range(n)), topics, args.timeout).run(stop)
+            Ros2RobotsService(rt, list(range(n)), topics, args.timeout, args.via, args.key_prefix).run(stop)
 
     return serve(run)
 

@@ -341,3 +341,111 @@ def test_bench_ros2_hears_every_command_on_both_sides():
     assert row["lost"] == 0 and row["ros_heard"] >= row["commands"]
     assert 0.0 < row["zenoh_p50_ms"] < row["ros_p50_ms"] < 1000.0  # the ROS hop comes after the Zenoh one
     assert row["floor_p50_ms"] is not None and 0.0 < row["floor_p50_ms"] < 1000.0
+    # ...and through --via zenoh-bridge, every command reaches the bridge's key
+    assert row["bridge_lost"] == 0 and row["bridge_heard"] >= 3 * int(RATE_HZ) * 0.9
+    assert 0.0 < row["bridge_added_p50_ms"] <= row["bridge_added_p99_ms"] < 1000.0
+
+
+# ------------------------------------------------- the Zenoh-bridge path (no ROS needed on this side)
+def test_bridge_key_is_the_topic_without_its_slash_and_bad_ones_are_errors():
+    from skyherd.services.ros2_robots import bridge_key
+
+    assert bridge_key("/tb3_0/cmd_vel") == "tb3_0/cmd_vel"
+    assert bridge_key("robot1/cmd_vel") == "robot1/cmd_vel"  # relative to the root namespace
+    assert bridge_key("/robot1/cmd_vel", "lab/") == "lab/robot1/cmd_vel"
+    with pytest.raises(TopicMapError, match="node-relative"):
+        bridge_key("~/cmd_vel")
+    # From the command line: a clear error before anything starts.
+    out = subprocess.run([sys.executable, "-m", "skyherd.services.ros2_robots", "--scenario", "fig5", "--via",
+                          "zenoh-bridge", "--topic", "~/robot{id}/cmd_vel"], capture_output=True, text=True, timeout=60)
+    assert out.returncode != 0 and "node-relative" in out.stderr, out.stderr
+    out = subprocess.run([sys.executable, "-m", "skyherd.services.ros2_robots", "--scenario", "fig5", "--key-prefix",
+                          "lab"], capture_output=True, text=True, timeout=60)
+    assert out.returncode != 0 and "--key-prefix is for --via zenoh-bridge" in out.stderr, out.stderr
+
+
+def test_zenoh_bridge_path_puts_the_cdr_on_the_bridges_keys_after_the_bridge(tmp_path):
+    """``--via zenoh-bridge``: each robot's command as the CDR bytes rclpy would publish (pinned by
+    test_adapter_bytes_are_rclpys_serialisation), on the key zenoh-bridge-ros2dds routes its topic
+    on; zeros on the adapter's own watchdog and on exit; health says which keys no bridge hears.
+    No ROS 2 installed on this side: a plain Zenoh subscriber stands where the bridge would."""
+    import struct
+
+    from skyherd.protocol.messages import ServiceHealth
+    from skyherd.services.ros2_robots import CdrTwist
+    from skyherd.services.runtime import Codec
+
+    fleet, keys = "zbridge", Keys("zbridge")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    mapfile = tmp_path / "robots.toml"
+    mapfile.write_text('frame_id = "odom"\n[robots.0]\ntopic = "/tb3_0/cmd_vel"\ntype = "twist_stamped"\n')
+    router = Runtime("router", keys, router_config(endpoint), connect_wait_s=0.0)
+    test_rt = Runtime("controller", keys, client_config(endpoint))
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    adapter = subprocess.Popen([sys.executable, "-m", "skyherd.services.ros2_robots", "--connect", endpoint,
+                                "--fleet", fleet, "--scenario", "fig5", "--map", str(mapfile), "--via", "zenoh-bridge",
+                                "--key-prefix", "lab"], env=env)
+    health: queue.Queue = queue.Queue()
+    codec = Codec(ServiceHealth)
+    test_rt.session.declare_subscriber(keys.status("ros2"), lambda s: health.put(codec.decode(s.payload.to_bytes())))
+    got: queue.Queue = queue.Queue()
+    subs = []
+    try:
+        def state(pred, timeout_s: float) -> ServiceHealth:
+            end = time.monotonic() + timeout_s
+            while time.monotonic() < end:
+                try:
+                    h = health.get(timeout=0.2)
+                except queue.Empty:
+                    continue
+                if pred(h):
+                    return h
+            raise AssertionError(f"no such health report within {timeout_s} s")
+
+        # Nobody routes the keys yet: health names them.
+        h = state(lambda h: "no subscriber" in h.detail, 20)
+        assert h.state == "degraded" and "Zenoh key" in h.detail and "lab/" in h.detail, h.detail
+        for key in ("lab/tb3_0/cmd_vel", "lab/robot1/cmd_vel", "lab/robot2/cmd_vel", "lab/robot3/cmd_vel"):
+            subs.append(test_rt.session.declare_subscriber(key, lambda s: got.put((str(s.key_expr), s.payload.to_bytes()))))
+        state(lambda h: "no subscriber" not in h.detail, 10)
+        direct = {rid: test_rt.publisher(keys.robot_cmd(rid), VelocityCommand) for rid in (0, 1)}
+        stamp = 1_765_000_000_123_456_789
+        deadline = time.monotonic() + 10
+        seen: dict[str, bytes] = {}
+        while time.monotonic() < deadline and not ({"lab/tb3_0/cmd_vel", "lab/robot1/cmd_vel"} <= set(seen)):
+            direct[0].put(VelocityCommand(robot=0, v=0.3, omega=0.5, issued_ns=time.time_ns(),
+                                          header=FrameHeader(seq=1, stamp_ns=stamp)))
+            direct[1].put(VelocityCommand(robot=1, v=0.2, omega=-0.4, issued_ns=time.time_ns()))
+            time.sleep(0.03)
+            while not got.empty():
+                key, data = got.get()
+                if data[-48:] != bytes(48):  # not a zero
+                    seen[key] = data
+        assert seen.get("lab/tb3_0/cmd_vel") == CdrTwist("twist_stamped", "odom").pack(0.3, 0.5, stamp)
+        assert struct.unpack("<4s6d", seen["lab/robot1/cmd_vel"]) == (b"\x00\x01\x00\x00", 0.2, 0, 0, 0, 0, -0.4)
+        # The commands stop: the adapter's watchdog (0.3 s) sends zeros.
+        t0 = time.monotonic()
+        while True:
+            key, data = got.get(timeout=3)
+            if key == "lab/robot1/cmd_vel" and struct.unpack("<4s6d", data)[1] == 0.0:
+                break
+        assert time.monotonic() - t0 < 1.5
+        # On exit: the last word on every key is a zero.
+        for _ in range(5):
+            direct[1].put(VelocityCommand(robot=1, v=0.25, omega=0.0, issued_ns=time.time_ns()))
+            time.sleep(0.02)
+        adapter.send_signal(signal.SIGTERM)
+        assert adapter.wait(10) == 0
+        time.sleep(0.3)
+        last = {}
+        while not got.empty():
+            key, data = got.get()
+            last[key] = data
+        assert set(last) == {"lab/tb3_0/cmd_vel", "lab/robot1/cmd_vel", "lab/robot2/cmd_vel", "lab/robot3/cmd_vel"}
+        assert all(data[-48:] == bytes(48) for data in last.values())  # the six doubles are zero
+    finally:
+        if adapter.poll() is None:
+            adapter.kill()
+        adapter.wait(5)
+        test_rt.close()
+        router.close()
