@@ -9,7 +9,10 @@ of the same command (robot, frame stamp): exactly the ROS hop, the rest of the p
 ``lost`` = commands heard on Zenoh that never came out of ROS. The floor, in the same run: bare
 rclpy, one process publishing TwistStamped on N topics at the same rate to another (no skyherd
 at all) -- what any ROS 2 node in Python pays for one DDS hop on this machine. DDS discovery on
-localhost, a domain of the benchmark's own.
+localhost, a domain of the benchmark's own. ``bridge_*``: the same round with the adapter
+``--via zenoh-bridge``, the probe hearing each command on the key zenoh-bridge-ros2dds would
+take it from (``robot<i>/cmd_vel``): the adapter's hop to a robot's bridge, the bridge's own DDS
+hop not counted.
 """
 
 from __future__ import annotations
