@@ -100,8 +100,9 @@ def _round(n: int, seconds: float, via: str, python: str, env: dict) -> dict:
                                   *common, *ros], env=env, stdout=subprocess.PIPE, text=True)
         try:
             probe.stdout.readline()  # "ready": subscribed on both sides
-            time.sleep(2.0 if via == "dds" else 0.5)  # discovery: DDS between the writers and readers; Zenoh is quick
             ctl = Runtime("controller", keys, client_config(endpoint))
+            _wait_serving(ctl, keys, adapter)  # commands sent before it listens would count as lost
+            time.sleep(2.0 if via == "dds" else 0.5)  # discovery: DDS between the writers and readers; Zenoh is quick
             pub = ctl.publisher(keys.commands, CommandBatch)
             ids = list(range(n))
             frames = int(seconds * RATE_HZ)
@@ -126,6 +127,31 @@ def _round(n: int, seconds: float, via: str, python: str, env: dict) -> dict:
             bridge_thread.join(5)  # its last zeros go out before its session closes
             bridge_rt.close()
             router.close()
+
+
+def _wait_serving(rt: Runtime, keys: Keys, adapter: subprocess.Popen, timeout_s: float = 60.0) -> None:
+    """Until the adapter reports from its loop (a health detail is set there, after it has
+    subscribed to the bridge's commands); RuntimeError if it exits or stays silent."""
+    import queue
+
+    from skyherd.protocol.messages import ServiceHealth
+    from skyherd.services.runtime import Codec
+
+    codec, reports = Codec(ServiceHealth), queue.Queue()
+    sub = rt.session.declare_subscriber(keys.status("ros2"), lambda s: reports.put(codec.decode(s.payload.to_bytes())))
+    try:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            if adapter.poll() is not None:
+                raise RuntimeError(f"bench ros2: the adapter exited ({adapter.returncode}) before serving")
+            try:
+                if reports.get(timeout=0.2).detail:
+                    return
+            except queue.Empty:
+                pass
+        raise RuntimeError(f"bench ros2: the adapter sent no health report in {timeout_s:.0f} s")
+    finally:
+        sub.undeclare()
 
 
 def _floor(python: str, n: int, seconds: float, env: dict) -> list[float]:
@@ -219,7 +245,7 @@ def _probe(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="bench_ros2 probe")
     p.add_argument("--probe", required=True)
     p.add_argument("--robots", type=int, required=True)
-    p.add_argument("--via", default="dds")
+    p.add_argument("--via", choices=("dds", "zenoh-bridge"), default="dds")
     add_common_args(p)
     add_ros_args(p)
     args = p.parse_args(argv)

@@ -101,7 +101,7 @@ class TopicMap:
         unknown = sorted(set(self.explicit) - set(ids))
         if unknown:
             raise TopicMapError(f"{where}: robots {unknown} are not in the fleet (ids {ids[0]}..{ids[-1]})")
-        seen: dict[str, int] = {}
+        seen: dict[str, tuple[int, str]] = {}
         for rid in ids:
             try:
                 name, kind = self.topic(rid)
@@ -112,9 +112,14 @@ class TopicMap:
                 raise TopicMapError(f"{where}: robot {rid}: {name!r} is not a valid ROS 2 topic name")
             if kind not in KINDS:
                 raise TopicMapError(f"{where}: robot {rid}: type must be one of {', '.join(KINDS)}, got {kind!r}")
-            if name in seen:
-                raise TopicMapError(f"{where}: robots {seen[name]} and {rid} would share the topic {name}")
-            seen[name] = rid
+            # "robot1/cmd_vel" is "/robot1/cmd_vel" (relative to the root namespace, and the same
+            # Zenoh-bridge key): compared without the leading slash
+            same = name[1:] if name.startswith("/") else name
+            if same in seen:
+                other, spelt = seen[same]
+                raise TopicMapError(f"{where}: robots {other} and {rid} would share the topic {name}"
+                                    + (f" (robot {other}'s {spelt} is the same name)" if spelt != name else ""))
+            seen[same] = (rid, name)
         return self
 
 
@@ -269,16 +274,20 @@ class _ZenohBridgeSink:
 VIAS = ("dds", "zenoh-bridge")
 
 
-def _check_key(key: str) -> None:
-    """A key Zenoh accepts for a publisher: no wildcards, no empty chunks; TopicMapError if not."""
+def _check_key(key: str, what: str) -> None:
+    """A key Zenoh accepts for a publisher; TopicMapError naming ``what`` and the rule if not."""
     import zenoh
 
-    if any(c in key for c in "*$?#") or "//" in key or not key or key.endswith("/"):
-        raise TopicMapError(f"{key!r} is not a Zenoh key a publisher can use")
+    if not key:
+        raise TopicMapError(f"{what} is empty")
+    if bad := sorted(set(key) & set("*$?#")):
+        raise TopicMapError(f"{what} {key!r}: {' '.join(bad)} cannot be in a key one publishes on (wildcards)")
+    if "//" in key or key.endswith("/"):
+        raise TopicMapError(f"{what} {key!r}: an empty chunk (two slashes, or one at the end)")
     try:
         zenoh.KeyExpr(key)
     except Exception as exc:  # zenoh raises its own error type for a malformed key
-        raise TopicMapError(f"{key!r} is not a valid Zenoh key ({exc})") from None
+        raise TopicMapError(f"{what} {key!r} is not a valid Zenoh key ({exc})") from None
 
 
 class Ros2RobotsService:
@@ -386,10 +395,12 @@ class Ros2RobotsService:
             with self._lock:
                 self._stopping = True
             log.info("ros2: stopping: zero Twist to every robot")
-            for _ in range(3):  # reliable, but a driver that just joined may miss the first
-                self.zero_all()
-                time.sleep(0.05)
-            self.sink.close()
+            try:
+                for _ in range(3):  # reliable, but a driver that just joined may miss the first
+                    self.zero_all()
+                    time.sleep(0.05)
+            finally:
+                self.sink.close()
 
 
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
@@ -420,8 +431,9 @@ def add_topic_args(parser: argparse.ArgumentParser) -> None:
                    help="robot id -> topic/type map (default: the scenario's [ros2] table, else the template)")
 
 
-def resolve_topics(args, sc) -> TopicMap:
-    """--map, else the scenario's [ros2], then --topic/--type/--frame-id on top; checked."""
+def resolve_topics(args, sc, n: int | None = None) -> TopicMap:
+    """--map, else the scenario's [ros2], then --topic/--type/--frame-id on top; checked for the
+    fleet's ``n`` robots (default: the scenario's)."""
     if args.map:
         topics = load_topic_map(args.map)
     else:
@@ -429,7 +441,7 @@ def resolve_topics(args, sc) -> TopicMap:
     overrides = {k: v for k, v in (("template", args.topic), ("kind", args.type), ("frame_id", args.frame_id)) if v}
     if overrides:
         topics = TopicMap(**{**topics.__dict__, **overrides})
-    return topics.check(range(_fleet_size(sc)))
+    return topics.check(range(_fleet_size(sc) if n is None else n))
 
 
 def _fleet_size(sc) -> int:
@@ -444,12 +456,17 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
     from skyherd.sim.scenario import load
 
     sc = load(args.scenario)
+    n = _fleet_size(sc)
     try:
-        topics = resolve_topics(args, sc)  # a bad map fails here, before anything starts
+        topics = resolve_topics(args, sc, n)  # a bad map fails here, before anything starts
         if args.via == "zenoh-bridge":
-            keys = [bridge_key(topics.topic(rid)[0], args.key_prefix) for rid in range(_fleet_size(sc))]
-            for key in keys:
-                _check_key(key)
+            if args.key_prefix:
+                _check_key(args.key_prefix.strip("/"), "--key-prefix")
+            for rid in range(n):
+                _check_key(bridge_key(topics.topic(rid)[0], args.key_prefix), f"robot {rid}'s key")
+            if args.domain_id is not None or args.discovery is not None:
+                raise TopicMapError("--domain-id and --discovery are DDS settings: --via zenoh-bridge uses none "
+                                    "(the robot's bridge has its own)")
         elif args.key_prefix:
             raise TopicMapError("--key-prefix is for --via zenoh-bridge")
     except TopicMapError as exc:
@@ -457,7 +474,6 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
     if args.via == "dds":  # the Zenoh bridge needs no ROS 2 on this side
         require_ros2("skyherd.services.ros2_robots", argv)
         apply_discovery(args.domain_id, args.discovery)
-    n = _fleet_size(sc)
 
     def run(stop: threading.Event) -> None:
         with Runtime("ros2", Keys(args.fleet), zenoh_config(args)) as rt:

@@ -12,6 +12,7 @@ import json
 import os
 import queue
 import random
+import re
 import signal
 import subprocess
 import sys
@@ -90,6 +91,8 @@ def test_topic_map_template_explicit_entries_and_clear_errors(tmp_path):
     bad = {
         'topic = "/r/cmd_vel"\n': "has no {id}",  # every robot on one topic
         'topic = "/r{id}/cmd_vel"\n[robots.0]\ntopic = "/r1/cmd_vel"\n': "share the topic",
+        # relative to the root namespace: the same name (and the same Zenoh-bridge key)
+        'topic = "/r{id}/cmd_vel"\n[robots.0]\ntopic = "r1/cmd_vel"\n': "share the topic /r1/cmd_vel",
         '[robots.1]\ntopic = "/a/cmd_vel"\n[robots.01]\ntopic = "/b/cmd_vel"\n': "listed twice",
         'topic = "/r{id}/cmd vel"\n': "not a valid ROS 2 topic name",
         'type = "twist_covariance"\n': "type must be one of",
@@ -362,6 +365,12 @@ def test_bridge_key_is_the_topic_without_its_slash_and_bad_ones_are_errors():
     out = subprocess.run([sys.executable, "-m", "skyherd.services.ros2_robots", "--scenario", "fig5", "--key-prefix",
                           "lab"], capture_output=True, text=True, timeout=60)
     assert out.returncode != 0 and "--key-prefix is for --via zenoh-bridge" in out.stderr, out.stderr
+    for flags, why in ((["--key-prefix", "lab/*"], "--key-prefix 'lab/\\*': \\* cannot be in a key"),
+                       (["--key-prefix", "a//b"], "--key-prefix 'a//b': an empty chunk"),
+                       (["--domain-id", "7"], "DDS settings")):
+        out = subprocess.run([sys.executable, "-m", "skyherd.services.ros2_robots", "--scenario", "fig5", "--via",
+                              "zenoh-bridge", *flags], capture_output=True, text=True, timeout=60)
+        assert out.returncode != 0 and re.search(why, out.stderr), out.stderr
 
 
 def test_zenoh_bridge_path_puts_the_cdr_on_the_bridges_keys_after_the_bridge(tmp_path):
