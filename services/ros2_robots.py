@@ -220,8 +220,8 @@ class _DdsSink:
         self._pubs = {rid: self.node.create_publisher(message_type(topics.topic(rid)[1]), topics.topic(rid)[0], qos)
                       for rid in ids}
 
-    def put(self, rid: int, data: bytes) -> None:
-        self._pubs[rid].publish(data)  # serialised bytes: rclpy publishes them as they are
+    def put(self, rid: int, data: bytes, last: bool = False) -> None:
+        self._pubs[rid].publish(data)  # serialised bytes: rclpy publishes them as they are (reliable)
 
     def unheard(self) -> list[int]:
         return [rid for rid, pub in self._pubs.items() if pub.get_subscription_count() == 0]
@@ -258,9 +258,14 @@ class _ZenohBridgeSink:
                                                      congestion_control=zenoh.CongestionControl.DROP)
                       for rid in ids}
         self.keys = {rid: str(pub.key_expr) for rid, pub in self._pubs.items()}
+        self._session = session
+        self._block = zenoh.CongestionControl.BLOCK
 
-    def put(self, rid: int, data: bytes) -> None:
-        self._pubs[rid].put(data)
+    def put(self, rid: int, data: bytes, last: bool = False) -> None:
+        if last:  # the exit's zeros: these must not be dropped, whatever the congestion
+            self._session.put(self.keys[rid], data, congestion_control=self._block)
+        else:
+            self._pubs[rid].put(data)
 
     def unheard(self) -> list[int]:
         """Robots whose key no subscriber matches (no bridge routing that topic)."""
@@ -321,8 +326,8 @@ class Ros2RobotsService:
         """The robot's topic, or under the Zenoh bridge its key."""
         return self.sink.keys[rid] if isinstance(self.sink, _ZenohBridgeSink) else self.topics.topic(rid)[0]
 
-    def _publish(self, rid: int, v: float, omega: float, stamp_ns: int) -> None:
-        self.sink.put(rid, self._cdr[rid].pack(v, omega, stamp_ns))
+    def _publish(self, rid: int, v: float, omega: float, stamp_ns: int, last: bool = False) -> None:
+        self.sink.put(rid, self._cdr[rid].pack(v, omega, stamp_ns), last)
         self.rt.counters["published"] += 1
 
     def _on_command(self, cmd: VelocityCommand, key: str) -> None:
@@ -342,10 +347,10 @@ class Ros2RobotsService:
             self._zeroed[rid] = cmd.v == 0.0 and cmd.omega == 0.0
             self._publish(rid, cmd.v, cmd.omega, stamp)
 
-    def zero_all(self) -> None:
+    def zero_all(self, last: bool = False) -> None:
         with self._lock:
             for rid in self.ids:
-                self._publish(rid, 0.0, 0.0, time.time_ns())
+                self._publish(rid, 0.0, 0.0, time.time_ns(), last)
                 self._zeroed[rid] = True
             self.zeros_sent += len(self.ids)
 
@@ -397,7 +402,7 @@ class Ros2RobotsService:
             log.info("ros2: stopping: zero Twist to every robot")
             try:
                 for _ in range(3):  # reliable, but a driver that just joined may miss the first
-                    self.zero_all()
+                    self.zero_all(last=True)
                     time.sleep(0.05)
             finally:
                 self.sink.close()
