@@ -120,9 +120,17 @@ def _round(n: int, seconds: float, via: str, python: str, env: dict) -> dict:
                 return json.load(f)
         finally:
             for p in (adapter, probe):
+                # SIGTERM first: a killed Fast DDS participant leaves its shared-memory segments in
+                # /dev/shm, and enough of them (hundreds after a day of runs) made later
+                # participants on this machine miss each other now and then (the floor: 2 of 6
+                # runs heard nothing until they were cleared)
                 if p.poll() is None:
+                    p.terminate()
+                try:
+                    p.wait(10)
+                except subprocess.TimeoutExpired:
                     p.kill()
-                p.wait(5)
+                    p.wait(5)
             stop.set()
             bridge_thread.join(5)  # its last zeros go out before its session closes
             bridge_rt.close()

@@ -266,8 +266,12 @@ def test_adapter_drives_ros2_robots_after_the_bridge(tmp_path):
         done.set()
         for p in (adapter, listener):
             if p.poll() is None:
+                p.send_signal(signal.SIGINT)  # a clean exit: a killed DDS participant leaks /dev/shm segments
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
                 p.kill()
-            p.wait(5)
+                p.wait(5)
         bridge_stop.set()
         test_rt.close()
         router.close()

@@ -8,6 +8,7 @@ import json
 import sys
 
 import rclpy
+import rclpy.executors
 from geometry_msgs.msg import Twist, TwistStamped
 
 rclpy.init()
@@ -34,5 +35,8 @@ for spec in sys.argv[1:]:
 print(json.dumps({"ready": True}), flush=True)
 try:
     rclpy.spin(node)
-except KeyboardInterrupt:
-    pass
+except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
+    pass  # SIGINT or SIGTERM: leave DDS cleanly (a killed participant leaves its segments in /dev/shm)
+finally:
+    node.destroy_node()
+    rclpy.try_shutdown()
