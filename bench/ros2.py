@@ -29,7 +29,7 @@ import numpy as np
 from skyherd.protocol.keys import Keys
 from skyherd.protocol.messages import CommandBatch, FrameHeader
 
-from skyherd.services.ros2_env import INSTALL_HINT, private_domain_id, ros2_python
+from skyherd.services.ros2_env import INSTALL_HINT, private_domain_id, ros2_python, stop_ros_process
 from skyherd.services.runtime import Runtime, client_config
 
 SIZES: tuple[int, ...] = (4, 20, 100)
@@ -120,17 +120,7 @@ def _round(n: int, seconds: float, via: str, python: str, env: dict) -> dict:
                 return json.load(f)
         finally:
             for p in (adapter, probe):
-                # SIGTERM first: a killed Fast DDS participant leaves its shared-memory segments in
-                # /dev/shm, and enough of them (hundreds after a day of runs) made later
-                # participants on this machine miss each other now and then (the floor: 2 of 6
-                # runs heard nothing until they were cleared)
-                if p.poll() is None:
-                    p.terminate()
-                try:
-                    p.wait(10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait(5)
+                stop_ros_process(p)
             stop.set()
             bridge_thread.join(5)  # its last zeros go out before its session closes
             bridge_rt.close()
@@ -182,9 +172,7 @@ def _floor(python: str, n: int, seconds: float, env: dict) -> list[float]:
             with open(out) as f:
                 return json.load(f)
         finally:
-            if sub.poll() is None:
-                sub.kill()
-                sub.wait(5)
+            stop_ros_process(sub)
 
 
 def _spin_until_sigterm(node) -> None:

@@ -17,6 +17,8 @@ from __future__ import annotations
 import importlib.util
 import os
 import random
+import signal
+import subprocess
 import sys
 from pathlib import Path
 
@@ -25,6 +27,20 @@ INSTALL_HINT = ("ROS 2 support is not installed: `make ros2` (a separate environ
                 "`pip install -e '.[ros2]'`")
 DISCOVERY = ("localhost", "subnet", "off", "system_default")
 _REEXEC = "SKYHERD_ROS2_REEXEC"  # set in a process re-executed under the ROS 2 interpreter
+
+
+def stop_ros_process(proc: subprocess.Popen, sig: int = signal.SIGTERM, wait_s: float = 10.0) -> None:
+    """Stop a ROS 2 process with ``sig`` so that it leaves DDS cleanly; SIGKILL only if it does
+    not within ``wait_s``. A killed Fast DDS participant leaves its shared-memory segments in
+    /dev/shm, and with hundreds there (a day of benchmark runs) later participants on the
+    machine missed each other now and then (the bench's floor heard nothing in 2 of 6 runs)."""
+    if proc.poll() is None:
+        proc.send_signal(sig)
+    try:
+        proc.wait(wait_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(5)
 
 
 def _project_root() -> Path:

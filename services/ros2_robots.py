@@ -207,7 +207,10 @@ def message_type(kind: str):
 
 
 class _DdsSink:
-    """One rclpy publisher per robot: the commands go out over DDS, as a ROS 2 node's would."""
+    """One rclpy publisher per robot: the commands go out over DDS, as a ROS 2 node's would.
+    ``where``: each robot's topic; ``what``/``deaf``/``how``: the words health uses."""
+
+    what, deaf, how = "topic", "driver not running", "on ROS 2"
 
     def __init__(self, ids: list[int], topics: TopicMap):
         import rclpy
@@ -217,7 +220,8 @@ class _DdsSink:
         rclpy.init(context=self._context)
         self.node = rclpy.create_node("skyherd_robots", context=self._context)
         qos = command_qos()
-        self._pubs = {rid: self.node.create_publisher(message_type(topics.topic(rid)[1]), topics.topic(rid)[0], qos)
+        self.where = {rid: topics.topic(rid)[0] for rid in ids}
+        self._pubs = {rid: self.node.create_publisher(message_type(topics.topic(rid)[1]), self.where[rid], qos)
                       for rid in ids}
 
     def put(self, rid: int, data: bytes, last: bool = False) -> None:
@@ -244,7 +248,10 @@ def bridge_key(topic: str, prefix: str = "") -> str:
 
 class _ZenohBridgeSink:
     """One Zenoh publisher per robot on zenoh-bridge-ros2dds's key for its topic: the same CDR
-    bytes, no ROS 2 on this side (the bridge on the robot writes them to its DDS reader)."""
+    bytes, no ROS 2 on this side (the bridge on the robot writes them to its DDS reader).
+    ``where``: each robot's key."""
+
+    what, deaf, how = "Zenoh key", "no bridge routing it", "on ROS 2 through the Zenoh bridge"
 
     def __init__(self, session, ids: list[int], topics: TopicMap, prefix: str = ""):
         import zenoh
@@ -257,13 +264,13 @@ class _ZenohBridgeSink:
                                                      reliability=zenoh.Reliability.RELIABLE,
                                                      congestion_control=zenoh.CongestionControl.DROP)
                       for rid in ids}
-        self.keys = {rid: str(pub.key_expr) for rid, pub in self._pubs.items()}
+        self.where = {rid: str(pub.key_expr) for rid, pub in self._pubs.items()}
         self._session = session
         self._block = zenoh.CongestionControl.BLOCK
 
     def put(self, rid: int, data: bytes, last: bool = False) -> None:
         if last:  # the exit's zeros: these must not be dropped, whatever the congestion
-            self._session.put(self.keys[rid], data, congestion_control=self._block)
+            self._session.put(self.where[rid], data, congestion_control=self._block)
         else:
             self._pubs[rid].put(data)
 
@@ -309,7 +316,6 @@ class Ros2RobotsService:
         self.ids = ids
         self.topics = topics
         self.timeout_s = timeout_s
-        self.via = via
         self.sink = _DdsSink(ids, topics) if via == "dds" else _ZenohBridgeSink(rt.session, ids, topics, key_prefix)
         cdr = {kind: CdrTwist(kind, topics.frame_id) for kind in KINDS}
         self._cdr = {rid: cdr[topics.topic(rid)[1]] for rid in ids}
@@ -320,11 +326,7 @@ class Ros2RobotsService:
         self._stopping = False
         rt.subscribe(rt.keys.robot_cmd_all, VelocityCommand, self._on_command)
         log.info("ros2 (%s): %d robots, %s", via, len(ids),
-                 ", ".join(f"{rid}->{self._where(rid)}" for rid in ids[:4]) + (" ..." if len(ids) > 4 else ""))
-
-    def _where(self, rid: int) -> str:
-        """The robot's topic, or under the Zenoh bridge its key."""
-        return self.sink.keys[rid] if isinstance(self.sink, _ZenohBridgeSink) else self.topics.topic(rid)[0]
+                 ", ".join(f"{rid}->{self.sink.where[rid]}" for rid in ids[:4]) + (" ..." if len(ids) > 4 else ""))
 
     def _publish(self, rid: int, v: float, omega: float, stamp_ns: int, last: bool = False) -> None:
         self.sink.put(rid, self._cdr[rid].pack(v, omega, stamp_ns), last)
@@ -387,14 +389,12 @@ class Ros2RobotsService:
                 self.rt.degraded = bool(deaf) or (stale > 0 and self.rt.counters["published"] > 0)
                 parts = []
                 if deaf:
-                    what = "Zenoh key" if self.via == "zenoh-bridge" else "topic"
-                    why = "no bridge routing it" if self.via == "zenoh-bridge" else "driver not running"
-                    parts.append(f"no subscriber on the {what} of robots {deaf[:8]}{' ...' if len(deaf) > 8 else ''} "
-                                 f"(e.g. {self._where(deaf[0])}): {why}, or another name?")
+                    sink = self.sink
+                    parts.append(f"no subscriber on the {sink.what} of robots {deaf[:8]}{' ...' if len(deaf) > 8 else ''} "
+                                 f"(e.g. {sink.where[deaf[0]]}): {sink.deaf}, or another name?")
                 if stale:
                     parts.append(f"no commands from the bridge for {stale} of {len(self.ids)} robots: held at zero")
-                self.rt.detail = "; ".join(parts) or (f"{len(self.ids)} robots on ROS 2"
-                                                      + (" through the Zenoh bridge" if self.via != "dds" else ""))
+                self.rt.detail = "; ".join(parts) or f"{len(self.ids)} robots {self.sink.how}"
                 stop.wait(0.05)
         finally:
             with self._lock:

@@ -26,7 +26,7 @@ from skyherd.protocol.keys import Keys
 from skyherd.protocol.messages import CommandBatch, EStop, FrameHeader, VelocityCommand
 from skyherd.services.bridge import BridgeService
 from skyherd.deploy.launcher import free_port, router_config
-from skyherd.services.ros2_env import INSTALL_HINT, ros2_python
+from skyherd.services.ros2_env import INSTALL_HINT, ros2_python, stop_ros_process
 from skyherd.services.ros2_robots import TopicMap, TopicMapError, load_topic_map
 from skyherd.services.runtime import Runtime, client_config
 
@@ -265,16 +265,34 @@ def test_adapter_drives_ros2_robots_after_the_bridge(tmp_path):
     finally:
         done.set()
         for p in (adapter, listener):
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)  # a clean exit: a killed DDS participant leaks /dev/shm segments
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(5)
+            stop_ros_process(p, signal.SIGINT)
         bridge_stop.set()
         test_rt.close()
         router.close()
+
+
+@needs_ros
+def test_a_stopped_ros_process_leaves_no_dds_segments_behind():
+    """The bench and these tests killed their ROS 2 processes with SIGKILL, and each left its Fast
+    DDS shared-memory segments in /dev/shm (636 files after a day; with them the bench's floor
+    heard nothing in 2 of 6 runs). stop_ros_process lets the node leave DDS first."""
+    shm = Path("/dev/shm")
+    if not shm.is_dir():
+        pytest.skip("no /dev/shm on this machine")
+
+    def segments() -> set[str]:
+        return {p.name for p in shm.iterdir() if p.name.startswith("fastdds_") or "fastdds" in p.name}
+
+    before = segments()
+    listener = subprocess.Popen([ROS_PY, str(NODES / "listener.py"), "/leak_check/cmd_vel:twist"],
+                                stdout=subprocess.PIPE, text=True, env=ros_env())
+    try:
+        Lines(listener).until(lambda m: m.get("ready"), 20)
+        assert segments() - before, "the node made no shared-memory segment: nothing to check"
+    finally:
+        stop_ros_process(listener, signal.SIGINT)
+    assert listener.returncode == 0
+    assert not (segments() - before), sorted(segments() - before)
 
 
 @needs_ros
