@@ -40,6 +40,21 @@ def test_fixed_ids_cross_and_converge_without_breach(name, scale):
     assert r.converged_s is not None and safe(r) and not r.deadlocked, r.summary()
 
 
+@pytest.mark.parametrize("scale", ["lab", "paper"])
+def test_rows_swapping_head_on_pass_each_other_instead_of_stopping_face_to_face(scale):
+    """Issue 10: "in the swap case each robot's turn towards its goal cancels its avoidance
+    turn". With the barrier filter alone the columns still met face to face: the filter slowed
+    both robots of a pair along their common line, the deadlock rules backed them off after
+    0.4-1.5 s, and the swap took 2.4x (lab) / 2.3x (paper) the physical limit. Keeping right
+    of oncoming robots before the barrier acts: under 1.6x."""
+    off = suite.build(suite.Case("swap8", scale, "static", False, 0))
+    off = msgspec.structs.replace(off, avoidance=msgspec.structs.replace(off.avoidance, anticipate_s=0.0))
+    old = simulate(off, record_pairwise=False)
+    assert old.converged_s is not None and old.limit_ratio > 2.0, old.summary()
+    new = run("swap8", scale)
+    assert new.converged_s is not None and safe(new) and new.limit_ratio < 1.6, new.summary()
+
+
 def test_square_of_twenty_deadlocked_the_paper_method_and_converges_with_the_barrier_filter():
     """Issue 10: at lab scale the 20-robot square (goals 0.24 m apart) never converged: pairs
     locked at exactly the safety radius + the hard-coded 0.1 m brake margin. Reproduced with

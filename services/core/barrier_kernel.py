@@ -442,6 +442,55 @@ def neighbours_of(x, y, who, among, r):
 
 
 @_njit
+def oncoming_turns(x, y, vx, vy, who, radius, horizon, head_on_cos, reach):
+    """:func:`.safety.oncoming_turns` robot by robot over the cell grid (the same pairs and
+    tests; square roots only for the pairs in conflict): at 1000 robots the numpy pair arrays
+    cost 1.5 ms a tick."""
+    n = x.shape[0]
+    out = np.zeros(n)
+    ix, iy, order, start, ny = _grid(x, y, reach)
+    nx = (start.shape[0] - 1) // ny
+    # the points in cell order: the inner loop then reads memory in sequence
+    m = order.shape[0]
+    xs, ys, vxs, vys, ss = np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(m)
+    for s in range(m):
+        j = order[s]
+        xs[s], ys[s], vxs[s], vys[s] = x[j], y[j], vx[j], vy[j]
+        ss[s] = math.hypot(vx[j], vy[j])
+    r2 = reach * reach
+    rad2 = radius * radius
+    for b in range(who.shape[0]):
+        i = who[b]
+        if ix[i] < 0:
+            continue
+        xi, yi, vxi, vyi = x[i], y[i], vx[i], vy[i]
+        si = math.hypot(vxi, vyi)
+        if si == 0.0:
+            continue
+        best = 0.0
+        for gx in range(max(ix[i] - 1, 0), min(ix[i] + 2, nx)):
+            row = gx * ny
+            for s in range(start[row + max(iy[i] - 1, 0)], start[row + min(iy[i] + 2, ny)]):
+                dx, dy = xs[s] - xi, ys[s] - yi
+                if dx * dx + dy * dy >= r2 or ss[s] == 0.0:
+                    continue
+                if not -(vxi * vxs[s] + vyi * vys[s]) > head_on_cos * si * ss[s]:
+                    continue  # not oncoming (and not i itself: its own velocity is not opposite)
+                wx, wy = vxs[s] - vxi, vys[s] - vyi
+                closing = -(dx * wx + dy * wy)
+                if not closing > 0.0:
+                    continue
+                t = min(closing / max(wx * wx + wy * wy, 1e-300), horizon)
+                ex, ey = dx + wx * t, dy + wy * t
+                if ex * ex + ey * ey < rad2:
+                    c = math.sqrt(ex * ex + ey * ey)
+                    turn = math.asin(min((radius - c) / max(math.sqrt(dx * dx + dy * dy), 1e-300), 1.0))
+                    best = max(best, turn)
+        out[i] = best
+    return out
+
+
+@_njit
 def candidate_lists(x, y, r):
     """Every other point strictly within ``r`` of each point, as compressed rows: point ``i``'s
     are ``cand[start[i]:start[i + 1]]`` (in no particular order)."""
@@ -558,7 +607,7 @@ class NeighbourCache:
 
 
 KERNELS = (knn_within, symmetric_lists, filter_rows, pairs_within, neighbours_of, candidate_lists, largest_move,
-           symmetric_knn_in_lists) if AVAILABLE else ()
+           symmetric_knn_in_lists, oncoming_turns) if AVAILABLE else ()
 
 
 def warm() -> None:
@@ -577,3 +626,4 @@ def warm() -> None:
                 z.copy(), z.copy(), np.zeros(3, dtype=np.bool_), z.copy())
     pairs_within(x, y, 1.0)
     neighbours_of(x, y, np.arange(2, dtype=np.int64), np.ones(3, dtype=np.bool_), 1.0)
+    oncoming_turns(x, y, z + 1.0, z.copy(), np.arange(2, dtype=np.int64), 0.4, 2.0, 0.7, 1.0)

@@ -20,7 +20,7 @@ import numpy as np
 from .avoidance import AvoidanceParams, ImageAvoidance, gyroscopic_steering
 from .control import Gains, aligned_law, alignment, control_law, goal_offset, heading_from_motion
 from .safety import (KERNEL_MIN_ROBOTS, Limits, SafetyParams, barrier_filter, compiled_kernel, frame_gamma,
-                     neighbours_of, saturate)
+                     neighbours_of, oncoming_turns, saturate)
 from .frames import wrap_angle
 from .homography import (as_complex, as_real, desired_similarity_c, fit_similarity_c, goal_points_c, shift_into_box,
                          similarity_matrix)
@@ -64,6 +64,10 @@ class DeadlockParams:
     tie: after ``yield_after_s`` every one of them but the one with the farthest to go (lowest
     id on a tie) backs straight off for ``yield_s``, and the one left drives through.
 
+    Before any of that, a robot keeps to the right of robots coming the other way that it
+    would meet within ``anticipate_s`` (:func:`.safety.oncoming_turns`): head-on encounters
+    are symmetric, and the barrier alone stops both.
+
     Held is also a robot the filter has constrained for ``stall_s`` while letting it drive at
     half its nominal speed or more, farther than two safety distances from its goal, without
     that distance falling by a tenth of the safety distance: robots can slide along each other
@@ -81,6 +85,8 @@ class DeadlockParams:
     yield_s: float = 1.0  # ...for this long...
     yield_speed: float = 0.5  # ...at this share of v_max
     stall_s: float = 3.0  # constrained this long without getting 10 % of s closer: held too
+    anticipate_s: float = 2.0  # keep right of robots coming the other way this far ahead (s; 0: off)
+    head_on_cos: float = 0.7  # ...counted as oncoming within acos(this) of opposite (45 deg)
 
 
 @dataclass(frozen=True)
@@ -592,6 +598,20 @@ class FormationController:
                 v_nom[room] = dl.yield_speed * gains.v_max * alignment(off)
                 omega_nom[room] = -gains.k_omega * off
                 moving = moving | room
+            if dl.anticipate_s > 0.0:
+                # Oncoming robots: both turn right, early (not near the goal, where the goals
+                # of a formation stand closer than the barrier radius on purpose).
+                free = moving & ~backing & ~room & (rho * height_m > 0.5 * p.safety.safety_m)
+                if unknown is not None:
+                    free &= ~unknown
+                if free.any():
+                    turn = oncoming_turns(z * height_m, v_nom * np.exp(1j * heading_t), free,
+                                          p.safety.radius_m, dl.anticipate_s, dl.head_on_cos)
+                    k = np.flatnonzero(turn > 0.0)
+                    if k.size:
+                        beta_a = travel[k] + np.radians(detour[k]) + turn[k]  # image angles: + is right
+                        v_nom[k] = speed[k] * alignment(beta_a)
+                        omega_nom[k] = -gains.k_omega * beta_a
             if unknown is not None:
                 v_nom = np.where(unknown, v, v_nom)
                 omega_nom = np.where(unknown, omega, omega_nom)

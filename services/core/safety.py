@@ -262,6 +262,56 @@ def neighbours_of(q: np.ndarray, who: np.ndarray, r: float, among: np.ndarray | 
     return np.nonzero(near)
 
 
+def oncoming_turns(q: np.ndarray, vel: np.ndarray, who: np.ndarray, radius_m: float, horizon_s: float,
+                   head_on_cos: float = 0.7) -> np.ndarray:
+    """Per robot (rad, >= 0): how far to turn right so that no robot coming the other way meets it
+    within ``horizon_s``: keep to the right of oncoming traffic, before the barrier has to.
+
+    ``q`` (N,) complex positions (metres, image frame); ``vel`` (N,) complex velocities the
+    robots are about to drive (nominal commands, not yet filtered); ``who`` (N,) bool: robots
+    that may be turned. A pair is oncoming when their velocities are within ``acos(head_on_cos)``
+    of opposite and both move. Straight on, its closest approach ``c`` comes within ``t*`` in
+    ``(0, horizon_s]``; if ``c < radius_m`` (the barrier radius) robot i turns by
+    ``asin((radius_m - c) / |q_j - q_i|)``: the turn that alone would clear the radius, so both
+    turning clears it twice over -- small at range, growing as they close, zero once passing.
+
+    Why: the barrier acts only when a pair is already close, and two robots meeting head-on
+    are symmetric: the filter slows both along the line between them and neither turns (the
+    issue's swap, omega = 0, v = 0), until the deadlock rules notice 0.4 s later and they back
+    off and retry. Swapping rows of the suite took 2.1x the physical limit (median) that way;
+    turned early, both pass at speed, 1.45x."""
+    out = np.zeros(q.shape[0])
+    vel = np.where(np.isfinite(vel), vel, 0.0)  # a robot of unknown heading: not traffic
+    idx = np.flatnonzero(who & np.isfinite(q))
+    speed = np.abs(vel)
+    if idx.size == 0 or horizon_s <= 0.0:
+        return out
+    reach = radius_m + 2.0 * horizon_s * float(speed.max(initial=0.0))
+    if q.shape[0] >= KERNEL_MIN_ROBOTS and (kernel := compiled_kernel()) is not None:
+        c_ = np.ascontiguousarray
+        return kernel.oncoming_turns(c_(q.real), c_(q.imag), c_(vel.real), c_(vel.imag), idx.astype(np.int64),
+                                     float(radius_m), float(horizon_s), float(head_on_cos), float(reach))
+    b, j = neighbours_of(q, idx, reach)
+    if not b.size:
+        return out
+    i = idx[b]
+    vi, vj = vel[i], vel[j]
+    moving = (speed[i] > 0.0) & (speed[j] > 0.0)
+    opposite = -(vi.real * vj.real + vi.imag * vj.imag) > head_on_cos * speed[i] * speed[j]
+    d = q[j] - q[i]
+    w = vj - vi
+    closing = -(d.real * w.real + d.imag * w.imag)  # > 0: the pair is getting closer
+    t = np.clip(closing / np.maximum(np.abs(w) ** 2, 1e-300), 0.0, horizon_s)
+    c = np.abs(d + w * t)  # closest approach within the horizon
+    conflict = moving & opposite & (closing > 0.0) & (c < radius_m)
+    turn = np.where(conflict, np.arcsin(np.clip((radius_m - c) / np.maximum(np.abs(d), 1e-300), 0.0, 1.0)), 0.0)
+    # pairs come ordered by b: the largest turn per robot is a segment maximum (np.maximum.at
+    # was half of this function's time at 1000 robots)
+    first = np.flatnonzero(np.r_[True, b[1:] != b[:-1]])
+    out[idx[b[first]]] = np.maximum.reduceat(turn, first)
+    return out
+
+
 def _column(a: np.ndarray | None, n: int, fill: float) -> np.ndarray:
     """``a`` as a contiguous float64 (n,) array, or ``fill`` everywhere when it is None."""
     return np.full(n, fill) if a is None else np.ascontiguousarray(a, dtype=float)

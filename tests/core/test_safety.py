@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from skyherd.services.core.safety import (Limits, SafetyParams, barrier_filter, feasible_scale, frame_gamma, qp2_batch,
-                                          saturate)
+from skyherd.services.core.safety import (Limits, SafetyParams, barrier_filter, feasible_scale, frame_gamma,
+                                          oncoming_turns, qp2_batch, saturate)
 from skyherd.sim.kinematics import step_unicycle
 
 
@@ -283,3 +283,57 @@ def test_when_the_view_and_a_neighbour_conflict_the_neighbour_wins(others):
     assert res.active[0]
     # Moving along its heading +y closes on the neighbour: it backs away (out of view) instead.
     assert res.v[0] <= 1e-12
+
+
+def test_robots_coming_head_on_both_turn_right_by_what_clears_the_radius():
+    """Two robots driving straight at each other, 2 m apart, barrier radius 0.3 m: each turns
+    by asin(0.3 / 2) (the turn that alone would clear it); images angles: + is a right turn."""
+    q = np.array([0.0, 2.0 + 0.0j])
+    vel = np.array([0.2 + 0j, -0.2 + 0j])
+    turn = oncoming_turns(q, vel, np.ones(2, dtype=bool), 0.3, 10.0)
+    np.testing.assert_allclose(turn, np.arcsin(0.3 / 2.0))
+    # Offset sideways by 0.1 m: less to clear.
+    q2 = np.array([0.0, 2.0 + 0.1j])
+    np.testing.assert_allclose(oncoming_turns(q2, vel, np.ones(2, dtype=bool), 0.3, 10.0),
+                               np.arcsin(0.2 / abs(q2[1])))
+    # Only robots asked for are turned; their neighbour still counts as traffic.
+    np.testing.assert_allclose(oncoming_turns(q, vel, np.array([True, False]), 0.3, 10.0),
+                               [np.arcsin(0.15), 0.0])
+    # A third robot of unknown heading (NaN velocity) is no traffic and leaves the pair's turns.
+    q3, vel3 = np.append(q, 5.0 + 5.0j), np.append(vel, complex("nan"))
+    np.testing.assert_allclose(oncoming_turns(q3, vel3, np.ones(3, dtype=bool), 0.3, 10.0),
+                               [np.arcsin(0.15), np.arcsin(0.15), 0.0])
+
+
+@pytest.mark.parametrize("case, q, vel", [
+    ("beyond the horizon", [0.0, 5.0], [0.2, -0.2]),  # they would meet in 12.5 s, horizon 2 s
+    ("passing clear", [0.0, 2.0 + 0.5j], [0.2, -0.2]),  # closest approach 0.5 m > 0.3 m
+    ("already past", [0.0, -2.0], [0.2, -0.2]),  # moving apart
+    ("same way", [0.0, 0.2], [0.3, 0.1]),  # catching up (in 1 s) is not oncoming
+    ("crossing", [0.0, 0.3 - 0.3j], [0.2, 0.2j]),  # meeting at right angles in 1.5 s: the barrier's job
+    ("one parked", [0.0, 0.3], [0.2, 0.0]),  # a standing robot (met in 1.5 s) is passed by the filter
+])
+def test_traffic_that_is_not_oncoming_turns_no_one(case, q, vel):
+    q, vel = np.array(q, dtype=complex), np.array(vel, dtype=complex)
+    assert np.all(oncoming_turns(q, vel, np.ones(2, dtype=bool), 0.3, 2.0) == 0.0), case
+    if case in ("crossing", "same way"):  # a conflict all the same: head_on_cos decides
+        assert oncoming_turns(q, vel, np.ones(2, dtype=bool), 0.3, 2.0, head_on_cos=-1.01)[0] > 0.0, case
+
+
+def test_oncoming_turns_find_the_same_pairs_through_the_cell_grid(rng):
+    """From 16 robots the neighbour search is the compiled cell grid: the same turns."""
+    from skyherd.services.core import safety
+
+    n = 40
+    q = rng.uniform(0, 4, n) + 1j * rng.uniform(0, 4, n)
+    vel = 0.2 * np.exp(1j * rng.uniform(-np.pi, np.pi, n))
+    who = rng.random(n) < 0.8
+    fast = oncoming_turns(q, vel, who, 0.3, 2.0)
+    # the dense block, as for a few robots
+    dense = np.zeros(n)
+    for i in np.flatnonzero(who):
+        for j in range(n):
+            if j != i:
+                dense[i] = max(dense[i], oncoming_turns(q[[i, j]], vel[[i, j]], np.array([True, False]), 0.3, 2.0)[0])
+    assert safety.KERNEL_MIN_ROBOTS <= n and np.count_nonzero(fast) > 0
+    np.testing.assert_allclose(fast, dense)
