@@ -55,6 +55,18 @@ def test_rows_swapping_head_on_pass_each_other_instead_of_stopping_face_to_face(
     assert new.converged_s is not None and safe(new) and new.limit_ratio < 1.6, new.summary()
 
 
+def test_a_parked_robot_by_the_view_border_is_not_kicked_by_noise_in_the_image_motion():
+    """A 3.6 m line nearly as wide as a static camera's view, with 1 px of noise and the
+    detector faults: the image's own motion fitted on one frame pair is noise divided by the
+    frame time, and its rotation noise times the line's half-length read 1.1-1.9 m/s of drift
+    at the end robot. The view's wall then drove that robot, parked 0.4 m inside it, at up to
+    v_max for a frame at a time: 24 cm in the last 10 s. The walls now get the image motion
+    low-passed over 0.3 s."""
+    r = run("crowd16_line", "paper", faults=True, seed=1)
+    assert r.converged_s is not None and safe(r), r.summary()
+    assert r.settled_path_m < 0.05, r.summary()
+
+
 def test_square_of_twenty_deadlocked_the_paper_method_and_converges_with_the_barrier_filter():
     """Issue 10: at lab scale the 20-robot square (goals 0.24 m apart) never converged: pairs
     locked at exactly the safety radius + the hard-coded 0.1 m brake margin. Reproduced with

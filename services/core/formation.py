@@ -176,6 +176,8 @@ MOTION_MIN_STILL: int = 3
 # their goals near full speed, and the rest leaves room to steer (at 0.5 crowd50_grid spent
 # 6 s of its 33 contracting; 3.4 s at 0.9).
 CONTRACT_SPEED: float = 0.9
+# The image's own velocity the view's walls are given is low-passed over this long (s).
+DRIFT_WINDOW_S: float = 0.3
 
 _NAN_PAIR: tuple[complex, complex] = (complex("nan"), complex("nan"))
 
@@ -224,6 +226,7 @@ class FormationController:
         self._frame_motion = None
         self._cmd_heading, self._cmd_height = np.zeros(self.n), 1.0
         self._fit_extent = None  # (angles, x extent, y extent) of the target turned, unit height
+        self._drift_rate: tuple[complex, complex] | None = None  # the image's own motion per second, low-passed
         self._stuck_s = np.zeros(self.n)
         self._detour = np.zeros(self.n)
         self._neighbours = None  # the compiled filter's candidate lists, kept across ticks
@@ -656,8 +659,19 @@ class FormationController:
         walls = drift = None
         if self._view is not None:
             if camera_motion is not None and dt > 0:
+                # The image's own velocity, low-passed over DRIFT_WINDOW_S: one frame pair's fit
+                # is noise divided by dt. Under a static camera with 1 px of noise and faults,
+                # a 3.6 m line's end robot (its lever the fit's rotation noise) read 1.1-1.9 m/s
+                # of drift, and its wall drove it, parked, at up to v_max for a frame at a time
+                # (24 cm in the last 10 s). A drone's motion changes slowly by comparison.
                 A_m, t_m = camera_motion
-                drift = ((A_m - 1.0) * q / height_m + t_m) * (height_m / dt)  # a still point's image velocity
+                rate = ((A_m - 1.0) / dt, t_m / dt)  # image units per second, at unit lever
+                if all(x == x for x in rate):
+                    k = min(1.0, dt / DRIFT_WINDOW_S)
+                    A_r, t_r = self._drift_rate if self._drift_rate is not None else rate
+                    self._drift_rate = (A_r + k * (rate[0] - A_r), t_r + k * (rate[1] - t_r))
+                A_r, t_r = self._drift_rate if self._drift_rate is not None else (0j, 0j)
+                drift = (A_r * q / height_m + t_r) * height_m  # a still point's image velocity (m/s)
                 if not np.isfinite(drift).all():
                     drift = None
             # The view's sides, half the goals' margin in: robots are never driven out of sight.
