@@ -442,10 +442,10 @@ def neighbours_of(x, y, who, among, r):
 
 
 @_njit
-def oncoming_turns(x, y, vx, vy, who, radius, horizon, head_on_cos, reach):
-    """:func:`.safety.oncoming_turns` robot by robot over the cell grid (the same pairs and
-    tests; square roots only for the pairs in conflict): at 1000 robots the numpy pair arrays
-    cost 1.5 ms a tick."""
+def oncoming_turns(x, y, vx, vy, who, radius, horizon, head_on_cos, reach, side_bias):
+    """:func:`.safety.oncoming_turns` robot by robot over the cell grid (the same pairs, tests
+    and tie rule; square roots only for pairs in conflict): at 1000 robots the numpy pair
+    arrays cost 1.5 ms a tick."""
     n = x.shape[0]
     out = np.zeros(n)
     ix, iy, order, start, ny = _grid(x, y, reach)
@@ -467,7 +467,8 @@ def oncoming_turns(x, y, vx, vy, who, radius, horizon, head_on_cos, reach):
         si = math.hypot(vxi, vyi)
         if si == 0.0:
             continue
-        best = 0.0
+        rightward = 0.0
+        leftward = 0.0
         for gx in range(max(ix[i] - 1, 0), min(ix[i] + 2, nx)):
             row = gx * ny
             for s in range(start[row + max(iy[i] - 1, 0)], start[row + min(iy[i] + 2, ny)]):
@@ -475,18 +476,22 @@ def oncoming_turns(x, y, vx, vy, who, radius, horizon, head_on_cos, reach):
                 if dx * dx + dy * dy >= r2 or ss[s] == 0.0:
                     continue
                 if not -(vxi * vxs[s] + vyi * vys[s]) > head_on_cos * si * ss[s]:
-                    continue  # not oncoming (and not i itself: its own velocity is not opposite)
+                    continue  # not oncoming (nor i itself: its own velocity is not opposite)
                 wx, wy = vxs[s] - vxi, vys[s] - vyi
                 closing = -(dx * wx + dy * wy)
                 if not closing > 0.0:
                     continue
                 t = min(closing / max(wx * wx + wy * wy, 1e-300), horizon)
                 ex, ey = dx + wx * t, dy + wy * t
-                if ex * ex + ey * ey < rad2:
-                    c = math.sqrt(ex * ex + ey * ey)
-                    turn = math.asin(min((radius - c) / max(math.sqrt(dx * dx + dy * dy), 1e-300), 1.0))
-                    best = max(best, turn)
-        out[i] = best
+                if not ex * ex + ey * ey < rad2:
+                    continue
+                right = ey * (vxi / si) - ex * (vyi / si)  # + where j passes on i's right
+                dist = max(math.sqrt(dx * dx + dy * dy), 1e-300)
+                if right > side_bias * radius:
+                    leftward = max(leftward, math.asin(min((radius - right) / dist, 1.0)))
+                else:
+                    rightward = max(rightward, math.asin(min((radius + right) / dist, 1.0)))
+        out[i] = -leftward if leftward > rightward else rightward
     return out
 
 
@@ -626,4 +631,4 @@ def warm() -> None:
                 z.copy(), z.copy(), np.zeros(3, dtype=np.bool_), z.copy())
     pairs_within(x, y, 1.0)
     neighbours_of(x, y, np.arange(2, dtype=np.int64), np.ones(3, dtype=np.bool_), 1.0)
-    oncoming_turns(x, y, z + 1.0, z.copy(), np.arange(2, dtype=np.int64), 0.4, 2.0, 0.7, 1.0)
+    oncoming_turns(x, y, z + 1.0, z.copy(), np.arange(2, dtype=np.int64), 0.4, 2.0, 0.7, 1.0, 0.25)

@@ -10,6 +10,7 @@ NaN row. Every robot the law cannot command gets v = omega = 0 and a :class:`Hol
 
 from __future__ import annotations
 
+import cmath
 import math
 from collections import deque
 from dataclasses import dataclass, field
@@ -226,7 +227,8 @@ class FormationController:
         self._frame_motion = None
         self._cmd_heading, self._cmd_height = np.zeros(self.n), 1.0
         self._fit_extent = None  # (angles, x extent, y extent) of the target turned, unit height
-        self._drift_rate: tuple[complex, complex] | None = None  # the image's own motion per second, low-passed
+        self._drift_rate: tuple[complex, complex] | None = None  # the image's own motion per second, low-passed...
+        self._drift_at = 0.0  # ...as of this frame clock
         self._stuck_s = np.zeros(self.n)
         self._detour = np.zeros(self.n)
         self._neighbours = None  # the compiled filter's candidate lists, kept across ticks
@@ -610,9 +612,9 @@ class FormationController:
                 if free.any():
                     turn = oncoming_turns(z * height_m, v_nom * np.exp(1j * heading_t), free,
                                           p.safety.radius_m, dl.anticipate_s, dl.head_on_cos)
-                    k = np.flatnonzero(turn > 0.0)
+                    k = np.flatnonzero(turn != 0.0)
                     if k.size:
-                        beta_a = travel[k] + np.radians(detour[k]) + turn[k]  # image angles: + is right
+                        beta_a = wrap_angle(travel[k] + np.radians(detour[k]) + turn[k])  # image angles: + is right
                         v_nom[k] = speed[k] * alignment(beta_a)
                         omega_nom[k] = -gains.k_omega * beta_a
             if unknown is not None:
@@ -666,10 +668,12 @@ class FormationController:
                 # (24 cm in the last 10 s). A drone's motion changes slowly by comparison.
                 A_m, t_m = camera_motion
                 rate = ((A_m - 1.0) / dt, t_m / dt)  # image units per second, at unit lever
-                if all(x == x for x in rate):
+                if cmath.isfinite(rate[0]) and cmath.isfinite(rate[1]):
                     k = min(1.0, dt / DRIFT_WINDOW_S)
-                    A_r, t_r = self._drift_rate if self._drift_rate is not None else rate
+                    fresh = self._drift_rate is None or self._clock - self._drift_at > DRIFT_WINDOW_S
+                    A_r, t_r = rate if fresh else self._drift_rate  # after a gap: start again
                     self._drift_rate = (A_r + k * (rate[0] - A_r), t_r + k * (rate[1] - t_r))
+                    self._drift_at = self._clock
                 A_r, t_r = self._drift_rate if self._drift_rate is not None else (0j, 0j)
                 drift = (A_r * q / height_m + t_r) * height_m  # a still point's image velocity (m/s)
                 if not np.isfinite(drift).all():

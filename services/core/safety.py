@@ -76,6 +76,11 @@ from .homography import as_real
 # their mean tick fell 1.06 -> 0.79 ms); below it the numpy path serves, and the paper's small
 # fleets never import numba.
 KERNEL_MIN_ROBOTS = 16
+# A robot coming the other way that passes farther than this share of the barrier radius on a
+# robot's right is kept on its right (both turn left, apart); nearer, or on its left, both keep
+# right. Dead on is the usual head-on case, and a little slack there keeps 1 px of noise from
+# flipping the pair's side frame to frame.
+SIDE_BIAS = 0.25
 
 # A violation above this is a programme with no solution, not rounding (the numpy and the
 # compiled path round differently, at 1e-17).
@@ -264,22 +269,26 @@ def neighbours_of(q: np.ndarray, who: np.ndarray, r: float, among: np.ndarray | 
 
 def oncoming_turns(q: np.ndarray, vel: np.ndarray, who: np.ndarray, radius_m: float, horizon_s: float,
                    head_on_cos: float = 0.7) -> np.ndarray:
-    """Per robot (rad, >= 0): how far to turn right so that no robot coming the other way meets it
-    within ``horizon_s``: keep to the right of oncoming traffic, before the barrier has to.
+    """Per robot (rad, + right, image angles): the turn that takes it clear of robots coming the
+    other way within ``horizon_s``, before the barrier has to -- away from the side each passes
+    on, and to the right when one comes (nearly) dead on: the rule of the road.
 
     ``q`` (N,) complex positions (metres, image frame); ``vel`` (N,) complex velocities the
-    robots are about to drive (nominal commands, not yet filtered); ``who`` (N,) bool: robots
-    that may be turned. A pair is oncoming when their velocities are within ``acos(head_on_cos)``
-    of opposite and both move. Straight on, its closest approach ``c`` comes within ``t*`` in
-    ``(0, horizon_s]``; if ``c < radius_m`` (the barrier radius) robot i turns by
-    ``asin((radius_m - c) / |q_j - q_i|)``: the turn that alone would clear the radius, so both
-    turning clears it twice over -- small at range, growing as they close, zero once passing.
+    robots are about to drive (nominal commands, not yet filtered; non-finite: not traffic);
+    ``who`` (N,) bool: robots that may be turned. A pair is oncoming when their velocities are
+    within ``acos(head_on_cos)`` of opposite and both move. Held on straight lines, its closest
+    approach ``e`` (j from i) comes within ``(0, horizon_s]``; if ``|e|`` is inside the barrier
+    radius ``D``, robot i turns by ``asin(g / |q_j - q_i|)``, ``g`` the sideways offset still
+    missing: ``D - r`` to the left when j passes at ``r > SIDE_BIAS D`` on its right, else
+    ``D + r`` to the right (``r`` signed, + right). Seen from j the pair is the same, so both
+    turn the same way round and apart; each turn alone would about half clear ``D``, both
+    together clear it. Small at range, growing as they close, zero once passing; per robot the
+    largest turn (the right one on a tie).
 
     Why: the barrier acts only when a pair is already close, and two robots meeting head-on
     are symmetric: the filter slows both along the line between them and neither turns (the
     issue's swap, omega = 0, v = 0), until the deadlock rules notice 0.4 s later and they back
-    off and retry. Swapping rows of the suite took 2.1x the physical limit (median) that way;
-    turned early, both pass at speed, 1.45x."""
+    off and retry. Swapping rows of the suite took 2.1x the physical limit (median) that way."""
     out = np.zeros(q.shape[0])
     vel = np.where(np.isfinite(vel), vel, 0.0)  # a robot of unknown heading: not traffic
     idx = np.flatnonzero(who & np.isfinite(q))
@@ -290,7 +299,8 @@ def oncoming_turns(q: np.ndarray, vel: np.ndarray, who: np.ndarray, radius_m: fl
     if q.shape[0] >= KERNEL_MIN_ROBOTS and (kernel := compiled_kernel()) is not None:
         c_ = np.ascontiguousarray
         return kernel.oncoming_turns(c_(q.real), c_(q.imag), c_(vel.real), c_(vel.imag), idx.astype(np.int64),
-                                     float(radius_m), float(horizon_s), float(head_on_cos), float(reach))
+                                     float(radius_m), float(horizon_s), float(head_on_cos), float(reach),
+                                     float(SIDE_BIAS))
     b, j = neighbours_of(q, idx, reach)
     if not b.size:
         return out
@@ -301,14 +311,21 @@ def oncoming_turns(q: np.ndarray, vel: np.ndarray, who: np.ndarray, radius_m: fl
     d = q[j] - q[i]
     w = vj - vi
     closing = -(d.real * w.real + d.imag * w.imag)  # > 0: the pair is getting closer
-    t = np.clip(closing / np.maximum(np.abs(w) ** 2, 1e-300), 0.0, horizon_s)
-    c = np.abs(d + w * t)  # closest approach within the horizon
-    conflict = moving & opposite & (closing > 0.0) & (c < radius_m)
-    turn = np.where(conflict, np.arcsin(np.clip((radius_m - c) / np.maximum(np.abs(d), 1e-300), 0.0, 1.0)), 0.0)
-    # pairs come ordered by b: the largest turn per robot is a segment maximum (np.maximum.at
-    # was half of this function's time at 1000 robots)
+    t = np.minimum(closing / np.maximum(w.real * w.real + w.imag * w.imag, 1e-300), horizon_s)
+    e = d + w * t  # j from i at their closest approach
+    conflict = moving & opposite & (closing > 0.0) & (e.real * e.real + e.imag * e.imag < radius_m * radius_m)
+    ui = vi / np.where(moving, speed[i], 1.0)
+    right = e.imag * ui.real - e.real * ui.imag  # Im(e conj(u_i)): + where j passes on i's right (i u is right)
+    left_of_it = right > SIDE_BIAS * radius_m
+    gap = np.where(left_of_it, radius_m - right, radius_m + right)
+    size = np.arcsin(np.minimum(gap / np.maximum(np.abs(d), 1e-300), 1.0))
+    turn = np.where(conflict, np.where(left_of_it, -size, size), 0.0)
+    # pairs come ordered by b: per robot the largest turn is a segment maximum (np.maximum.at
+    # was half of this function's time at 1000 robots), the right one on a tie
     first = np.flatnonzero(np.r_[True, b[1:] != b[:-1]])
-    out[idx[b[first]]] = np.maximum.reduceat(turn, first)
+    rightward = np.maximum.reduceat(np.maximum(turn, 0.0), first)
+    leftward = np.maximum.reduceat(np.maximum(-turn, 0.0), first)
+    out[idx[b[first]]] = np.where(leftward > rightward, -leftward, rightward)
     return out
 
 

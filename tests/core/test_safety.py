@@ -287,22 +287,43 @@ def test_when_the_view_and_a_neighbour_conflict_the_neighbour_wins(others):
 
 def test_robots_coming_head_on_both_turn_right_by_what_clears_the_radius():
     """Two robots driving straight at each other, 2 m apart, barrier radius 0.3 m: each turns
-    by asin(0.3 / 2) (the turn that alone would clear it); images angles: + is a right turn."""
+    right by asin(0.3 / 2) (image angles: + is a right turn; in the image, i u is right)."""
     q = np.array([0.0, 2.0 + 0.0j])
     vel = np.array([0.2 + 0j, -0.2 + 0j])
     turn = oncoming_turns(q, vel, np.ones(2, dtype=bool), 0.3, 10.0)
     np.testing.assert_allclose(turn, np.arcsin(0.3 / 2.0))
-    # Offset sideways by 0.1 m: less to clear.
-    q2 = np.array([0.0, 2.0 + 0.1j])
+    # j passing 0.1 m on i's left (-y in the image, for i driving +x): both keep right, by
+    # what is still missing, 0.2 m.
+    q2 = np.array([0.0, 2.0 - 0.1j])
     np.testing.assert_allclose(oncoming_turns(q2, vel, np.ones(2, dtype=bool), 0.3, 10.0),
                                np.arcsin(0.2 / abs(q2[1])))
     # Only robots asked for are turned; their neighbour still counts as traffic.
     np.testing.assert_allclose(oncoming_turns(q, vel, np.array([True, False]), 0.3, 10.0),
                                [np.arcsin(0.15), 0.0])
-    # A third robot of unknown heading (NaN velocity) is no traffic and leaves the pair's turns.
-    q3, vel3 = np.append(q, 5.0 + 5.0j), np.append(vel, complex("nan"))
+    # A robot of unknown heading (NaN velocity) next to them is no traffic.
+    q3, vel3 = np.append(q, 1.0 + 0.1j), np.append(vel, complex("nan"))
     np.testing.assert_allclose(oncoming_turns(q3, vel3, np.ones(3, dtype=bool), 0.3, 10.0),
                                [np.arcsin(0.15), np.arcsin(0.15), 0.0])
+
+
+def test_robots_already_passing_right_of_each_other_turn_apart_not_across():
+    """j passing 0.25 m on i's right (+y in the image): keeping right would take both across
+    each other's lane (a gap of D + 0.25 to make); they turn left, apart, by the 0.05 m left.
+    A toy run of the first version (always right) passed such a pair at 0.04 m."""
+    q = np.array([0.0, 2.0 + 0.25j])
+    vel = np.array([0.2 + 0j, -0.2 + 0j])
+    turn = oncoming_turns(q, vel, np.ones(2, dtype=bool), 0.3, 10.0)
+    np.testing.assert_allclose(turn, -np.arcsin(0.05 / abs(q[1])))
+    # Straight on, the pair would pass at 0.25 m; each turned by its share it passes wider.
+    q_i, q_j = q[0], q[1]
+    step = 0.05
+    closest = abs(q_j - q_i)
+    for _ in range(200):
+        t = oncoming_turns(np.array([q_i, q_j]), vel, np.ones(2, dtype=bool), 0.3, 10.0)
+        q_i += step * vel[0] * np.exp(1j * t[0])  # image angles: + turns towards i u, the right
+        q_j += step * vel[1] * np.exp(1j * t[1])
+        closest = min(closest, abs(q_j - q_i))
+    assert closest > 0.27
 
 
 @pytest.mark.parametrize("case, q, vel", [
@@ -321,12 +342,15 @@ def test_traffic_that_is_not_oncoming_turns_no_one(case, q, vel):
 
 
 def test_oncoming_turns_find_the_same_pairs_through_the_cell_grid(rng):
-    """From 16 robots the neighbour search is the compiled cell grid: the same turns."""
+    """From 16 robots the turns come from the compiled cell grid: the same as pair by pair."""
     from skyherd.services.core import safety
 
-    n = 40
+    n = 60
     q = rng.uniform(0, 4, n) + 1j * rng.uniform(0, 4, n)
     vel = 0.2 * np.exp(1j * rng.uniform(-np.pi, np.pi, n))
+    vel[rng.random(n) < 0.1] = 0.0  # parked
+    vel[rng.random(n) < 0.05] = complex("nan")  # heading unknown
+    q[rng.random(n) < 0.05] = complex("nan")  # not seen
     who = rng.random(n) < 0.8
     fast = oncoming_turns(q, vel, who, 0.3, 2.0)
     # the dense block, as for a few robots
@@ -334,6 +358,9 @@ def test_oncoming_turns_find_the_same_pairs_through_the_cell_grid(rng):
     for i in np.flatnonzero(who):
         for j in range(n):
             if j != i:
-                dense[i] = max(dense[i], oncoming_turns(q[[i, j]], vel[[i, j]], np.array([True, False]), 0.3, 2.0)[0])
-    assert safety.KERNEL_MIN_ROBOTS <= n and np.count_nonzero(fast) > 0
+                t = oncoming_turns(q[[i, j]], vel[[i, j]], np.array([True, False]), 0.3, 2.0)[0]
+                if abs(t) > abs(dense[i]) or (abs(t) == abs(dense[i]) and t > 0):  # the largest, right on a tie
+                    dense[i] = t
+    assert safety.compiled_kernel() is not None, "numba is a dependency: the compiled path must run here"
+    assert safety.KERNEL_MIN_ROBOTS <= n and np.count_nonzero(fast > 0) > 0 and np.count_nonzero(fast < 0) > 0
     np.testing.assert_allclose(fast, dense)
