@@ -65,9 +65,9 @@ class DeadlockParams:
     tie: after ``yield_after_s`` every one of them but the one with the farthest to go (lowest
     id on a tie) backs straight off for ``yield_s``, and the one left drives through.
 
-    Before any of that, a robot keeps to the right of robots coming the other way that it
-    would meet within ``anticipate_s`` (:func:`.safety.oncoming_turns`): head-on encounters
-    are symmetric, and the barrier alone stops both.
+    Before any of that, a robot turns clear of robots coming the other way that it would meet
+    within ``anticipate_s`` (:func:`.safety.oncoming_turns`: apart, to the right when dead on):
+    head-on encounters are symmetric, and the barrier alone stops both.
 
     Held is also a robot the filter has constrained for ``stall_s`` while letting it drive at
     half its nominal speed or more, farther than two safety distances from its goal, without
@@ -86,7 +86,7 @@ class DeadlockParams:
     yield_s: float = 1.0  # ...for this long...
     yield_speed: float = 0.5  # ...at this share of v_max
     stall_s: float = 3.0  # constrained this long without getting 10 % of s closer: held too
-    anticipate_s: float = 2.0  # keep right of robots coming the other way this far ahead (s; 0: off)
+    anticipate_s: float = 2.0  # turn clear of robots coming the other way this far ahead (s; 0: off)
     head_on_cos: float = 0.7  # ...counted as oncoming within acos(this) of opposite (45 deg)
 
 
@@ -604,7 +604,7 @@ class FormationController:
                 omega_nom[room] = -gains.k_omega * off
                 moving = moving | room
             if dl.anticipate_s > 0.0:
-                # Oncoming robots: both turn right, early (not near the goal, where the goals
+                # Oncoming robots: both turn apart, early (not near the goal, where the goals
                 # of a formation stand closer than the barrier radius on purpose).
                 free = moving & ~backing & ~room & (rho * height_m > 0.5 * p.safety.safety_m)
                 if unknown is not None:
