@@ -400,3 +400,30 @@ def test_a_target_that_fits_the_view_only_turned_is_placed_turned():
     res3 = FormationController(target, cam.height, ControllerParams(goals_in_view=False)).tick(
         z2, cam.height, np.zeros(n), 1 / 30, view=view)
     assert np.allclose(res2.goals, res3.goals)
+
+
+@pytest.mark.parametrize("backwards", [False, True])
+def test_robots_driving_at_each_other_both_turn_right_whichever_way_they_drive(backwards):
+    """Two robots 3 m apart on a line, each bound for the other's place (two more far off fix
+    the placement): driving forwards, or backwards (each faced away from its goal), both turn
+    right of their direction of travel -- world omega < 0 -- once they would meet inside the
+    barrier radius within anticipate_s; with it off the law drives them straight at each other."""
+    from skyherd.services.core.formation import DeadlockParams
+    from skyherd.services.core.safety import SafetyParams
+    from skyherd.sim.detection import ideal
+
+    cam = CameraPose(0.0, 0.0, 0.0, 10.0)
+    target = np.array([[1.5, 0.0], [-1.5, 0.0], [0.0, 6.0], [0.0, -6.0]])
+    east, west = np.radians(-90.0), np.radians(90.0)  # headings from +y, counter-clockwise
+    a, b = (west, east) if backwards else (east, west)
+    pose = np.array([[-1.5, 0.0, a], [1.5, 0.0, b], [0.0, 6.0, 0.0], [0.0, -6.0, 0.0]])
+    omega = {}
+    for horizon in (2.0, 0.0):
+        params = ControllerParams(method="cbf", safety=SafetyParams(0.8), deadlock=DeadlockParams(anticipate_s=horizon))
+        ctl = FormationController(project(target, cam), cam.height, params)
+        pts, heading = ideal(pose, cam)
+        res = ctl.tick(pts, cam.height, heading, 1 / 30)
+        assert np.all(np.sign(res.v[:2]) == (-1.0 if backwards else 1.0))
+        omega[horizon] = res.omega[:2]
+    assert np.all(omega[2.0] < -0.1), omega
+    assert_allclose(omega[0.0], 0.0, atol=1e-9)
