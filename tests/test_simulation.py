@@ -103,7 +103,7 @@ def test_converges_with_lost_frames_missed_markers_and_outliers(name):
 def test_robots_crossing_with_half_a_second_of_latency_keep_the_safety_radius():
     """Commands acting 0.5 s after their frame (``noise.latency_s``): the robots keep moving
     meanwhile. A filter that ignores it let the 8-robot swap come to 0.71 m of 0.75 m. The
-    radii it widens by half a second of travel make the swap slow (40-54 s; 9 s without
+    radii it widens by half a second of travel make the swap slow (about 40 s; 9 s without
     latency), so it gets 90 s."""
     sc = load("suite:swap8/paper")
     sc = msgspec.structs.replace(sc, duration_s=90.0, noise=msgspec.structs.replace(sc.noise, latency_s=0.5))

@@ -610,8 +610,10 @@ class FormationController:
                 if unknown is not None:
                     free &= ~unknown
                 if free.any():
-                    turn = oncoming_turns(z * height_m, v_nom * np.exp(1j * heading_t), free,
-                                          p.safety.radius_m, dl.anticipate_s, dl.head_on_cos)
+                    vel = v_nom * np.exp(1j * heading_t)
+                    # where the robots will be when these commands act (the frame's latency)
+                    at = z * height_m + vel * self._latency_s if self._latency_s > 0 else z * height_m
+                    turn = oncoming_turns(at, vel, free, p.safety.radius_m, dl.anticipate_s, dl.head_on_cos)
                     k = np.flatnonzero(turn != 0.0)
                     if k.size:
                         beta_a = wrap_angle(travel[k] + np.radians(detour[k]) + turn[k])  # image angles: + is right
