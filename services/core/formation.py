@@ -578,6 +578,7 @@ class FormationController:
             return self._finish(v * sign, omega, v, omega, parked, idx, code, 0)
         # Deadlock detours: aim right of the goal while the filter has held the robot.
         dl = p.deadlock
+        q = z * height_m  # positions in metres (image frame): the filter's, and the oncoming rule's
         detour = self._detour[sel]
         if dl.enabled:
             # Without a detour the nominal command is the law's (the same products, bit for bit).
@@ -612,7 +613,7 @@ class FormationController:
                 if free.any():
                     vel = v_nom * np.exp(1j * heading_t)
                     # where the robots will be when these commands act (the frame's latency)
-                    at = z * height_m + vel * self._latency_s if self._latency_s > 0 else z * height_m
+                    at = q + vel * self._latency_s if self._latency_s > 0 else q
                     turn = oncoming_turns(at, vel, free, p.safety.radius_m, dl.anticipate_s, dl.head_on_cos)
                     k = np.flatnonzero(turn != 0.0)
                     if k.size:
@@ -625,7 +626,6 @@ class FormationController:
         else:
             v_nom, omega_nom = v, omega
         # Obstacles: robots not usable this frame, where they were last seen.
-        q = z * height_m
         movable = np.isfinite(heading)
         heading_all = heading_t
         rows = None  # robot of each row of q beyond the first m (-1: not one of ours)
