@@ -21,7 +21,7 @@ import numpy as np
 from .avoidance import AvoidanceParams, ImageAvoidance, gyroscopic_steering
 from .control import Gains, aligned_law, alignment, control_law, goal_offset, heading_from_motion
 from .safety import (KERNEL_MIN_ROBOTS, Limits, SafetyParams, barrier_filter, compiled_kernel, frame_gamma,
-                     neighbours_of, oncoming_turns, saturate)
+                     neighbours_of, oncoming_turns, saturate, turns_around_standing)
 from .frames import wrap_angle
 from .homography import (as_complex, as_real, desired_similarity_c, fit_similarity_c, goal_points_c, shift_into_box,
                          similarity_matrix)
@@ -67,7 +67,10 @@ class DeadlockParams:
 
     Before any of that, a robot turns clear of robots coming the other way that it would meet
     within ``anticipate_s`` (:func:`.safety.oncoming_turns`: apart, to the right when dead on):
-    head-on encounters are symmetric, and the barrier alone stops both.
+    head-on encounters are symmetric, and the barrier alone stops both. And it aims past robots
+    standing in its straight path (``pass_standing``; :func:`.safety.turns_around_standing`:
+    on a tangent to their barrier discs, the right side by default), which the barrier alone
+    only slides it along.
 
     Held is also a robot the filter has constrained for ``stall_s`` while letting it drive at
     half its nominal speed or more, farther than two safety distances from its goal, without
@@ -88,6 +91,8 @@ class DeadlockParams:
     stall_s: float = 3.0  # constrained this long without getting 10 % of s closer: held too
     anticipate_s: float = 2.0  # turn clear of robots coming the other way this far ahead (s; 0: off)
     head_on_cos: float = 0.7  # ...counted as oncoming within acos(this) of opposite (45 deg)
+    pass_standing: bool = True  # aim past robots standing in the way on a tangent...
+    pass_horizon_s: float = 2.0  # ...those within this many seconds at v_max (beyond the barrier radius)
 
 
 @dataclass(frozen=True)
@@ -576,9 +581,27 @@ class FormationController:
             v, omega = saturate(v, omega, lim)
             self._dir[sel] = sign
             return self._finish(v * sign, omega, v, omega, parked, idx, code, 0)
+        q = z * height_m  # positions in metres (image frame): the filter's, and the oncoming rule's
+        obstacles = None  # metres, robots not usable now (they stand in the way all the same)...
+        rows = None  # ...and the robot each is (-1: not one of ours)
+        if idx is not None:
+            self._carry_unseen(camera_motion, dt)
+            # Where they were last seen, or where they are seen now when they are not in the
+            # target (detected, held at zero, still in the way).
+            stray = np.flatnonzero(np.isfinite(z_all) & ~self.in_target)
+            others = np.setdiff1d(np.flatnonzero(np.isfinite(self._seen_at) & (self._seen_age <= p.obstacle_s)),
+                                  np.concatenate([idx, stray]))
+            at = np.concatenate([self._seen_at[others], z_all[stray]])
+            if at.size:
+                rows = np.concatenate([others, np.full(stray.size, -1)])
+                obstacles = at * height_m
+            self._seen_at[idx] = z
+            self._seen_age[idx] = 0.0
+        else:
+            self._seen_at = z.copy()
+            self._seen_age[:] = 0.0
         # Deadlock detours: aim right of the goal while the filter has held the robot.
         dl = p.deadlock
-        q = z * height_m  # positions in metres (image frame): the filter's, and the oncoming rule's
         detour = self._detour[sel]
         if dl.enabled:
             # Without a detour the nominal command is the law's (the same products, bit for bit).
@@ -604,12 +627,14 @@ class FormationController:
                 v_nom[room] = dl.yield_speed * gains.v_max * alignment(off)
                 omega_nom[room] = -gains.k_omega * off
                 moving = moving | room
+            # Robots driving their own way (not near the goal, where the goals of a formation
+            # stand closer than the barrier radius on purpose): they turn clear of others early.
+            free = moving & ~backing & ~room & (rho * height_m > 0.5 * p.safety.safety_m)
+            if unknown is not None:
+                free &= ~unknown
+            turn = None
             if dl.anticipate_s > 0.0:
-                # Oncoming robots: both turn apart, early (not near the goal, where the goals
-                # of a formation stand closer than the barrier radius on purpose).
-                free = moving & ~backing & ~room & (rho * height_m > 0.5 * p.safety.safety_m)
-                if unknown is not None:
-                    free &= ~unknown
+                # Oncoming robots: both turn apart.
                 if free.any():
                     vel = v_nom * np.exp(1j * heading_t)
                     # where the robots will be when these commands act (the frame's latency)
@@ -620,35 +645,39 @@ class FormationController:
                         beta_a = wrap_angle(travel[k] + np.radians(detour[k]) + turn[k])  # image angles: + is right
                         v_nom[k] = speed[k] * alignment(beta_a)
                         omega_nom[k] = -gains.k_omega * beta_a
+            if dl.pass_standing and free.any():
+                # Robots standing in the way: past them on a tangent (the right side by default).
+                reach = p.safety.radius_m + dl.pass_horizon_s * gains.v_max
+                if obstacles is None:
+                    past = turns_around_standing(q, goals * height_m, free, ~moving, p.safety.radius_m, reach)
+                else:  # robots not seen now stand where they were last seen
+                    n_ob = obstacles.size
+                    past = turns_around_standing(np.r_[q, obstacles], np.r_[goals * height_m, np.full(n_ob, np.nan)],
+                                                 np.r_[free, np.zeros(n_ob, dtype=bool)],
+                                                 np.r_[~moving, np.ones(n_ob, dtype=bool)], p.safety.radius_m,
+                                                 reach)[:m]
+                k = np.flatnonzero(past != 0.0)
+                if k.size:
+                    beta_s = travel[k] + np.radians(detour[k]) + past[k]
+                    if turn is not None:
+                        beta_s += turn[k]
+                    beta_s = wrap_angle(beta_s)
+                    v_nom[k] = speed[k] * alignment(beta_s)
+                    omega_nom[k] = -gains.k_omega * beta_s
             if unknown is not None:
                 v_nom = np.where(unknown, v, v_nom)
                 omega_nom = np.where(unknown, omega, omega_nom)
         else:
             v_nom, omega_nom = v, omega
-        # Obstacles: robots not usable this frame, where they were last seen.
+        # Obstacles (in the filter after ours): robots not usable this frame, where they were seen.
         movable = np.isfinite(heading)
         heading_all = heading_t
-        rows = None  # robot of each row of q beyond the first m (-1: not one of ours)
-        if idx is not None:
-            self._carry_unseen(camera_motion, dt)
-            # Robots not usable now: where they were last seen, or where they are seen now when
-            # they are not in the target (detected, held at zero, still in the way).
-            stray = np.flatnonzero(np.isfinite(z_all) & ~self.in_target)
-            others = np.setdiff1d(np.flatnonzero(np.isfinite(self._seen_at) & (self._seen_age <= p.obstacle_s)),
-                                  np.concatenate([idx, stray]))
-            at = np.concatenate([self._seen_at[others], z_all[stray]])
-            if at.size:
-                rows = np.concatenate([others, np.full(stray.size, -1)])
-                q = np.concatenate([q, at * height_m])
-                heading_all = np.concatenate([heading_t, np.full(at.size, np.nan)])
-                movable = np.concatenate([movable, np.zeros(at.size, dtype=bool)])
-                v_nom = np.concatenate([v_nom, np.zeros(at.size)])
-                omega_nom = np.concatenate([omega_nom, np.zeros(at.size)])
-            self._seen_at[idx] = z
-            self._seen_age[idx] = 0.0
-        else:
-            self._seen_at = z.copy()
-            self._seen_age[:] = 0.0
+        if obstacles is not None:
+            q = np.concatenate([q, obstacles])
+            heading_all = np.concatenate([heading_t, np.full(obstacles.size, np.nan)])
+            movable = np.concatenate([movable, np.zeros(obstacles.size, dtype=bool)])
+            v_nom = np.concatenate([v_nom, np.zeros(obstacles.size)])
+            omega_nom = np.concatenate([omega_nom, np.zeros(obstacles.size)])
         # The right of way grows with the time a robot has been held: its neighbours (parked ones
         # included) then take more of each shared constraint and make room.
         prio = np.ones(q.shape[0])

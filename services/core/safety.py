@@ -79,7 +79,7 @@ KERNEL_MIN_ROBOTS = 16
 # A robot coming the other way that passes farther than this share of the barrier radius on a
 # robot's right is kept on its right (both turn left, apart); nearer, or on its left, both keep
 # right. Dead on is the usual head-on case, and a little slack there keeps 1 px of noise from
-# flipping the pair's side frame to frame.
+# flipping the pair's side frame to frame. Robots standing in the way are passed the same way.
 SIDE_BIAS = 0.25
 
 # A violation above this is a programme with no solution, not rounding (the numpy and the
@@ -326,6 +326,56 @@ def oncoming_turns(q: np.ndarray, vel: np.ndarray, who: np.ndarray, radius_m: fl
     rightward = np.maximum.reduceat(np.maximum(turn, 0.0), first)
     leftward = np.maximum.reduceat(np.maximum(-turn, 0.0), first)
     out[idx[b[first]]] = np.where(leftward > rightward, -leftward, rightward)
+    return out
+
+
+def turns_around_standing(q: np.ndarray, goal: np.ndarray, who: np.ndarray, standing: np.ndarray,
+                          radius_m: float, reach_m: float) -> np.ndarray:
+    """Per robot of ``who`` (rad, + right, image angles): the turn off its straight line to
+    ``goal`` that takes that line past the robots standing in its way, tangent to their discs
+    of ``radius_m`` (the barrier radius).
+
+    ``q``, ``goal`` (N,) complex (metres, image frame); ``standing`` (N,) bool: robots that
+    are not moving (parked at their goals, held at zero). One stands in the way when it is
+    ahead along the line, nearer than the goal, within ``reach_m``, less than ``radius_m``
+    off the line, and its disc does not hold the goal (a goal it stands on is the barrier's
+    and the right of way's to settle, not a detour's). Past one at distance ``d`` and angle
+    ``phi`` off the line the robot aims at ``phi +- asin(radius / d)`` (90 degrees off it once
+    inside the disc: along it); past several on one side, at the largest such turn. The side
+    is the right (the rule of the road), unless every robot in the way stands more than
+    ``SIDE_BIAS`` of the radius right of the line: then the left, the short way. So two robots
+    meeting at a standing one take opposite sides of it, each its own right, and 1 px of
+    noise does not flip the side of one standing dead on.
+
+    Why: a robot parked in the straight path is an obstacle the barrier only slides along, and
+    the slide turned the robot until its goal lay behind it, so it flipped to driving backwards,
+    and the slide turned it back. Two robots swapping the ends of a row of three around its
+    parked middle one flipped for 7 s that way (the rows of four such crossings: 4.2-5.8x the
+    physical limit; with the turn 2.0-3.0x)."""
+    out = np.zeros(q.shape[0])
+    idx = np.flatnonzero(who & np.isfinite(q) & np.isfinite(goal))
+    if idx.size == 0 or not standing.any():
+        return out
+    b, j = neighbours_of(q, idx, float(reach_m), standing & np.isfinite(q))
+    if not b.size:
+        return out
+    i = idx[b]
+    g = goal[i] - q[i]
+    way = np.abs(g)
+    d = (q[j] - q[i]) * (g / np.maximum(way, 1e-300)).conjugate()  # j in the frame of i's line (x: along it)
+    dist = np.abs(d)
+    blocks = (d.real > 0.0) & (dist < way) & (np.abs(d.imag) < radius_m) & (np.abs(goal[i] - q[j]) >= radius_m)
+    if not blocks.any():
+        return out
+    b, d, dist = b[blocks], d[blocks], dist[blocks]
+    phi = np.angle(d)
+    half = np.arcsin(np.minimum(radius_m / np.maximum(dist, 1e-300), 1.0))
+    first = np.flatnonzero(np.r_[True, b[1:] != b[:-1]])  # pairs come ordered by b
+    right = np.maximum.reduceat(phi + half, first)  # + is a right turn in image angles
+    left = np.minimum.reduceat(phi - half, first)
+    # left only when every robot in the way stands clearly right of the line (+ imag: right)
+    clearly_right = np.minimum.reduceat(d.imag, first) > SIDE_BIAS * radius_m
+    out[idx[b[first]]] = np.where(clearly_right, left, right)
     return out
 
 

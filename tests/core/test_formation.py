@@ -427,3 +427,36 @@ def test_robots_driving_at_each_other_both_turn_right_whichever_way_they_drive(b
         omega[horizon] = res.omega[:2]
     assert np.all(omega[2.0] < -0.1), omega
     assert_allclose(omega[0.0], 0.0, atol=1e-9)
+
+
+@pytest.mark.parametrize("middle_seen", [True, False])
+def test_robots_aim_past_one_standing_in_their_way_seen_now_or_where_last_seen(middle_seen):
+    """A row of three, 3 m long, whose ends swap places round the middle robot, which stands at
+    its goal (two more far off fix the placement). Both ends turn right of their line -- world
+    omega < 0 -- by the tangent to the middle robot's barrier disc, so they pass it on opposite
+    sides; with pass_standing off they drive straight at it (the oncoming rule, which would
+    also turn them, is off here). A robot not detected this frame stands where it was last
+    seen: the same turns."""
+    from skyherd.services.core.formation import DeadlockParams
+    from skyherd.services.core.safety import SafetyParams
+    from skyherd.sim.detection import ideal
+
+    cam = CameraPose(0.0, 0.0, 0.0, 10.0)
+    target = np.array([[1.5, 0.0], [0.0, 0.0], [-1.5, 0.0], [0.0, 6.0], [0.0, -6.0]])
+    east, west = np.radians(-90.0), np.radians(90.0)  # headings from +y, counter-clockwise
+    pose = np.array([[-1.5, 0.0, east], [0.0, 0.0, 0.0], [1.5, 0.0, west], [0.0, 6.0, 0.0], [0.0, -6.0, 0.0]])
+    omega = {}
+    for on in (True, False):
+        params = ControllerParams(method="cbf", safety=SafetyParams(0.8),
+                                  deadlock=DeadlockParams(anticipate_s=0.0, pass_standing=on))
+        ctl = FormationController(project(target, cam), cam.height, params)
+        pts, heading = ideal(pose, cam)
+        res = ctl.tick(pts, cam.height, heading, 1 / 30)
+        assert res.v[1] == 0.0  # the middle one is at its goal
+        if not middle_seen:
+            pts, heading = pts.copy(), heading.copy()
+            pts[1], heading[1] = np.nan, np.nan
+        res = ctl.tick(pts, cam.height, heading, 1 / 30)
+        assert np.all(res.v[[0, 2]] > 0.0) and res.v[1] == 0.0
+        omega[on] = res.omega[[0, 2]]
+    assert np.all(omega[True] < -0.5) and np.all(np.abs(omega[False]) < 0.1), omega

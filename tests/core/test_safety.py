@@ -7,7 +7,7 @@ import pytest
 from scipy.optimize import minimize
 
 from skyherd.services.core.safety import (Limits, SafetyParams, barrier_filter, feasible_scale, frame_gamma,
-                                          oncoming_turns, qp2_batch, saturate)
+                                          oncoming_turns, qp2_batch, saturate, turns_around_standing)
 from skyherd.sim.kinematics import step_unicycle
 
 
@@ -332,7 +332,7 @@ def test_robots_already_passing_right_of_each_other_turn_apart_not_across():
     ("already past", [0.0, -2.0], [0.2, -0.2]),  # moving apart
     ("same way", [0.0, 0.2], [0.3, 0.1]),  # catching up (in 1 s) is not oncoming
     ("crossing", [0.0, 0.3 - 0.3j], [0.2, 0.2j]),  # meeting at right angles in 1.5 s: the barrier's job
-    ("one parked", [0.0, 0.3], [0.2, 0.0]),  # a standing robot (met in 1.5 s) is passed by the filter
+    ("one parked", [0.0, 0.3], [0.2, 0.0]),  # a standing robot (met in 1.5 s): turns_around_standing's
 ])
 def test_traffic_that_is_not_oncoming_turns_no_one(case, q, vel):
     q, vel = np.array(q, dtype=complex), np.array(vel, dtype=complex)
@@ -364,3 +364,79 @@ def test_oncoming_turns_find_the_same_pairs_through_the_cell_grid(rng):
     assert safety.compiled_kernel() is not None, "numba is a dependency: the compiled path must run here"
     assert safety.KERNEL_MIN_ROBOTS <= n and np.count_nonzero(fast > 0) > 0 and np.count_nonzero(fast < 0) > 0
     np.testing.assert_allclose(fast, dense)
+
+
+def passing(q, goal, standing, radius=0.3, reach=5.0, who=None):
+    q, goal = np.asarray(q, dtype=complex), np.asarray(goal, dtype=complex)
+    who = np.asarray(standing) == 0 if who is None else np.asarray(who)
+    return turns_around_standing(q, goal, who, np.asarray(standing, dtype=bool), radius, reach)
+
+
+def test_a_robot_standing_dead_on_the_line_is_passed_on_the_right_on_a_tangent():
+    """Robot 0 drives +x to its goal 2 m on; robot 1 stands 1 m ahead on the line, barrier
+    radius 0.3 m: robot 0 aims asin(0.3 / 1) right of the line (image angles: + is right), the
+    tangent to 1's disc. Robot 1 itself is not turned."""
+    t = passing([0.0, 1.0], [2.0, 1.0], [False, True])
+    np.testing.assert_allclose(t, [np.arcsin(0.3), 0.0])
+    # A little left of the line (-y, 0.05 m): still right, by what clears it.
+    t = passing([0.0, 1.0 - 0.05j], [2.0, 1.0], [False, True])
+    np.testing.assert_allclose(t[0], np.angle(1.0 - 0.05j) + np.arcsin(0.3 / abs(1.0 - 0.05j)))
+    # Clearly right of the line (0.2 m > 0.25 x 0.3 m): the short way, left, tangent too.
+    t = passing([0.0, 1.0 + 0.2j], [2.0, 1.0], [False, True])
+    np.testing.assert_allclose(t[0], np.angle(1.0 + 0.2j) - np.arcsin(0.3 / abs(1.0 + 0.2j)))
+    assert t[0] < 0.0
+
+
+def test_two_standing_robots_on_one_side_are_passed_round_both_and_a_disc_it_is_inside_along_it():
+    # Two in the way, the farther one more to the left: the right turn clears both.
+    q = [0.0, 1.0 - 0.1j, 1.5 - 0.05j]
+    t = passing(q, [3.0, 0, 0], [False, True, True])
+    need = [np.angle(d) + np.arcsin(0.3 / abs(d)) for d in (1.0 - 0.1j, 1.5 - 0.05j)]
+    np.testing.assert_allclose(t[0], max(need))
+    # Already inside a standing robot's disc (0.2 m < 0.3 m), it ahead: along the disc, 90 deg off it.
+    t = passing([0.0, 0.2], [2.0, 0.2], [False, True])
+    np.testing.assert_allclose(t[0], np.pi / 2)
+
+
+@pytest.mark.parametrize("case, q, goal", [
+    ("beside the line", [0.0, 1.0 + 0.35j], [2.0, 0.0]),  # 0.35 m off: the line clears its disc
+    ("behind", [0.0, -1.0], [2.0, 0.0]),
+    ("beyond the goal", [0.0, 2.5], [2.0, 0.0]),
+    ("standing on the goal", [0.0, 1.9], [2.0, 0.0]),  # its disc holds the goal: the barrier's to settle
+    ("out of reach", [0.0, 1.5], [3.0, 0.0]),  # reach 1 m: met later, turned then
+])
+def test_robots_standing_out_of_the_way_turn_no_one(case, q, goal):
+    assert np.all(passing(q, goal, [False, True], reach=1.0) == 0.0), case
+
+
+def test_two_robots_meeting_at_a_standing_one_take_opposite_sides_of_it(rng):
+    """Rows of three whose end robots swap places round the middle one: each aims right of it,
+    so they pass it on opposite sides, whatever 1 px of noise does to a dead-on tie."""
+    for _ in range(20):
+        noise = rng.normal(scale=0.005, size=3) + 1j * rng.normal(scale=0.005, size=3)
+        q = np.array([-0.5, 0.0, 0.5]) + noise
+        t = passing(q, [0.5, 0.0, -0.5], [False, True, False])
+        # each aims right of its line: 0 drives +x, its right is +y; 2 drives -x, its right is -y
+        aim0, aim2 = np.angle(np.exp(1j * t[0])), np.angle(-np.exp(1j * t[2]))
+        assert t[0] > 0 and t[2] > 0 and aim0 > 0 > aim2
+
+
+def test_turns_around_standing_robots_are_the_same_through_the_cell_grid(rng):
+    """From 16 robots the neighbours come from the compiled cell grid: the same turns as robot by
+    robot among a few."""
+    from skyherd.services.core import safety
+
+    n = 60
+    q = rng.uniform(0, 4, n) + 1j * rng.uniform(0, 4, n)
+    goal = q + 1.5 * np.exp(1j * rng.uniform(-np.pi, np.pi, n))
+    standing = rng.random(n) < 0.4
+    q[rng.random(n) < 0.05] = complex("nan")  # not seen
+    fast = turns_around_standing(q, goal, ~standing, standing, 0.3, 1.0)
+    slow = np.zeros(n)
+    for i in np.flatnonzero(~standing):
+        near = np.flatnonzero(standing & (np.abs(q - q[i]) < 1.0))[:10]
+        rows = np.r_[i, near]
+        slow[i] = turns_around_standing(q[rows], goal[rows], np.arange(rows.size) == 0, standing[rows], 0.3, 1.0)[0]
+    assert safety.KERNEL_MIN_ROBOTS <= n and safety.compiled_kernel() is not None
+    assert np.count_nonzero(fast > 0) > 0 and np.count_nonzero(fast < 0) > 0
+    np.testing.assert_allclose(fast, slow)
