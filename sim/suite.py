@@ -19,6 +19,9 @@ The cases (robots, start -> target):
 * ``square20``: the paper's square of 20, its goals 1.6 safety radii apart (0.24 m in the lab)
 * ``cluster12_ring``: a tight hexagonal cluster (1.5 safety radii) spreading to a ring
 * ``away10``: ten robots in a row, each starting faced directly away from its goal
+* ``pass12``: four rows of three round a centre (a cross), each row to the far side; the placement
+  turns that shape half round, so in every row the two end robots swap places round the middle
+  one, which stands at its goal from the start (robots standing in the way)
 
 Several cameras (``MULTI_CASES``, built-in scenarios at their own scale, camera ``multi``):
 
@@ -40,7 +43,7 @@ LAB = {"safety": 0.15, "v_max": 0.2, "arena": (3.2, 2.0), "camera_m": 5.0}  # se
 SCALES: dict[str, float] = {"lab": 1.0, "paper": 5.0}
 CAMERAS: tuple[str, ...] = ("static", "circle", "spiral")
 CASES: tuple[str, ...] = ("fig5", "fig6", "crowd20_circle", "crowd30_circle", "crowd50_grid", "crowd16_line", "swap8",
-                          "square20", "cluster12_ring", "away10")
+                          "square20", "cluster12_ring", "away10", "pass12")
 MULTI_CASES: tuple[str, ...] = ("wide40", "relay")  # several cameras: the built-in scenarios of that name
 CAMERA_M: dict[str, float] = {"crowd16_line": 6.0}  # cases whose shape needs a wider view than 5 m gives
 FAULTS: dict = {"pixel_std": 1.0, "dropout": 0.1, "outlier": 0.05, "swap": 0.01, "frame_drop": 0.1}
@@ -135,6 +138,15 @@ def _geometry(name: str, rng: np.random.Generator) -> tuple[dict, np.ndarray]:
         # each goes to the mirrored row, facing the other way: a half turn first
         target = [[x, 0.7 if i % 2 else -0.7] for i, x in enumerate(xs)]
         return {"poses": start}, np.array(target)
+    if name == "pass12":
+        start, goal = [], []
+        for k in range(4):
+            u = 1j ** k  # the row's way out from the centre...
+            for side in (-0.25, 0.0, 0.25):  # ...and its robots across it, facing along it
+                at, to = -0.9 * u + side * 1j * u, 0.9 * u + side * 1j * u
+                start.append([at.real, at.imag, 90.0 * k - 90.0])  # heading from +y, ccw
+                goal.append([to.real, to.imag])
+        return {"poses": start}, np.array(goal)
     raise KeyError(f"no suite case {name!r}: expected one of {', '.join(CASES)}")
 
 

@@ -55,6 +55,21 @@ def test_rows_swapping_head_on_pass_each_other_instead_of_stopping_face_to_face(
     assert new.converged_s is not None and safe(new) and new.limit_ratio < 1.6, new.summary()
 
 
+@pytest.mark.parametrize("scale", ["lab", "paper"])
+def test_robots_pass_a_robot_standing_in_their_way_instead_of_sliding_round_it_for_seconds(scale):
+    """Rows of three whose end robots swap places round the middle one, standing at its goal
+    (``pass12``, a case the suite did not have). The barrier only let the ends slide along the
+    middle robot's disc; the slide turned each until its goal lay behind, it flipped to driving
+    backwards, and the slide turned it back: 7 s of that, 5.8x (lab) / 5.2x (paper) the
+    physical limit. Aiming past it on a tangent, each end on its own right: 2.0x / 2.1x."""
+    off = suite.build(suite.Case("pass12", scale, "static", False, 0))
+    off = msgspec.structs.replace(off, avoidance=msgspec.structs.replace(off.avoidance, pass_standing=False))
+    old = simulate(off, record_pairwise=False)
+    assert old.converged_s is not None and old.limit_ratio > 4.0, old.summary()
+    new = run("pass12", scale)
+    assert new.converged_s is not None and safe(new) and new.limit_ratio < 2.5, new.summary()
+
+
 def test_a_parked_robot_by_the_view_border_is_not_kicked_by_noise_in_the_image_motion():
     """A 3.6 m line nearly as wide as a static camera's view, with 1 px of noise and the
     detector faults: the image's own motion fitted on one frame pair is noise divided by the
