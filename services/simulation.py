@@ -56,7 +56,8 @@ def controller_params(sc: Scenario, avoidance: bool | None = None, method: str |
     limits = Limits(c.v_max_mps, c.omega_max_rps, r.wheel_base_m, r.wheel_max_mps)
     return ControllerParams(gains=gains, avoidance=gyro, heading=c.heading, method=method or a.method, safety=safety,
                             deadlock=DeadlockParams(enabled=a.deadlock, distance_priority=a.distance_priority,
-                                                    anticipate_s=a.anticipate_s, pass_standing=a.pass_standing),
+                                                    anticipate_s=a.anticipate_s, pass_standing=a.pass_standing,
+                                                    pass_horizon_s=a.pass_horizon_s),
                             limits=limits, noise_band=c.noise_band,
                             assignment=sc.target.assignment, goals_in_view=c.goals_in_view, view_margin=c.view_margin)
 

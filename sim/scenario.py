@@ -145,7 +145,8 @@ class AvoidanceSpec(_Spec):
     deadlock: bool = True  # detour right when the filter holds a robot
     distance_priority: NonNeg = 2.0  # cbf: right of way grows with the way left, to this power (0: off)
     anticipate_s: Annotated[float, msgspec.Meta(ge=0.0, le=60.0)] = 2.0  # cbf: turn clear of oncoming robots this far ahead (0: off; needs deadlock)
-    pass_standing: bool = True  # cbf: aim past robots standing in the way on a tangent (needs deadlock)
+    pass_standing: bool = True  # cbf: aim past robots standing in the way on a tangent (needs deadlock)...
+    pass_horizon_s: Annotated[float, msgspec.Meta(gt=0.0, le=60.0)] = 1.0  # ...those within this many s at v_max, beyond the barrier radius
     # gyroscopic: eqs. (14)-(16) with the brake
     influence_m: Pos | None = None
     eta: Pos | None = None

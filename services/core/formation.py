@@ -92,7 +92,7 @@ class DeadlockParams:
     anticipate_s: float = 2.0  # turn clear of robots coming the other way this far ahead (s; 0: off)
     head_on_cos: float = 0.7  # ...counted as oncoming within acos(this) of opposite (45 deg)
     pass_standing: bool = True  # aim past robots standing in the way on a tangent...
-    pass_horizon_s: float = 2.0  # ...those within this many seconds at v_max (beyond the barrier radius)
+    pass_horizon_s: float = 1.0  # ...those within this many seconds at v_max (beyond the barrier radius)
 
 
 @dataclass(frozen=True)
@@ -583,7 +583,8 @@ class FormationController:
             return self._finish(v * sign, omega, v, omega, parked, idx, code, 0)
         q = z * height_m  # positions in metres (image frame): the filter's, and the oncoming rule's
         obstacles = None  # metres, robots not usable now (they stand in the way all the same)...
-        rows = None  # ...and the robot each is (-1: not one of ours)
+        rows = None  # ...the robot each is (-1: not one of ours)...
+        stood = None  # ...and whether it stood still when last seen (parked; ours not in the target)
         if idx is not None:
             self._carry_unseen(camera_motion, dt)
             # Where they were last seen, or where they are seen now when they are not in the
@@ -595,6 +596,7 @@ class FormationController:
             if at.size:
                 rows = np.concatenate([others, np.full(stray.size, -1)])
                 obstacles = at * height_m
+                stood = np.concatenate([self._parked[others], np.ones(stray.size, dtype=bool)])
             self._seen_at[idx] = z
             self._seen_age[idx] = 0.0
         else:
@@ -650,18 +652,21 @@ class FormationController:
                 reach = p.safety.radius_m + dl.pass_horizon_s * gains.v_max
                 if obstacles is None:
                     past = turns_around_standing(q, goals * height_m, free, ~moving, p.safety.radius_m, reach)
-                else:  # robots not seen now stand where they were last seen
+                else:  # robots not seen now, where they were last seen, if they stood still then
                     n_ob = obstacles.size
                     past = turns_around_standing(np.r_[q, obstacles], np.r_[goals * height_m, np.full(n_ob, np.nan)],
-                                                 np.r_[free, np.zeros(n_ob, dtype=bool)],
-                                                 np.r_[~moving, np.ones(n_ob, dtype=bool)], p.safety.radius_m,
-                                                 reach)[:m]
+                                                 np.r_[free, np.zeros(n_ob, dtype=bool)], np.r_[~moving, stood],
+                                                 p.safety.radius_m, reach)[:m]
                 k = np.flatnonzero(past != 0.0)
                 if k.size:
-                    beta_s = travel[k] + np.radians(detour[k]) + past[k]
+                    side = past[k]
                     if turn is not None:
-                        beta_s += turn[k]
-                    beta_s = wrap_angle(beta_s)
+                        # both turns measured off the goal line: one to the same side is the larger of
+                        # the two (their sum over-turned, up to 170 deg off the goal), else their sum
+                        t = turn[k]
+                        same = t * side > 0.0
+                        side = np.where(same, np.where(np.abs(t) > np.abs(side), t, side), side + t)
+                    beta_s = wrap_angle(travel[k] + np.radians(detour[k]) + side)
                     v_nom[k] = speed[k] * alignment(beta_s)
                     omega_nom[k] = -gains.k_omega * beta_s
             if unknown is not None:

@@ -341,17 +341,20 @@ def turns_around_standing(q: np.ndarray, goal: np.ndarray, who: np.ndarray, stan
     off the line, and its disc does not hold the goal (a goal it stands on is the barrier's
     and the right of way's to settle, not a detour's). Past one at distance ``d`` and angle
     ``phi`` off the line the robot aims at ``phi +- asin(radius / d)`` (90 degrees off it once
-    inside the disc: along it); past several on one side, at the largest such turn. The side
-    is the right (the rule of the road), unless every robot in the way stands more than
-    ``SIDE_BIAS`` of the radius right of the line: then the left, the short way. So two robots
-    meeting at a standing one take opposite sides of it, each its own right, and 1 px of
-    noise does not flip the side of one standing dead on.
+    inside the disc: along it); past several on one side, at the largest such turn; never more
+    than 90 degrees off the line. The side is the right (the rule of the road), unless every
+    robot in the way stands more than ``SIDE_BIAS`` of the radius right of the line: then the
+    left, the short way. So two robots meeting at one standing within ``SIDE_BIAS`` of the
+    radius of their common line take opposite sides of it, each its own right, and 1 px of
+    noise does not flip the side of one standing dead on; one standing farther off their line
+    is on the short side for both (it is clearly right for one of them and left for the
+    other), and they pass it on the same side, where the oncoming rule turns them apart.
 
     Why: a robot parked in the straight path is an obstacle the barrier only slides along, and
     the slide turned the robot until its goal lay behind it, so it flipped to driving backwards,
     and the slide turned it back. Two robots swapping the ends of a row of three around its
-    parked middle one flipped for 7 s that way (the rows of four such crossings: 4.2-5.8x the
-    physical limit; with the turn 2.0-3.0x)."""
+    parked middle one flipped for 7 s that way (``pass12`` of the suite: 4.2-5.8x the physical
+    limit; with the turn 2.0-2.2x, 2.6-3.2x under the detector faults)."""
     out = np.zeros(q.shape[0])
     idx = np.flatnonzero(who & np.isfinite(q) & np.isfinite(goal))
     if idx.size == 0 or not standing.any():
@@ -375,7 +378,9 @@ def turns_around_standing(q: np.ndarray, goal: np.ndarray, who: np.ndarray, stan
     left = np.minimum.reduceat(phi - half, first)
     # left only when every robot in the way stands clearly right of the line (+ imag: right)
     clearly_right = np.minimum.reduceat(d.imag, first) > SIDE_BIAS * radius_m
-    out[idx[b[first]]] = np.where(clearly_right, left, right)
+    # never more than abeam of the goal line: inside a disc a little off the line "along it"
+    # was up to 120 deg off, the robot turning its back on its goal
+    out[idx[b[first]]] = np.clip(np.where(clearly_right, left, right), -0.5 * np.pi, 0.5 * np.pi)
     return out
 
 

@@ -460,3 +460,26 @@ def test_robots_aim_past_one_standing_in_their_way_seen_now_or_where_last_seen(m
         assert np.all(res.v[[0, 2]] > 0.0) and res.v[1] == 0.0
         omega[on] = res.omega[[0, 2]]
     assert np.all(omega[True] < -0.5) and np.all(np.abs(omega[False]) < 0.1), omega
+
+
+def test_a_driving_robot_missed_for_a_frame_is_not_passed_as_if_it_stood():
+    """Robot 1 drives east 1.6 m ahead of robot 0, both bound east. Missed by one frame, robot
+    1 is an obstacle where it was last seen; it did not stand there, so robot 0 keeps its line
+    (found by review: robot 0 swerved, omega 0 -> -1.09, for a robot driving away from it)."""
+    from skyherd.services.core.formation import DeadlockParams
+    from skyherd.services.core.safety import SafetyParams
+    from skyherd.sim.detection import ideal
+
+    cam = CameraPose(0.0, 0.0, 0.0, 10.0)
+    east = np.radians(-90.0)
+    pose = np.array([[-3.0, 0.0, east], [-1.4, 0.0, east], [0.0, 6.0, 0.0], [0.0, -6.0, 0.0]])
+    target = np.array([[1.0, 0.0], [2.6, 0.0], [0.0, 6.0], [0.0, -6.0]])
+    params = ControllerParams(method="cbf", safety=SafetyParams(0.8), deadlock=DeadlockParams(anticipate_s=0.0))
+    ctl = FormationController(project(target, cam), cam.height, params)
+    pts, heading = ideal(pose, cam)
+    first = ctl.tick(pts, cam.height, heading, 1 / 30)
+    assert np.all(first.v[:2] > 0.0) and abs(first.omega[0]) < 1e-6
+    pts, heading = pts.copy(), heading.copy()
+    pts[1], heading[1] = np.nan, np.nan
+    res = ctl.tick(pts, cam.height, heading, 1 / 30)
+    assert res.v[0] > 0.0 and abs(res.omega[0]) < 1e-6, res.omega

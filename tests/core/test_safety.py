@@ -398,15 +398,30 @@ def test_two_standing_robots_on_one_side_are_passed_round_both_and_a_disc_it_is_
     np.testing.assert_allclose(t[0], np.pi / 2)
 
 
-@pytest.mark.parametrize("case, q, goal", [
-    ("beside the line", [0.0, 1.0 + 0.35j], [2.0, 0.0]),  # 0.35 m off: the line clears its disc
-    ("behind", [0.0, -1.0], [2.0, 0.0]),
-    ("beyond the goal", [0.0, 2.5], [2.0, 0.0]),
-    ("standing on the goal", [0.0, 1.9], [2.0, 0.0]),  # its disc holds the goal: the barrier's to settle
-    ("out of reach", [0.0, 1.5], [3.0, 0.0]),  # reach 1 m: met later, turned then
+@pytest.mark.parametrize("case, q, goal, reach", [
+    ("beside the line", [0.0, 1.0 + 0.35j], [2.0, 0.0], 5.0),  # 0.35 m off: the line clears its disc
+    ("behind", [0.0, -1.0], [2.0, 0.0], 5.0),
+    ("beyond the goal", [0.0, 2.5], [2.0, 0.0], 5.0),
+    ("standing on the goal", [0.0, 1.9], [2.0, 0.0], 5.0),  # its disc holds the goal: the barrier's to settle
+    ("out of reach", [0.0, 1.5], [3.0, 0.0], 1.0),  # met later, turned then
 ])
-def test_robots_standing_out_of_the_way_turn_no_one(case, q, goal):
-    assert np.all(passing(q, goal, [False, True], reach=1.0) == 0.0), case
+def test_robots_standing_out_of_the_way_turn_no_one(case, q, goal, reach):
+    assert np.all(passing(q, goal, [False, True], reach=reach) == 0.0), case
+    # the same robot on the line, within reach, does turn it: the case is not empty
+    assert passing([0.0, 0.7], [goal[0], 0.0], [False, True], reach=reach)[0] > 0.0, case
+
+
+def test_blockers_on_both_sides_are_passed_right_and_a_turn_never_exceeds_abeam():
+    # One clearly right of the line and one left of it: not every blocker is right, so right,
+    # round the right-hand one too.
+    q = [0.0, 1.0 + 0.15j, 1.2 - 0.1j]
+    t = passing(q, [3.0, 0, 0], [False, True, True])
+    need = [np.angle(d) + np.arcsin(0.3 / abs(d)) for d in (1.0 + 0.15j, 1.2 - 0.1j)]
+    np.testing.assert_allclose(t[0], max(need))
+    # Inside a disc a little right of the line: "along it" would be more than 90 deg off.
+    t = passing([0.0, 0.25 + 0.05j], [2.0, 0.0], [False, True])
+    assert np.angle(0.25 + 0.05j) + np.pi / 2 > np.pi / 2
+    np.testing.assert_allclose(t[0], np.pi / 2)
 
 
 def test_two_robots_meeting_at_a_standing_one_take_opposite_sides_of_it(rng):
