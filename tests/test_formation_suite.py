@@ -62,11 +62,11 @@ def test_robots_pass_a_robot_standing_in_their_way_instead_of_sliding_round_it_f
     middle robot's disc; the slide turned each until its goal lay behind, it flipped to driving
     backwards, and the slide turned it back: 7 s of that, 5.8x (lab) / 5.2x (paper) the
     physical limit. Aiming past it on a tangent, each end on its own right: 2.0x / 2.1x."""
-    off = suite.build(suite.Case("pass12", scale, "static", False, 0))
-    off = msgspec.structs.replace(off, avoidance=msgspec.structs.replace(off.avoidance, pass_standing=False))
+    on = suite.build(suite.Case("pass12", scale, "static", False, 0), duration_s=25.0)  # converged by 15 s
+    off = msgspec.structs.replace(on, avoidance=msgspec.structs.replace(on.avoidance, pass_standing=False))
     old = simulate(off, record_pairwise=False)
     assert old.converged_s is not None and old.limit_ratio > 4.0, old.summary()
-    new = run("pass12", scale)
+    new = simulate(on, record_pairwise=False)
     assert new.converged_s is not None and safe(new) and new.limit_ratio < 2.5, new.summary()
 
 
