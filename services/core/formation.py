@@ -650,13 +650,11 @@ class FormationController:
             if dl.pass_standing and free.any():
                 # Robots standing in the way: past them on a tangent (the right side by default).
                 reach = p.safety.radius_m + dl.pass_horizon_s * gains.v_max
-                if obstacles is None:
-                    past = turns_around_standing(q, goals * height_m, free, ~moving, p.safety.radius_m, reach)
-                else:  # robots not seen now, where they were last seen, if they stood still then
-                    n_ob = obstacles.size
-                    past = turns_around_standing(np.r_[q, obstacles], np.r_[goals * height_m, np.full(n_ob, np.nan)],
-                                                 np.r_[free, np.zeros(n_ob, dtype=bool)], np.r_[~moving, stood],
-                                                 p.safety.radius_m, reach)[:m]
+                at, goal_m, who, standing = q, goals * height_m, free, ~moving
+                if obstacles is not None:  # robots not seen now, where last seen, if they stood still then
+                    at, goal_m = np.r_[at, obstacles], np.r_[goal_m, np.full(obstacles.size, np.nan)]
+                    who, standing = np.r_[who, np.zeros(obstacles.size, dtype=bool)], np.r_[standing, stood]
+                past = turns_around_standing(at, goal_m, who, standing, p.safety.radius_m, reach)[:m]
                 k = np.flatnonzero(past != 0.0)
                 if k.size:
                     side = past[k]
