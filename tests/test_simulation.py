@@ -128,6 +128,25 @@ def test_robots_placed_in_a_formation_closer_than_the_barrier_radius_stay_in_it(
     assert res.converged_s == 0.0 and res.settled_path_m < 1e-6 and res.min_distance_m == pytest.approx(pitch)
 
 
+@pytest.mark.parametrize("gap_m", [6.0, 3.0])
+def test_two_robots_under_detection_faults_form_and_stand_still(gap_m):
+    """An unseen case: two robots 6 m apart whose target is the same pair (in formation from the
+    start, or 3 m apart to close up), under the suite's faults (outliers, swaps, dropouts, lost
+    frames, 1 px). The detection gate's fast path took any two detections, as two points always
+    fit one similarity: an outlier moved both goals, and the pair in formation drove 0.76 m in
+    its last 10 s."""
+    from skyherd.sim.scenario import parse
+
+    text = (f'name = "pair"\nduration_s = 30.0\n[camera]\nheight_m = 25.0\n[robots]\n'
+            f'poses = [[-3.0, 0.0, -90.0], [3.0, 0.0, 90.0]]\nfootprint_radius_m = 0.275\n'
+            f'[target]\nworld_points = [[{-gap_m / 2}, 0.0], [{gap_m / 2}, 0.0]]\n'
+            f'camera = {{ x = 0.0, y = 0.0, height_m = 25.0 }}\n[avoidance]\nsafety_radius_m = 0.75\n'
+            f'[noise]\npixel_std = 1.0\ndropout = 0.1\noutlier = 0.05\nswap = 0.01\nframe_drop = 0.1\n')
+    res = simulate(parse(text.encode(), "pair.toml"), record_pairwise=False)
+    assert res.converged_s is not None and res.converged_s < 15.0
+    assert res.settled_path_m < 0.05, res.settled_path_m
+
+
 HIGH_CAMERA_RING = """
 name = "ring15_h50"
 duration_s = 30.0

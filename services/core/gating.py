@@ -13,8 +13,9 @@ disagree. The control homography is then fitted, by least squares, to the surviv
 * A robot tracked but missing or rejected this frame is *coasted* for up to ``coast_s``: its
   last position carried along by the image motion, its last heading turned with it. Longer
   than that it is reported missing and the controller holds that robot alone.
-* Fewer than three robots to compare (or no motion to check against): detections are used as
-  they come, the check needs a majority.
+* Fewer than three robots to compare: no frame-to-frame fit (two points fit a similarity
+  exactly, whatever was detected); each tracked robot is checked against its own track alone,
+  with room for the fastest the camera can move the image.
 
 Pure: complex image points in, filtered points out; no clock, no I/O.
 """
@@ -159,8 +160,10 @@ class DetectionGate:
     def _steady(self, z: np.ndarray, h: np.ndarray | None, height_m: float, dt: float) -> GateResult | None:
         """Almost every frame: every robot tracked and seen last frame, all seen now, all moved
         with one plausible motion. Checked with a handful of whole-array operations; None when
-        anything is off (the general path then sorts it out)."""
-        if not self._all_fresh:
+        anything is off (the general path then sorts it out). Not for one or two robots: two
+        points fit a similarity exactly, whatever was detected (a swap, an outlier), so each is
+        checked against its own track there."""
+        if not self._all_fresh or self.n < 3:
             return None
         total = z.sum()
         if not (math.isfinite(total.real) and math.isfinite(total.imag)):

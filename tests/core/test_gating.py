@@ -44,20 +44,23 @@ def test_clean_frames_pass_untouched_after_one_confirming_frame(rng):
         assert res.motion is not None
 
 
-@pytest.mark.parametrize("n", [4, 20])
+@pytest.mark.parametrize("n", [1, 2, 4, 20])
 def test_a_wild_detection_is_rejected_and_the_robot_coasted(n, rng):
     pose = fleet(n, rng)
 
     def corrupt(i, z, h):
         if i == 10:
-            z[1] = (0.3, -0.2)  # somewhere else in the image
+            z[min(1, n - 1)] = (0.3, -0.2)  # somewhere else in the image
         return z, h
 
     results = run(DetectionGate(n), pose, list(cameras(15)), corrupt)
     res, (truth, _) = results[10]
-    assert res.rejected[1] and res.rejected.sum() == 1 and res.coasted[1]
-    assert_allclose(res.points[1], truth[1], atol=1e-9)  # coasted exactly (the robots are still)
-    assert_allclose(np.delete(res.points, 1, 0), np.delete(truth, 1, 0))
+    k = min(1, n - 1)
+    assert res.rejected[k] and res.rejected.sum() == 1 and res.coasted[k]
+    # coasted exactly (the robots are still): carried by the image motion, or where it was last
+    # frame when fewer than three robots give no motion
+    assert_allclose(res.points[k], truth[k] if n >= 3 else results[9][0].points[k], atol=1e-9)
+    assert_allclose(np.delete(res.points, k, 0), np.delete(truth, k, 0))
     assert not results[11][0].rejected.any()
 
 
@@ -134,7 +137,23 @@ def test_a_track_gone_wrong_restarts_from_two_agreeing_sightings(rng):
     assert not seen[7].rejected[0] and np.isfinite(seen[7].points[0]).all()
 
 
-def test_two_robots_cannot_be_checked_and_pass_as_they_come():
+def test_two_swapped_robots_are_both_rejected(rng):
+    """Two points always fit a similarity exactly, so the frame-to-frame fit cannot judge two
+    robots: each is checked against its own track. (The fast path took any two detections: a
+    pair already in formation drove 0.8 m in its last 10 s under the suite's faults.)"""
+    pose = fleet(2, rng)
+
+    def corrupt(i, z, h):
+        if i == 5:
+            z[[0, 1]] = z[[1, 0]]
+            h[[0, 1]] = h[[1, 0]]
+        return z, h
+
+    res = run(DetectionGate(2), pose, list(cameras(6)), corrupt)[5][0]
+    assert res.rejected.all() and res.coasted.all()
+
+
+def test_two_robots_moving_as_they_can_pass():
     gate = DetectionGate(2)
     a = np.array([[0.0, 0.0], [0.1, 0.0]])
     gate.filter(a, HEIGHT, DT)
