@@ -182,6 +182,10 @@ MOTION_MIN_STILL: int = 3
 # their goals near full speed, and the rest leaves room to steer (at 0.5 crowd50_grid spent
 # 6 s of its 33 contracting; 3.4 s at 0.9).
 CONTRACT_SPEED: float = 0.9
+# A target with no goal inside its hull is spread when its pitch is below this many barrier
+# radii D, to this many (see FormationController._spread_plan).
+HULL_SPREAD_BELOW: float = 1.15
+HULL_SPREAD_TO: float = 1.25
 # The image's own velocity the view's walls are given is low-passed over this long (s).
 DRIFT_WINDOW_S: float = 0.3
 
@@ -273,10 +277,16 @@ class FormationController:
         pitch of 1.8 safety radii no robot can. So a target with interior goals packed closer
         than that is first placed scaled about its centroid until its pitch is ``2.1 D``; once
         every robot is within one pitch of its goal it contracts to its true size at a rate that
-        moves the outermost goal at ``CONTRACT_SPEED`` of the speed limit."""
+        moves the outermost goal at ``CONTRACT_SPEED`` of the speed limit.
+
+        A target with every goal on its hull (a ring, a square's sides) closes round the robots
+        that start inside it: each leaves through its own slot, between the goals either side,
+        about ``2 pitch`` apart, where it needs ``2 D``. At a pitch below ``HULL_SPREAD_BELOW D``
+        that gap has no room to steer (a ring of 40 at 1.02 D: half the runs never formed, robots
+        circling inside it on their detours), so such a target is spread to ``HULL_SPREAD_TO D``.
+        The suite's rings and squares (1.23-1.28 D) cross without."""
         p = self.params
-        if not (p.spread and p.method == "cbf" and p.avoidance.enabled and p.assignment == "fixed"
-                and self._all_in_target and self.n >= 4):
+        if not (p.spread and p.method == "cbf" and p.avoidance.enabled and self._all_in_target and self.n >= 4):
             return 1.0, 0.0, 0.0
         from scipy.spatial import ConvexHull, QhullError, cKDTree  # scipy is a dependency already
 
@@ -289,8 +299,15 @@ class FormationController:
         size = float(np.ptp(pts, axis=0).max())
         inside = (pts @ hull.equations[:, :2].T + hull.equations[:, 2] < -1e-6 * size).all(axis=1)
         pitch = float(np.median(cKDTree(pts).query(pts, k=2)[0][:, 1]))
-        scale = min(2.0, 2.1 * p.safety.radius_m / pitch) if pitch > 0 else 1.0
-        if not inside.any() or scale <= 1.0:
+        D = p.safety.radius_m
+        if pitch <= 0:
+            return 1.0, 0.0, 0.0
+        if inside.any():
+            # interchangeable robots take the nearest goals: those inside are left to the last
+            scale = min(2.0, 2.1 * D / pitch) if p.assignment == "fixed" else 1.0
+        else:
+            scale = min(2.0, HULL_SPREAD_TO * D / pitch) if pitch < HULL_SPREAD_BELOW * D else 1.0
+        if scale <= 1.0:
             return 1.0, 0.0, 0.0
         r_max = float(np.abs(w - w.mean()).max())
         return scale, pitch, CONTRACT_SPEED * p.gains.v_max / r_max

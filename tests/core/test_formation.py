@@ -302,6 +302,27 @@ def test_a_dense_target_with_goals_inside_it_is_approached_spread_then_contracte
     assert_allclose(np.abs(res.goals_c - res.goals_c.mean()), np.abs(as_c(g / 5.0) - as_c(g / 5.0).mean()), atol=1e-9)
 
 
+def test_a_ring_packed_to_the_barrier_radius_is_spread_so_robots_inside_can_leave():
+    """Robots starting inside a ring leave it through their own slot, between the goals either
+    side (~2 pitch apart), where each needs 2 D. A ring of 40 at 1.02 D never formed in half the
+    runs (robots circling inside it on their detours): it is spread to 1.25 D first. The suite's
+    rings (1.23 D and up) are not."""
+    from skyherd.services.core.safety import SafetyParams
+
+    D = 0.15 + 2 * 0.015 + 0.0075
+    def plan(points):
+        safety = SafetyParams(safety_m=0.15, lookahead_m=0.015, margin_m=0.0075)
+        return FormationController(np.asarray(points) / 5.0, 5.0, ControllerParams(safety=safety))._spread
+
+    def ring(n, chord):
+        a = np.linspace(0, 2 * np.pi, n, endpoint=False)
+        return chord / (2 * np.sin(np.pi / n)) * np.column_stack([np.cos(a), np.sin(a)])
+
+    assert plan(ring(40, 1.02 * D)) == pytest.approx(1.25 / 1.02)
+    assert plan(ring(20, 1.14 * D)) == pytest.approx(1.25 / 1.14)
+    assert plan(ring(20, 1.16 * D)) == 1.0 and plan(ring(30, 1.23 * D)) == 1.0
+
+
 def test_a_spread_target_is_spread_no_wider_than_the_view():
     """An unseen case: 60 robots bound for a 12 x 5 grid at 1.6 safety radii under a camera at
     5 m. Spread to 2.1 D the grid was wider than the image, so its goals were centred, off the
