@@ -22,6 +22,8 @@ The cases (robots, start -> target):
 * ``pass12``: four rows of three round a centre (a cross), each row to the far side; the placement
   turns that shape half round, so in every row the two end robots swap places round the middle
   one, which stands at its goal from the start (robots standing in the way)
+* ``ring40``: 40 random starts -> a ring whose goals are 1.05 safety radii apart (0.157 m in the lab):
+  the robots starting inside it leave through slots with no room to spare
 
 Several cameras (``MULTI_CASES``, built-in scenarios at their own scale, camera ``multi``):
 
@@ -43,7 +45,7 @@ LAB = {"safety": 0.15, "v_max": 0.2, "arena": (3.2, 2.0), "camera_m": 5.0}  # se
 SCALES: dict[str, float] = {"lab": 1.0, "paper": 5.0}
 CAMERAS: tuple[str, ...] = ("static", "circle", "spiral")
 CASES: tuple[str, ...] = ("fig5", "fig6", "crowd20_circle", "crowd30_circle", "crowd50_grid", "crowd16_line", "swap8",
-                          "square20", "cluster12_ring", "away10", "pass12")
+                          "square20", "cluster12_ring", "away10", "pass12", "ring40")
 MULTI_CASES: tuple[str, ...] = ("wide40", "relay")  # several cameras: the built-in scenarios of that name
 CAMERA_M: dict[str, float] = {"crowd16_line": 6.0}  # cases whose shape needs a wider view than 5 m gives
 FAULTS: dict = {"pixel_std": 1.0, "dropout": 0.1, "outlier": 0.05, "swap": 0.01, "frame_drop": 0.1}
@@ -147,6 +149,8 @@ def _geometry(name: str, rng: np.random.Generator) -> tuple[dict, np.ndarray]:
                 start.append([at.real, at.imag, 90.0 * k - 90.0])  # heading from +y, ccw
                 goal.append([to.real, to.imag])
         return {"poses": start}, np.array(goal)
+    if name == "ring40":
+        return rand(40), _ring(40, 1.0)
     raise KeyError(f"no suite case {name!r}: expected one of {', '.join(CASES)}")
 
 

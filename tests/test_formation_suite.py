@@ -70,6 +70,18 @@ def test_robots_pass_a_robot_standing_in_their_way_instead_of_sliding_round_it_f
     assert new.converged_s is not None and safe(new) and new.limit_ratio < 2.5, new.summary()
 
 
+@pytest.mark.parametrize("label", ["ring40/paper/static", "ring40/lab/spiral", "ring40/lab/static/assign"])
+def test_robots_inside_a_ring_packed_to_the_barrier_radius_get_out_to_it(label):
+    """``ring40``, a case the suite did not have: 40 random starts to a ring whose goals are 1.05
+    safety radii apart (1.02 barrier radii). Robots starting inside it must leave through their
+    own slot, between goals with no room to steer: without spreading the ring first they
+    circled inside it on their detours, 4.4 m in the last 10 s, and half the runs never formed
+    (with assignment: none)."""
+    r = simulate(suite.from_label(label), record_pairwise=False)
+    assert r.converged_s is not None and safe(r) and r.limit_ratio < 2.6, r.summary()
+    assert r.settled_path_m < 0.05, r.summary()
+
+
 def test_a_parked_robot_by_the_view_border_is_not_kicked_by_noise_in_the_image_motion():
     """A 3.6 m line nearly as wide as a static camera's view, with 1 px of noise and the
     detector faults: the image's own motion fitted on one frame pair is noise divided by the
