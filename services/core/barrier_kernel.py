@@ -136,7 +136,7 @@ def _project(A, b, k, va, wa):
 
 @_njit
 def filter_rows(qx, qy, ux, uy, idx, valid, act, commanded, v, w, inflate, priority, use_priority,
-                D, l, lam, gamma, walls, use_walls, reach, driftx, drifty, active, violation):
+                D, l, lam, gamma, walls, use_walls, reach, driftx, drifty, active, violation, resting, use_resting):
     """Filter the commands ``v, w`` of the robots ``act`` in place (see :func:`.safety.barrier_filter`
     for the meaning of every argument; ``commanded``: movable with a known heading, the robots that
     take a share of a pair's budget). Sets ``active`` and ``violation`` for every robot whose
@@ -172,6 +172,8 @@ def filter_rows(qx, qy, ux, uy, idx, valid, act, commanded, v, w, inflate, prior
             du_im = dx * uy[i] - dy * ux[i]
             A[m, 0], A[m, 1] = -2.0 * du_re, coef * du_im
             b[m] = share * gamma * h
+            if use_resting and resting[i] and resting[j] and b[m] < 0.0:
+                b[m] = 0.0  # two robots at rest: closing is barred, parting not asked
             m += 1
         pairs = m  # rows before this are pairs, after it walls
         if use_walls:
@@ -628,7 +630,7 @@ def warm() -> None:
     z = np.zeros(3)
     filter_rows(x, y, z + 1.0, z.copy(), idx, valid, np.arange(3, dtype=np.int64), np.ones(3, dtype=np.bool_),
                 z + 1.0, z.copy(), z.copy(), z + 1.0, True, 0.4, 0.1, 0.1, 3.0, np.zeros(4), True, 1.0,
-                z.copy(), z.copy(), np.zeros(3, dtype=np.bool_), z.copy())
+                z.copy(), z.copy(), np.zeros(3, dtype=np.bool_), z.copy(), np.zeros(3, dtype=np.bool_), False)
     pairs_within(x, y, 1.0)
     neighbours_of(x, y, np.arange(2, dtype=np.int64), np.ones(3, dtype=np.bool_), 1.0)
     oncoming_turns(x, y, z + 1.0, z.copy(), np.arange(2, dtype=np.int64), 0.4, 2.0, 0.7, 1.0, 0.25)

@@ -733,10 +733,13 @@ class FormationController:
             x0, x1, y0, y1 = self._view
             k = 0.5 * p.view_margin * min(x1 - x0, y1 - y0)
             walls = ((x0 + k) * height_m, (x1 - k) * height_m, (y0 + k) * height_m, (y1 - k) * height_m)
+        # Robots at rest (parked, commanded zero): two of them are not pushed apart by noise.
+        resting = np.zeros(q.shape[0], dtype=bool)
+        resting[:m] = parked & (v_nom[:m] == 0.0) & (omega_nom[:m] == 0.0)
         res = barrier_filter(q, heading_all, v_nom, omega_nom, movable, p.safety, lim, priority=prio,
                              inflate_m=self._unseen_travel(sel, dt, rows),
                              gamma=frame_gamma(p.safety, self._period_s), walls=walls, drift=drift,
-                             neighbours=self._neighbour_cache(q.shape[0]))
+                             neighbours=self._neighbour_cache(q.shape[0]), resting=resting)
         v_f, w_f = res.v[:m], res.omega[:m]
         v_nom = v_nom[:m]
         if unknown is not None and unknown.any():

@@ -462,7 +462,7 @@ def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_
                    reach_m: float | None = None, priority: np.ndarray | None = None,
                    inflate_m: np.ndarray | None = None, gamma: float | None = None,
                    walls: tuple[float, float, float, float] | None = None,
-                   drift: np.ndarray | None = None, neighbours=None) -> FilterResult:
+                   drift: np.ndarray | None = None, neighbours=None, resting: np.ndarray | None = None) -> FilterResult:
     """Filter nominal commands of N robots so that every pair keeps ``params.safety_m``.
 
     ``p`` (N,) complex positions in metres, image frame (the calibrated image point times the
@@ -485,8 +485,14 @@ def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_
     camera's own motion carries a still point at each robot across the image; the walls stand
     still in the image, so a robot near one must outrun it: ``n . (q' + drift) >= -gamma h``.
     ``neighbours``: a :class:`.barrier_kernel.NeighbourCache` the caller keeps from tick to
-    tick (the compiled path then lists candidates once for many ticks; the same lists). Returns
-    commands inside ``limits``.
+    tick (the compiled path then lists candidates once for many ticks; the same lists).
+    ``resting`` (N,) bool: robots standing at their goals, commanded zero; a pair of them inside
+    the radius is not pushed apart (``b = max(b, 0)``: neither may close, neither must part).
+    Measured, parked neighbours whose goals stand about ``D`` apart (the radius is fitted to a
+    tight target) read inside it on every other frame of noise, and the filter shoved them:
+    0.5-0.8 m driven in the last 10 s by robots at their goals. Standing still, they do not
+    approach each other; a robot that moves keeps its whole constraint. Returns commands inside
+    ``limits``.
 
     In the image, world-left is ``-i u`` (the mirror), so ``q' = v u - i l omega u``.
     """
@@ -519,7 +525,8 @@ def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_
                 _column(inflate_m, n, 0.0), _column(priority, n, 1.0), priority is not None, float(D), float(l),
                 float(params.weight_m), float(g), c(walls if walls is not None else (0.0,) * 4, dtype=float),
                 walls is not None, float(reach), _column(None if drift is None else drift.real, n, 0.0),
-                _column(None if drift is None else drift.imag, n, 0.0), active, violation)
+                _column(None if drift is None else drift.imag, n, 0.0), active, violation,
+                c(resting if resting is not None else np.zeros(n, dtype=bool), dtype=np.bool_), resting is not None)
             v, w = saturate(v, w, limits)
             return FilterResult(v, w, active, violation)
         idx, valid = symmetric(*nearest_neighbours(q, params.neighbours, reach))
@@ -553,6 +560,8 @@ def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_
             A[..., 0] = -2.0 * du.real
             A[..., 1] = (-2.0 * l / lam) * du.imag  # Re(conj(d) (-i u)) = Im(conj(d) u)
             b = share * (params.gamma if gamma is None else gamma) * h
+            if resting is not None:
+                b = np.where(resting[act, None] & resting[idx], np.maximum(b, 0.0), b)
             A[~valid] = 0.0
             b[~valid] = 1.0
             if near_wall is not None:

@@ -87,6 +87,37 @@ def test_a_robot_that_cannot_move_leaves_the_whole_budget_to_its_neighbour():
     assert alone.v[0] == pytest.approx(both.v[0] + both.v[1])
 
 
+@pytest.mark.parametrize("n", [2, 20])  # the numpy programme and the compiled rows
+def test_robots_at_rest_inside_the_radius_are_not_pushed_apart_but_a_moving_one_is(n):
+    """Parked neighbours whose goals stand about D apart read inside D on noise: the filter
+    shoved them (0.5-0.8 m driven in the last 10 s at their goals). A pair at rest is left at
+    rest; a robot that drives keeps its whole constraint, and its resting neighbour still makes
+    room when the budget says so."""
+    params, lim = SafetyParams(safety_m=0.8), Limits(1.0, 3.0)
+    D = params.radius_m
+    # a column of robots 0.97 D apart (look-ahead points), facing +x: all inside each other's radius
+    p = (np.arange(n) * 0.97 * D) * 1j - params.lookahead_m
+    h = np.zeros(n)
+    zero = np.zeros(n)
+    pushed = barrier_filter(p, h, zero, zero, np.ones(n, bool), params, lim)
+    assert np.abs(pushed.omega).max() > 0.1  # without the rest rule: shoved apart (turned: the points move sideways)
+    rest = barrier_filter(p, h, zero, zero, np.ones(n, bool), params, lim, resting=np.ones(n, bool))
+    assert np.abs(rest.v).max() == 0.0 and np.abs(rest.omega).max() == 0.0
+    # robot 1 drives towards robot 0 (v < 0 along -y? its heading is +x: turn it to face robot 0)
+    h2 = h.copy()
+    h2[1] = -np.pi / 2  # facing -y, towards robot 0
+    v_nom = zero.copy()
+    v_nom[1] = 0.5
+    resting = np.ones(n, bool)
+    resting[1] = False
+    res = barrier_filter(p, h2, v_nom, zero, np.ones(n, bool), params, lim, resting=resting)
+    q = p + params.lookahead_m * np.exp(1j * h2)
+    u = np.exp(1j * h2)
+    qdot = res.v * u + res.omega * params.lookahead_m * (-1j * u)
+    d = q[1] - q[0]
+    assert 2 * np.real(np.conj(d) * (qdot[1] - qdot[0])) >= -1e-9  # the driving robot may not close in
+
+
 def test_priority_shifts_the_split_but_the_pair_still_meets_the_barrier():
     params, lim = SafetyParams(safety_m=0.8), Limits(1.0, 3.0)
     p, h = _two_facing(1.4)
