@@ -82,6 +82,17 @@ def test_robots_inside_a_ring_packed_to_the_barrier_radius_get_out_to_it(label):
     assert r.settled_path_m < 0.05, r.summary()
 
 
+@pytest.mark.parametrize("label", ["ring40/paper/static/faults", "ring40/paper/spiral/faults/assign"])
+def test_robots_parked_a_barrier_radius_apart_are_not_shoved_by_noise(label):
+    """ring40's goals stand 1.02 barrier radii apart: at paper scale 1 px of noise (7 cm) read
+    parked neighbours inside the radius, the filter pushed them apart, and robots at their goals
+    drove 15 cm in the last 10 s; with assignment a pair came to 0.996 safety radii. Robots at
+    rest are no longer pushed apart by each other."""
+    r = simulate(suite.from_label(label), record_pairwise=False)
+    assert r.converged_s is not None and safe(r), r.summary()
+    assert r.settled_path_m < 0.05, r.summary()
+
+
 def test_a_parked_robot_by_the_view_border_is_not_kicked_by_noise_in_the_image_motion():
     """A 3.6 m line nearly as wide as a static camera's view, with 1 px of noise and the
     detector faults: the image's own motion fitted on one frame pair is noise divided by the
