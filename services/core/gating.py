@@ -119,7 +119,8 @@ class DetectionGate:
             # track alone, with room for the fastest the camera can move the image.
             reach = tol + (p.camera_speed_mps * age / height_m
                            + (p.max_turn_rps + p.max_zoom_per_s) * age * np.abs(np.nan_to_num(ref)))
-            use = detected & (tracked & (np.abs(z - ref) <= reach) | ~tracked & both)
+            # (a new track needs two sightings that agree, as in the fit: one misdetection cannot start one)
+            use = detected & (np.abs(z - ref) <= reach) & (tracked | both)
         # A tracked robot rejected twice in a row at two places that agree with each other is
         # where it really is (its track went wrong): start the track again from there.
         cand = self._candidate if motion is None else motion[0] * self._candidate + motion[1]

@@ -153,6 +153,22 @@ def test_two_swapped_robots_are_both_rejected(rng):
     assert res.rejected.all() and res.coasted.all()
 
 
+@pytest.mark.parametrize("n", [1, 2])
+def test_one_misdetection_cannot_start_a_track_of_one_or_two_robots(n):
+    """A new track needs two sightings that agree: for one or two robots the second sighting was
+    taken wherever it was (a detection 3 m off started robot 0's track, held there two frames)."""
+    truth = np.array([[0.1, 0.1], [-0.2, 0.3]])[:n]
+    wrong = truth.copy()
+    wrong[0] = (0.45, -0.4)
+    gate = DetectionGate(n)
+    seen = [gate.filter(z, 5.0, DT) for z in (truth, wrong, truth, truth)]
+    assert seen[1].pending[0] and np.isnan(seen[1].points[0]).all()
+    assert seen[2].pending[0]  # the misdetection was no candidate to agree with either
+    assert_allclose(seen[3].points[0], truth[0])
+    if n == 2:
+        assert_allclose(seen[1].points[1], truth[1])  # the other robot, seen twice alike, is used
+
+
 def test_two_robots_moving_as_they_can_pass():
     gate = DetectionGate(2)
     a = np.array([[0.0, 0.0], [0.1, 0.0]])
