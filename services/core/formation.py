@@ -306,7 +306,12 @@ class FormationController:
             # interchangeable robots take the nearest goals: those inside are left to the last
             scale = min(2.0, 2.1 * D / pitch) if p.assignment == "fixed" else 1.0
         else:
-            scale = min(2.0, HULL_SPREAD_TO * D / pitch) if pitch < HULL_SPREAD_BELOW * D else 1.0
+            # only a shape wide enough to hold a robot closes round one: a line off straight by
+            # rounding has a hull too, all of it on the hull, and nobody inside it
+            c = pts - pts.mean(axis=0)
+            minor = np.linalg.svd(c, full_matrices=False)[2][-1]
+            wide = float(np.ptp(c @ minor)) > 2.0 * D
+            scale = min(2.0, HULL_SPREAD_TO * D / pitch) if wide and pitch < HULL_SPREAD_BELOW * D else 1.0
         if scale <= 1.0:
             return 1.0, 0.0, 0.0
         r_max = float(np.abs(w - w.mean()).max())

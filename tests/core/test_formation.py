@@ -321,6 +321,11 @@ def test_a_ring_packed_to_the_barrier_radius_is_spread_so_robots_inside_can_leav
     assert plan(ring(40, 1.02 * D)) == pytest.approx(1.25 / 1.02)
     assert plan(ring(20, 1.14 * D)) == pytest.approx(1.25 / 1.14)
     assert plan(ring(20, 1.16 * D)) == 1.0 and plan(ring(30, 1.23 * D)) == 1.0
+    # a line a rounding off straight has a hull with every goal on it, and nobody inside: not
+    # spread (found by a review: a 30 deg line 1e-9 off took the ring's spread)
+    line = np.arange(16)[:, None] * 1.0 * D * np.array([np.cos(0.52), np.sin(0.52)])
+    line += 1e-9 * D * np.random.default_rng(0).normal(size=line.shape)
+    assert plan(line) == 1.0
 
 
 def test_a_spread_target_is_spread_no_wider_than_the_view():
