@@ -32,8 +32,11 @@ for spec in sys.argv[1:]:
     topic, kind = spec.rsplit(":", 1)
     # the default profile a driver uses: reliable, volatile, depth 10
     node.create_subscription(Twist if kind == "twist" else TwistStamped, topic, on(topic, kind), 10)
-print(json.dumps({"ready": True}), flush=True)
 try:
+    # "ready" inside the try: a SIGINT the moment after it (a test stopping the node at once, on
+    # a loaded machine) is a clean exit, not an uncaught KeyboardInterrupt (exit -2, seen under
+    # two pytest workers)
+    print(json.dumps({"ready": True}), flush=True)
     rclpy.spin(node)
 except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
     pass  # SIGINT or SIGTERM: leave DDS cleanly (a killed participant leaves its segments in /dev/shm)
