@@ -229,6 +229,7 @@ class ControllerService:
             if g.coasted.any():
                 self.rt.counters["coasted"] += int(g.coasted.sum())
             hdr = det.header
+            t_read = time.perf_counter()  # from here to publishing: the compute time the next frames allow for
             latency = self.latency.frame(hdr.stamp_ns, hdr.frame_time_s, time.time_ns())
             res = self.ctl.tick(g.points, det.height_m, g.heading, dt, motion, g.motion, latency_s=latency,
                                 view=det.view)
@@ -245,6 +246,7 @@ class ControllerService:
                                  status=res.status.tolist())
             header.compute_ns += time.perf_counter_ns() - t0
             self._cmd.put(batch)
+            self.latency.computed(time.perf_counter() - t_read)
             self.latency.sent(hdr.seq, time.time_ns())
             self.rt.counters["batches"] += 1
             if hdr.seq % self.telemetry_every == 0:
@@ -289,8 +291,9 @@ class ControllerService:
             # meanwhile): a slow camera costs speed, never a contact.
             clock = feed.clock
             stale_s = max([now - f.arrived for f, ok in zip(self.feeds, young) if ok] or [0.0])
+            t_read = time.perf_counter()
             latency = (clock.frame(hdr.stamp_ns, hdr.frame_time_s, time.time_ns())
-                       + clock.rate * min(self.latency.transit_s + stale_s, clock.max_wall_s))
+                       + clock.rate * min(self.latency.compute_s + self.latency.transit_s + stale_s, clock.max_wall_s))
             res = self.multi.tick(pts, [f.height_m for f in self.feeds], heads, dt, motions, latency_s=latency,
                                   fresh=[k == c for k in range(len(self.feeds))])
             self._feed_health(young, res)
@@ -303,6 +306,7 @@ class ControllerService:
                                  status=res.status.tolist())
             header.compute_ns += time.perf_counter_ns() - t0
             self._cmd.put(batch)
+            self.latency.computed(time.perf_counter() - t_read)
             self.latency.sent(seq, time.time_ns())
             self.rt.counters["batches"] += 1
             main = res.results.get(self.multi.main) if self.multi.main is not None else None

@@ -2,8 +2,9 @@
 
 From a frame's exposure until the robots act on the commands made from it, they keep moving
 under the commands already sent. The controller knows the first part of that time exactly for
-every frame (its arrival less the frame's stamp) and learns the rest, controller to bridge, from
-the bridge's acknowledgements. Both are wall-clock times; the controller's law and the robots'
+every frame (its arrival less the frame's stamp), its own compute time from the frames before
+(the tick runs after the latency is read), and learns the rest, controller to bridge, from the
+bridge's acknowledgements. Both are wall-clock times; the controller's law and the robots'
 motion run on the frame clock (``frame_time_s``), which a simulation may run faster than the
 wall (``--speed 3``). The ratio of the two clocks is measured from the frames themselves, so the
 same code is right for a real camera (ratio 1) and a sped-up simulation.
@@ -31,11 +32,24 @@ class LatencyEstimate:
         self._anchor: tuple[int, float] | None = None  # (stamp_ns, frame_time_s) the rate is measured from
         self._sent: OrderedDict[int, int] = OrderedDict()  # seq -> wall ns the batch was published
         self._transit: deque[float] = deque(maxlen=acks_kept)  # controller -> bridge, wall seconds
+        self._compute: deque[float] = deque(maxlen=acks_kept)  # the controller's own, per frame, wall seconds
 
     @property
     def transit_s(self) -> float:
         """Controller to bridge (wall seconds): the largest of the recent acknowledgements."""
         return max(self._transit, default=0.0)
+
+    @property
+    def compute_s(self) -> float:
+        """The controller's own time per frame, from reading the latency to publishing (wall
+        seconds): the largest of the recent frames'. A millisecond or two on a quiet machine; on
+        a loaded one, tens (a tick waiting for the CPU or the GIL), and the robots drive on
+        meanwhile."""
+        return max(self._compute, default=0.0)
+
+    def computed(self, wall_s: float) -> None:
+        """A frame's commands took ``wall_s`` from reading its latency to publishing them."""
+        self._compute.append(min(max(wall_s, 0.0), self.max_wall_s))
 
     def frame(self, stamp_ns: int, frame_time_s: float, now_ns: int) -> float:
         """The latency (frame-clock seconds) of a frame stamped ``stamp_ns`` (wall) and
@@ -55,7 +69,7 @@ class LatencyEstimate:
                     self._measured = True
                 self._anchor = (stamp_ns, frame_time_s)
         age = min(max((now_ns - stamp_ns) * 1e-9, 0.0), self.max_wall_s)
-        return self.rate * min(age + self.transit_s, self.max_wall_s)
+        return self.rate * min(age + self.compute_s + self.transit_s, self.max_wall_s)
 
     def sent(self, seq: int, now_ns: int) -> None:
         """A batch for frame ``seq`` was published at ``now_ns``."""

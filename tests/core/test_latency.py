@@ -36,3 +36,17 @@ def test_restarts_skewed_clocks_and_unknown_acks_do_no_harm():
     for seq in range(200):
         est.sent(seq, seq)
     assert len(est._sent) <= 64  # bounded, whatever the acks do
+
+
+def test_the_controllers_own_compute_time_counts():
+    """The latency is read before the tick, so the tick's own time was missing: a tick slowed to
+    tens of milliseconds on a loaded machine (robots driving on meanwhile) went unallowed for.
+    The largest recent compute time counts now, on the frame clock, within the cap."""
+    est = LatencyEstimate(max_wall_s=1.0)
+    assert est.frame(10 * S, 100.0, 10 * S + S // 20) == pytest.approx(0.05)
+    est.computed(0.04)
+    est.computed(0.01)
+    assert est.compute_s == pytest.approx(0.04)
+    assert est.frame(11 * S, 101.0, 11 * S + S // 20) == pytest.approx(0.09)
+    est.computed(5.0)  # a frozen tick: capped like the rest
+    assert est.frame(12 * S, 102.0, 12 * S) == pytest.approx(1.0)
