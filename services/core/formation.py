@@ -192,6 +192,23 @@ DRIFT_WINDOW_S: float = 0.3
 _NAN_PAIR: tuple[complex, complex] = (complex("nan"), complex("nan"))
 
 
+def _inside_hull(corners: np.ndarray, z: np.ndarray, depth: float) -> np.ndarray:
+    """Which finite points ``z`` (complex) lie more than ``depth`` inside the convex hull of the
+    finite ``corners`` (complex); none when those span no area."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    c = corners[np.isfinite(corners)]
+    out = np.zeros(z.shape[0], dtype=bool)
+    ok = np.isfinite(z)
+    try:
+        hull = ConvexHull(np.column_stack([c.real, c.imag]))
+    except (QhullError, ValueError):
+        return out
+    pts = np.column_stack([z[ok].real, z[ok].imag])
+    out[ok] = (pts @ hull.equations[:, :2].T + hull.equations[:, 2] < -depth).all(axis=1)
+    return out
+
+
 class FormationController:
     """Holds the target image and the parameters; :meth:`tick` runs one frame.
 
@@ -264,6 +281,7 @@ class FormationController:
             raise ValueError(f"assignment must be 'fixed' or 'optimal', got {self.params.assignment!r}")
         self._assign = self.params.assignment == "optimal" and self._all_in_target
         self._target_named = self._target_c  # the target in its own order
+        self._spread_if_inside = False  # a hull-only target: spread only round robots inside it (first frame)
         self._spread, self._spread_pitch_m, self._spread_rate = self._spread_plan()
         self.perm = np.arange(self.n)  # robot i takes target point perm[i]
         self._frames = 0
@@ -283,8 +301,10 @@ class FormationController:
         that start inside it: each leaves through its own slot, between the goals either side,
         about ``2 pitch`` apart, where it needs ``2 D``. At a pitch below ``HULL_SPREAD_BELOW D``
         that gap has no room to steer (a ring of 40 at 1.02 D: half the runs never formed, robots
-        circling inside it on their detours), so such a target is spread to ``HULL_SPREAD_TO D``.
-        The suite's rings and squares (1.23-1.28 D) cross without."""
+        circling inside it on their detours), so such a target is spread to ``HULL_SPREAD_TO D``
+        -- when the first frame finds a robot inside it (more than half a pitch in from its hull):
+        robots already standing in two columns one radius apart were driven out and back. The
+        suite's rings and squares (1.23-1.28 D) cross without."""
         p = self.params
         if not (p.spread and p.method == "cbf" and p.avoidance.enabled and self._all_in_target and self.n >= 4):
             return 1.0, 0.0, 0.0
@@ -312,6 +332,7 @@ class FormationController:
             minor = np.linalg.svd(c, full_matrices=False)[2][-1]
             wide = float(np.ptp(c @ minor)) > 2.0 * D
             scale = min(2.0, HULL_SPREAD_TO * D / pitch) if wide and pitch < HULL_SPREAD_BELOW * D else 1.0
+            self._spread_if_inside = scale > 1.0
         if scale <= 1.0:
             return 1.0, 0.0, 0.0
         r_max = float(np.abs(w - w.mean()).max())
@@ -429,6 +450,10 @@ class FormationController:
         A, t, _ = A
         Ad, td, s = desired_similarity_c(A, t, z_mean if idx is None else complex(z.sum()) / m)
         goals_all = goal_points_c(Ad, td, target)  # NaN for robots absent from the target
+        if self._spread_if_inside:
+            self._spread_if_inside = False
+            if not _inside_hull(goals_all, z_all, 0.5 * self._spread_pitch_m / height_m).any():
+                self._spread = 1.0
         self._view = view if self.params.goals_in_view else None
         box = None
         if self._view is not None:

@@ -326,6 +326,18 @@ def test_a_ring_packed_to_the_barrier_radius_is_spread_so_robots_inside_can_leav
     line = np.arange(16)[:, None] * 1.0 * D * np.array([np.cos(0.52), np.sin(0.52)])
     line += 1e-9 * D * np.random.default_rng(0).normal(size=line.shape)
     assert plan(line) == 1.0
+    # ...and only round robots inside it: the first frame decides (robots standing in two
+    # columns a radius apart, none inside, were driven out and back)
+    safety = SafetyParams(safety_m=0.15, lookahead_m=0.015, margin_m=0.0075)
+    g = ring(40, 1.02 * D) / 5.0
+    at_goals = FormationController(g, 5.0, ControllerParams(safety=safety))
+    at_goals.tick(g, 5.0, np.zeros(40))
+    assert at_goals._spread == 1.0
+    inside = FormationController(g, 5.0, ControllerParams(safety=safety))
+    z = g.copy()
+    z[0] *= 0.5  # one robot halfway to the centre
+    inside.tick(z, 5.0, np.zeros(40))
+    assert inside._spread == pytest.approx(1.25 / 1.02)
 
 
 def test_a_spread_target_is_spread_no_wider_than_the_view():
