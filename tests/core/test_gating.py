@@ -91,17 +91,21 @@ def test_the_desired_homography_ignores_an_outlier_only_with_the_gate(rng):
     assert np.abs(hd(bad_z, clean_h) - clean).max() > 1e-3  # what the outlier does unchecked
 
 
-def test_swapped_ids_are_both_rejected(rng):
-    pose = fleet(10, rng)
+@pytest.mark.parametrize("n, a, b", [(10, 2, 7), (2, 0, 1)])
+def test_swapped_ids_are_both_rejected(n, a, b, rng):
+    """Two points always fit a similarity exactly, so the frame-to-frame fit cannot judge two
+    robots: each is checked against its own track. (The fast path took any two detections: a
+    pair already in formation drove 0.8 m in its last 10 s under the suite's faults.)"""
+    pose = fleet(n, rng)
 
     def corrupt(i, z, h):
         if i == 5:
-            z[[2, 7]] = z[[7, 2]]
-            h[[2, 7]] = h[[7, 2]]
+            z[[a, b]] = z[[b, a]]
+            h[[a, b]] = h[[b, a]]
         return z, h
 
-    res = run(DetectionGate(10), pose, list(cameras(6)), corrupt)[5][0]
-    assert res.rejected[[2, 7]].all() and res.rejected.sum() == 2
+    res = run(DetectionGate(n), pose, list(cameras(6)), corrupt)[5][0]
+    assert res.rejected[[a, b]].all() and res.rejected.sum() == 2 and res.coasted[[a, b]].all()
 
 
 def test_a_lost_robot_coasts_then_is_reported_missing_alone(rng):
@@ -135,22 +139,6 @@ def test_a_track_gone_wrong_restarts_from_two_agreeing_sightings(rng):
         seen.append(gate.filter(z, cam.height, DT, h))
     assert seen[6].rejected[0]
     assert not seen[7].rejected[0] and np.isfinite(seen[7].points[0]).all()
-
-
-def test_two_swapped_robots_are_both_rejected(rng):
-    """Two points always fit a similarity exactly, so the frame-to-frame fit cannot judge two
-    robots: each is checked against its own track. (The fast path took any two detections: a
-    pair already in formation drove 0.8 m in its last 10 s under the suite's faults.)"""
-    pose = fleet(2, rng)
-
-    def corrupt(i, z, h):
-        if i == 5:
-            z[[0, 1]] = z[[1, 0]]
-            h[[0, 1]] = h[[1, 0]]
-        return z, h
-
-    res = run(DetectionGate(2), pose, list(cameras(6)), corrupt)[5][0]
-    assert res.rejected.all() and res.coasted.all()
 
 
 @pytest.mark.parametrize("n", [1, 2])
