@@ -324,7 +324,13 @@ def _barrier_fitted(sc: Scenario, sc_given: Scenario) -> Scenario:
     closer than D cannot both be held -- a formation at 1.1 safety radii was never reached, and
     robots placed in it were driven out of it. Where the file leaves ``lookahead_m`` or
     ``margin_m`` to be derived, they shrink (margin to at most half the slack) until D is 98 %
-    of the closest goal distance; set ones are kept (``_check`` then says what cannot work)."""
+    of the closest goal distance; set ones are kept (``_check`` then says what cannot work).
+
+    Two robots arriving face to face have their look-ahead points ``2 l`` nearer than their
+    centres, so their goals must also hold ``D + 2 l``: two columns of ten 0.189 m apart at
+    s = 0.15 (D fitted to 0.185, l 14 mm) stopped 8 mm short of their goals and swung forwards
+    and backwards there for good. Where ``D + 2 l`` exceeds the closest goal distance the
+    derived look-ahead shrinks until it is 98 % of it."""
     a, given = sc.avoidance, sc_given.avoidance
     if given.lookahead_m is not None and given.margin_m is not None:
         return sc  # (any method: `simulate --method cbf` runs a gyroscopic file with the filter)
@@ -334,10 +340,13 @@ def _barrier_fitted(sc: Scenario, sc_given: Scenario) -> Scenario:
         return sc
     s = a.safety_radius_m
     slack = FIT_SHARE * d_min - s
-    if s + 2.0 * a.lookahead_m + a.margin_m <= FIT_SHARE * d_min or slack <= 0.0:
+    l, m = a.lookahead_m, a.margin_m
+    if (s + 2.0 * l + m <= FIT_SHARE * d_min and s + 4.0 * l + m <= d_min) or slack <= 0.0:
         return sc
-    margin = a.margin_m if given.margin_m is not None else min(a.margin_m, 0.5 * slack)
-    lookahead = a.lookahead_m if given.lookahead_m is not None else min(a.lookahead_m, 0.5 * (slack - margin))
+    margin = m if given.margin_m is not None or s + 2.0 * l + m <= FIT_SHARE * d_min else min(m, 0.5 * slack)
+    lookahead = l if given.lookahead_m is not None else min(l, 0.5 * (slack - margin))
+    if given.lookahead_m is None and s + 4.0 * lookahead + margin > d_min:  # face to face at their goals
+        lookahead = min(lookahead, 0.25 * (slack - margin))
     if not lookahead > 0.0:
         return sc
     return msgspec.structs.replace(sc, avoidance=msgspec.structs.replace(a, lookahead_m=lookahead, margin_m=margin))

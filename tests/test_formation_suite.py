@@ -93,6 +93,30 @@ def test_robots_parked_a_barrier_radius_apart_are_not_shoved_by_noise(label):
     assert r.settled_path_m < 0.05, r.summary()
 
 
+def test_robots_arriving_face_to_face_reach_goals_a_fitted_barrier_radius_apart():
+    """An unseen case: two columns of ten GRITSBots 0.189 m apart swapping sides under the
+    spiralling camera. The barrier radius was fitted to 0.185 m (goals 0.189 m apart), but two
+    robots arriving face to face have their look-ahead points 2 l = 28 mm nearer than their
+    centres: four stopped 8 mm short and swung forwards and backwards there, 17.6 cm in the
+    last 10 s. The look-ahead is now fitted so that D + 2 l fits between the goals too."""
+    from skyherd.sim.scenario import from_dict
+
+    ys = np.linspace(-0.85, 0.85, 10).tolist()
+    sc = from_dict({
+        "name": "columns", "duration_s": 45.0, "camera": {"height_m": 5.0},
+        "trajectory": {"kind": "spiral", "radius_m": 0.05, "radius_end_m": 0.2, "speed_mps": 0.06, "yaw_rate_dps": 4.0},
+        "robots": {"preset": "gritsbot", "poses": [[-1.2, y, -90.0] for y in ys] + [[1.2, y, 90.0] for y in ys]},
+        "target": {"world_points": [[1.2, y] for y in ys] + [[-1.2, y] for y in ys],
+                   "camera": {"x": 0.0, "y": 0.0, "yaw_deg": 0.0, "height_m": 5.0}},
+        "controller": {"v_max_mps": 0.2}, "avoidance": {"safety_radius_m": 0.15},
+        "vision": {"dictionary": "DICT_4X4_100"}}, "columns")
+    a = sc.avoidance
+    assert a.safety_radius_m + 4 * a.lookahead_m + a.margin_m <= 0.189
+    r = simulate(sc, record_pairwise=False)
+    assert r.converged_s is not None and safe(r), r.summary()
+    assert r.settled_path_m < 0.05, r.summary()
+
+
 def test_a_parked_robot_by_the_view_border_is_not_kicked_by_noise_in_the_image_motion():
     """A 3.6 m line nearly as wide as a static camera's view, with 1 px of noise and the
     detector faults: the image's own motion fitted on one frame pair is noise divided by the

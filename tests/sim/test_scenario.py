@@ -128,14 +128,19 @@ def test_geometry_no_controller_can_satisfy_is_a_load_error(text, key, words):
 
 def test_the_barrier_radius_is_fitted_to_a_target_closer_than_it():
     """Goals 0.85 m apart, s = 0.75: the derived look-ahead (0.075) and margin (0.0375) would
-    keep look-ahead points 0.94 m apart; left unset, they shrink to fit 98 % of the closest goals."""
+    keep look-ahead points 0.94 m apart; left unset, they shrink to fit 98 % of the closest goals
+    -- with ``D + 2 l``, what two robots arriving face to face need (their look-ahead points
+    ``2 l`` nearer than their centres), not ``D`` alone."""
     a = parse(_two_columns(0.85), "t.toml").avoidance
-    assert a.safety_radius_m + 2 * a.lookahead_m + a.margin_m == pytest.approx(0.98 * 0.85)
+    assert a.safety_radius_m + 4 * a.lookahead_m + a.margin_m == pytest.approx(0.98 * 0.85)
     assert 0 < a.margin_m <= 0.0375 + 1e-12 and 0 < a.lookahead_m < 0.075
     a = parse(_two_columns(1.2), "t.toml").avoidance  # room enough: the usual derivation
     assert (a.lookahead_m, a.margin_m) == (pytest.approx(0.075), pytest.approx(0.0375))
     a = parse(_two_columns(0.85, "margin_m = 0.02\n"), "t.toml").avoidance  # a set margin is kept
-    assert a.margin_m == 0.02 and 0.75 + 2 * a.lookahead_m + 0.02 == pytest.approx(0.98 * 0.85)
+    assert a.margin_m == 0.02 and 0.75 + 4 * a.lookahead_m + 0.02 == pytest.approx(0.98 * 0.85)
+    # D fits but D + 2 l does not (goals 1.0 m apart): only the look-ahead shrinks
+    a = parse(_two_columns(1.0), "t.toml").avoidance
+    assert a.margin_m == pytest.approx(0.0375) and 0.75 + 4 * a.lookahead_m + 0.0375 == pytest.approx(0.98 * 1.0)
 
 
 def test_the_fit_and_the_rules_follow_what_will_run():
@@ -143,7 +148,7 @@ def test_the_fit_and_the_rules_follow_what_will_run():
     goals or starts closer than the safety radius are no fault; a random placement may not
     start robots closer than it, whatever the seed."""
     a = parse(_two_columns(0.85, 'method = "gyroscopic"\n'), "t.toml").avoidance
-    assert a.safety_radius_m + 2 * a.lookahead_m + a.margin_m == pytest.approx(0.98 * 0.85)
+    assert a.safety_radius_m + 4 * a.lookahead_m + a.margin_m == pytest.approx(0.98 * 0.85)
     parse(_two_columns(1.0, "enabled = false\n", 0.5), "t.toml")  # loads
     parse(_two_columns(0.6, "enabled = false\n", 1.0), "t.toml")  # loads
     text = GOOD.replace("poses = [[0.0, 0.0, 0.0], [2.0, 0.0, 90.0]]",
