@@ -523,8 +523,33 @@ def setup_logging(level: str) -> None:
             handler.addFilter(RepeatFilter())
 
 
+# Allocations at least this large are mapped and unmapped on their own (glibc's M_MMAP_THRESHOLD),
+# never kept by the heap: see _return_large_buffers.
+LARGE_BUFFER_BYTES: int = 4 << 20
+
+
+def _return_large_buffers() -> bool:
+    """Fix glibc's threshold for mapping large allocations on their own, so that memory they took
+    goes back to the system when freed. By default the threshold follows the largest block freed,
+    up to 32 MiB: after an oversize payload (a flood of 20 MB ones) every later one of that size
+    came from a heap arena, which keeps it, and each receiving thread has its own arena, so a
+    service's RSS stepped up 16-35 MB per round of a flood (the soak test, now and then). 4 MiB
+    keeps a camera frame (1280 x 720 x 3: 2.7 MB) on the heap, reused. Not glibc (no mallopt):
+    nothing to do. Returns whether it was set."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    return bool(mallopt(-3, LARGE_BUFFER_BYTES))  # -3: M_MMAP_THRESHOLD
+
+
 def serve(run: Callable[[threading.Event], None]) -> int:
     """Run ``run(stop)`` until SIGTERM or SIGINT sets ``stop``; return the exit status."""
+    _return_large_buffers()
     stop = threading.Event()
 
     def on_signal(signum, _frame) -> None:

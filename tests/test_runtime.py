@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import threading
 
+import pytest
+
 from skyherd.services.runtime import _Rate
 
 
@@ -278,3 +280,46 @@ def test_a_put_on_a_wildcard_key_reaches_no_service():
             assert rt.counters["rejected"] == 3
     finally:
         router.close()
+
+
+_ARENA_PROBE = """
+import sys, threading
+if sys.argv[1] == "1":
+    from skyherd.services.runtime import _return_large_buffers
+    assert _return_large_buffers()
+def rss():
+    with open("/proc/self/status") as f:
+        return next(int(x.split()[1]) for x in f if x.startswith("VmRSS")) / 1024
+def work(barrier):
+    for _ in range(3):
+        barrier.wait()
+        b = bytearray(20 << 20)  # an oversize payload, zero-filled: its pages are touched
+        barrier.wait()
+        del b
+r0 = rss()
+for _ in range(3):
+    bar = threading.Barrier(4)
+    ts = [threading.Thread(target=work, args=(bar,)) for _ in range(4)]
+    [t.start() for t in ts]
+    [t.join() for t in ts]
+print(rss() - r0)
+"""
+
+
+def test_oversize_payloads_freed_on_several_threads_leave_no_memory_behind():
+    """The soak test's bridge grew 16 MB in each of two flood rounds once (35 MB in all) with
+    nothing leaking: glibc's threshold for mapping a large block on its own follows the largest
+    one freed, so after the first 20 MB payload the next ones came from heap arenas, one per
+    receiving thread, which keep them. Services fix the threshold at start (``serve``). Four
+    threads freeing 20 MB blocks three times: +80-120 MB without it, +0.2 MB with it."""
+    import subprocess
+    import sys
+
+    from skyherd.services.runtime import _return_large_buffers
+
+    if not _return_large_buffers():
+        pytest.skip("no glibc mallopt on this machine: nothing to fix")
+    grown = {fix: float(subprocess.run([sys.executable, "-c", _ARENA_PROBE, fix], capture_output=True, text=True,
+                                       check=True, timeout=60).stdout) for fix in ("0", "1")}
+    assert grown["0"] > 40.0, grown  # what the allocator keeps unless told (the bug)
+    assert grown["1"] < 5.0, grown
