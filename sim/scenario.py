@@ -341,9 +341,10 @@ def _barrier_fitted(sc: Scenario, sc_given: Scenario) -> Scenario:
     s = a.safety_radius_m
     slack = FIT_SHARE * d_min - s
     l, m = a.lookahead_m, a.margin_m
-    if (s + 2.0 * l + m <= FIT_SHARE * d_min and s + 4.0 * l + m <= d_min) or slack <= 0.0:
+    d_fits = s + 2.0 * l + m <= FIT_SHARE * d_min  # D between the goals...
+    if (d_fits and s + 4.0 * l + m <= d_min) or slack <= 0.0:  # ...and D + 2 l
         return sc
-    margin = m if given.margin_m is not None or s + 2.0 * l + m <= FIT_SHARE * d_min else min(m, 0.5 * slack)
+    margin = m if given.margin_m is not None or d_fits else min(m, 0.5 * slack)
     lookahead = l if given.lookahead_m is not None else min(l, 0.5 * (slack - margin))
     if given.lookahead_m is None and s + 4.0 * lookahead + margin > d_min:  # face to face at their goals
         lookahead = min(lookahead, 0.25 * (slack - margin))

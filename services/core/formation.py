@@ -308,16 +308,12 @@ class FormationController:
         p = self.params
         if not (p.spread and p.method == "cbf" and p.avoidance.enabled and self._all_in_target and self.n >= 4):
             return 1.0, 0.0, 0.0
-        from scipy.spatial import ConvexHull, QhullError, cKDTree  # scipy is a dependency already
+        from scipy.spatial import cKDTree  # scipy is a dependency already
 
         w = self._target_c * self.target_height_m  # metres
         pts = np.column_stack([w.real, w.imag])
-        try:
-            hull = ConvexHull(pts)
-        except QhullError:  # collinear: a line has no inside
-            return 1.0, 0.0, 0.0
         size = float(np.ptp(pts, axis=0).max())
-        inside = (pts @ hull.equations[:, :2].T + hull.equations[:, 2] < -1e-6 * size).all(axis=1)
+        inside = _inside_hull(w, w, 1e-6 * size)  # none for a line (no hull): not wide below either
         pitch = float(np.median(cKDTree(pts).query(pts, k=2)[0][:, 1]))
         D = p.safety.radius_m
         if pitch <= 0:

@@ -119,8 +119,9 @@ class DetectionGate:
             # track alone, with room for the fastest the camera can move the image.
             reach = tol + (p.camera_speed_mps * age / height_m
                            + (p.max_turn_rps + p.max_zoom_per_s) * age * np.abs(np.nan_to_num(ref)))
-            # (a new track needs two sightings that agree, as in the fit: one misdetection cannot start one)
-            use = detected & (np.abs(z - ref) <= reach) & (tracked | both)
+            # ref is the track, or last frame's candidate (a new track needs two sightings that
+            # agree, as in the fit: one misdetection cannot start one); NaN on either side: unused
+            use = np.abs(z - ref) <= reach
         # A tracked robot rejected twice in a row at two places that agree with each other is
         # where it really is (its track went wrong): start the track again from there.
         cand = self._candidate if motion is None else motion[0] * self._candidate + motion[1]
