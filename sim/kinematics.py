@@ -43,7 +43,14 @@ def step_unicycle(pose: np.ndarray, v: np.ndarray, omega: np.ndarray, dt: float)
 
 
 def closest_pair(xy: np.ndarray) -> tuple[float, int, int]:
-    """``(distance, i, j)`` of the two closest of N >= 2 points ``xy`` (N, 2), ``i < j``."""
+    """``(distance, i, j)`` of the two closest of N >= 2 points ``xy`` (N, 2), ``i < j``.
+
+    Many points: a sweep along the wider axis -- sorted along it, each point is compared with
+    its k-th successor for k = 1, 2, ... until every k-th successor lies at least the best
+    distance so far along that axis (none farther on can be closer). Vectorised over the
+    points, so a round costs one pass; the rounds are the most points any stripe of the best
+    distance's width holds (a 32 x 32 grid: one column's 32). Without scipy.spatial, whose
+    import (~0.25 s) every large scenario's load paid for this one query."""
     n = xy.shape[0]
     if n <= 64:
         d = xy[:, None, :] - xy[None, :, :]
@@ -51,12 +58,20 @@ def closest_pair(xy: np.ndarray) -> tuple[float, int, int]:
         dist2[np.tril_indices(n)] = np.inf
         i, j = np.unravel_index(int(np.argmin(dist2)), dist2.shape)
         return float(np.sqrt(dist2[i, j])), int(i), int(j)
-    from scipy.spatial import cKDTree
-
-    dist, near = cKDTree(xy).query(xy, k=2)
-    i = int(np.argmin(dist[:, 1]))
-    j = int(near[i, 1])
-    return float(dist[i, 1]), min(i, j), max(i, j)
+    axis = 0 if np.ptp(xy[:, 0]) >= np.ptp(xy[:, 1]) else 1
+    order = np.argsort(xy[:, axis], kind="stable")
+    p = xy[order]
+    along = p[:, axis]
+    best2, bi, bj = np.inf, 0, 1
+    for k in range(1, n):
+        dx, dy = p[k:, 0] - p[:-k, 0], p[k:, 1] - p[:-k, 1]
+        d2 = dx * dx + dy * dy
+        t = int(np.argmin(d2))
+        if d2[t] < best2:
+            best2, bi, bj = float(d2[t]), int(order[t]), int(order[t + k])
+        if not float((along[k:] - along[:-k]).min()) ** 2 < best2:
+            break
+    return float(np.sqrt(best2)), min(bi, bj), max(bi, bj)
 
 
 def pairwise_min_distance(xy: np.ndarray) -> float:

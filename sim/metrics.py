@@ -10,7 +10,11 @@ straight-line distance ``|start_i - (R q_i + t)|`` at no more than ``v_max``.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+from .kinematics import closest_pair
 
 __all__ = [
     "min_enclosing_circle",
@@ -172,14 +176,48 @@ def _mec_few(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.stack(cands_c, 1)[rows, pick], rr[rows, pick]
 
 
+def _mec_of_one(p: np.ndarray) -> tuple[np.ndarray, float]:
+    """:func:`_mec_few` of one set of m <= 3 points (m, 2) in scalar arithmetic, the same
+    operations in the same order (the same bits): a time limit asks it of one support per
+    rotation, 720 times, where the batched form's ~30 array calls cost 0.15 ms each time."""
+    m = p.shape[0]
+    if m == 1:
+        return p[0].copy(), 0.0
+    pts = [(float(x), float(y)) for x, y in p]
+    if m == 2:
+        (ax, ay), (bx, by) = pts
+        cx, cy = 0.5 * (ax + bx), 0.5 * (ay + by)
+        ex, ey = ax - cx, ay - cy
+        return np.array([cx, cy]), math.sqrt(ex * ex + ey * ey)
+    a, b, c = pts
+    best_c, best_r = (0.5 * (a[0] + b[0]), 0.5 * (a[1] + b[1])), math.inf  # argmin's first, if all are inf
+    for (ux, uy), (wx, wy), (tx, ty) in ((a, b, c), (a, c, b), (b, c, a)):  # a side's circle, if it holds the third
+        mx, my = 0.5 * (ux + wx), 0.5 * (uy + wy)
+        ex, ey = ux - mx, uy - my
+        r = math.sqrt(ex * ex + ey * ey)
+        fx, fy = tx - mx, ty - my
+        if math.sqrt(fx * fx + fy * fy) <= r * (1.0 + 1e-12) and r < best_r:
+            best_c, best_r = (mx, my), r
+    abx, aby, acx, acy = b[0] - a[0], b[1] - a[1], c[0] - a[0], c[1] - a[1]
+    cross = abx * acy - aby * acx
+    nab, nac = abx * abx + aby * aby, acx * acx + acy * acy
+    if abs(cross) > _COLLINEAR_SIN * math.sqrt(nab * nac):
+        den = 2.0 * cross
+        ux, uy = (acy * nab - aby * nac) / den, (abx * nac - acx * nab) / den
+        r = math.sqrt(ux * ux + uy * uy)
+        if r < best_r:
+            best_c, best_r = (a[0] + ux, a[1] + uy), r
+    return np.array(best_c), best_r
+
+
 def _mec_warm(points: np.ndarray, support: np.ndarray | None, order: np.ndarray,
               tol: float) -> tuple[np.ndarray, float, np.ndarray]:
     """``_mec`` trying a guessed support first: if its MEC holds every point it is the answer."""
     if support is not None:
-        c, r = _mec_few(points[support][None])
-        d = points - c[0]
-        if (d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]).max() <= (r[0] + tol) ** 2:
-            return c[0], float(r[0]), support
+        c, r = _mec_of_one(points[support])
+        d = points - c
+        if (d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]).max() <= (r + tol) ** 2:
+            return c, float(r), support
         order = np.concatenate([support, order[~np.isin(order, support)]])
     return _mec(points, order, tol)
 
@@ -577,7 +615,11 @@ class Contacts:
         if n > 64:
             from skyherd.services.core.safety import compiled_kernel
 
-            self._pairs = kernel.pairs_within if (kernel := compiled_kernel()) is not None else None
+            if (kernel := compiled_kernel()) is not None:
+                # Candidate pairs kept across steps (listed again once some robot has moved a
+                # quarter of the bound): a step then visits a robot's one or two candidates,
+                # not every robot in the cells around it (1000 robots: 0.15 -> ~0.03 ms a step).
+                self._pairs = kernel.NeighbourCache(skin=0.5).pairs
 
     def update(self, xy: np.ndarray) -> float:
         n = self.n
@@ -589,10 +631,12 @@ class Contacts:
             dist = d[i, j]
             closest = float(dist.min())
             now = (i * n + j)[dist < self.limit]
-        elif self._pairs is not None and np.isfinite(self._last):
+        elif self._pairs is not None:
             # The closest pair moves little in a step: every pair closer than a bound somewhat
             # above the last closest distance, from a cell grid, holds it (or none is that
-            # close, and the tree below answers).
+            # close, and the sweep answers, as on the first step).
+            if not np.isfinite(self._last):
+                self._last = closest_pair(xy)[0]
             x, y = np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1])
             i, j, dist = self._pairs(x, y, max(1.25 * self._last, self.limit) + 1e-9)
             if not dist.size:

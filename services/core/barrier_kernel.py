@@ -284,10 +284,18 @@ def _appended(idx, valid, missing, width):
 def _grid(x, y, c):
     """``(ix, iy, order, start, ny)``: each point's cell (-1: not finite), the points sorted by
     cell, and where each cell's run starts in ``order`` (cell id ``ix * ny + iy``)."""
+    ix, iy, order, start, ny, _, _, _ = _grid_of(x, y, c, np.ones(x.shape[0], dtype=np.bool_))
+    return ix, iy, order, start, ny
+
+
+@_njit
+def _grid_of(x, y, c, use):
+    """:func:`_grid` of the finite points with ``use`` (the others get cell -1), and the grid's
+    origin and cell size ``(..., x0, y0, c)``, so that other points can be placed in it."""
     n = x.shape[0]
     x0, y0, x1, y1 = np.inf, np.inf, -np.inf, -np.inf
     for i in range(n):
-        if np.isfinite(x[i]) and np.isfinite(y[i]):
+        if use[i] and np.isfinite(x[i]) and np.isfinite(y[i]):
             x0, x1 = min(x0, x[i]), max(x1, x[i])
             y0, y1 = min(y0, y[i]), max(y1, y[i])
     if not x0 <= x1:
@@ -303,7 +311,7 @@ def _grid(x, y, c):
     iy = np.full(n, -1, dtype=np.int64)
     count = np.zeros(nx * ny + 1, dtype=np.int64)
     for i in range(n):
-        if np.isfinite(x[i]) and np.isfinite(y[i]):
+        if use[i] and np.isfinite(x[i]) and np.isfinite(y[i]):
             ix[i] = min(int((x[i] - x0) / c), nx - 1)
             iy[i] = min(int((y[i] - y0) / c), ny - 1)
             count[ix[i] * ny + iy[i] + 1] += 1
@@ -315,7 +323,7 @@ def _grid(x, y, c):
             cell = ix[i] * ny + iy[i]
             order[fill[cell]] = i
             fill[cell] += 1
-    return ix, iy, order, start, ny
+    return ix, iy, order, start, ny, x0, y0, c
 
 
 @_njit
@@ -404,21 +412,22 @@ def pairs_within(x, y, r):
 
 
 @_njit
-def _neighbours_pass(x, y, who, among, r2, ix, iy, order, start, ny, out_b, out_j, store):
-    """Count (and with ``store``, write) the pairs :func:`neighbours_of` gives."""
+def _neighbours_pass(x, y, who, r2, qx, qy, order, start, ny, out_b, out_j, store):
+    """Count (and with ``store``, write) the pairs :func:`neighbours_of` gives; ``qx, qy``: each
+    query's cell in the grid of the points it may list (which may lie beyond it)."""
     nx = (start.shape[0] - 1) // ny
     m = 0
     for b in range(who.shape[0]):
         i = who[b]
-        if ix[i] < 0:
-            continue
+        if qx[b] < -1 or qx[b] > nx or qy[b] < -1 or qy[b] > ny:
+            continue  # no cell of the grid within one of it (also: not finite)
         first = m
-        for gx in range(max(ix[i] - 1, 0), min(ix[i] + 2, nx)):
+        for gx in range(max(qx[b] - 1, 0), min(qx[b] + 2, nx)):
             row = gx * ny
-            for s in range(start[row + max(iy[i] - 1, 0)], start[row + min(iy[i] + 2, ny)]):
+            for s in range(start[row + max(qy[b] - 1, 0)], start[row + min(qy[b] + 2, ny)]):
                 j = order[s]
                 ex, ey = x[i] - x[j], y[i] - y[j]
-                if ex * ex + ey * ey < r2 and j != i and among[j]:  # the rare, predictable test first
+                if ex * ex + ey * ey < r2 and j != i:  # the rare, predictable test first
                     if store:  # into this query's run, kept sorted by j
                         out_b[m] = b
                         t = m
@@ -434,12 +443,23 @@ def _neighbours_pass(x, y, who, among, r2, ix, iy, order, start, ny, out_b, out_
 def neighbours_of(x, y, who, among, r):
     """For each query ``who[b]``, the points ``j`` with ``among[j]``, ``j != who[b]``, strictly
     within ``r`` of it: ``(b, j)`` ordered by ``b``, then ``j`` (the order ``np.nonzero`` gives
-    on the dense (B, N) block it replaces)."""
-    ix, iy, order, start, ny = _grid(x, y, r)
+    on the dense (B, N) block it replaces). Only the points ``among`` enter the grid: the
+    robots standing still, say, when moving ones ask which stand in their way."""
+    _, _, order, start, ny, x0, y0, c = _grid_of(x, y, r, among)
+    nx = (start.shape[0] - 1) // ny
+    qx, qy = np.empty(who.shape[0], dtype=np.int64), np.empty(who.shape[0], dtype=np.int64)
+    for b in range(who.shape[0]):
+        i = who[b]
+        if np.isfinite(x[i]) and np.isfinite(y[i]):
+            # floor, not truncation: a query left of the grid's origin lies in a negative cell
+            qx[b] = int(min(max(math.floor((x[i] - x0) / c), -2.0), nx + 1.0))
+            qy[b] = int(min(max(math.floor((y[i] - y0) / c), -2.0), ny + 1.0))
+        else:
+            qx[b] = qy[b] = -2
     none = np.empty(0, dtype=np.int64)
-    m = _neighbours_pass(x, y, who, among, r * r, ix, iy, order, start, ny, none, none, False)
+    m = _neighbours_pass(x, y, who, r * r, qx, qy, order, start, ny, none, none, False)
     out_b, out_j = np.empty(m, dtype=np.int64), np.empty(m, dtype=np.int64)
-    _neighbours_pass(x, y, who, among, r * r, ix, iy, order, start, ny, out_b, out_j, True)
+    _neighbours_pass(x, y, who, r * r, qx, qy, order, start, ny, out_b, out_j, True)
     return out_b, out_j
 
 
@@ -450,7 +470,13 @@ def oncoming_turns(x, y, vx, vy, who, radius, horizon, head_on_cos, reach, side_
     arrays cost 1.5 ms a tick."""
     n = x.shape[0]
     out = np.zeros(n)
-    ix, iy, order, start, ny = _grid(x, y, reach)
+    # Only moving robots are traffic, so only they enter the grid; its cells are half the reach
+    # (5 x 5 of them cover it: 6.25 reach^2 visited against 9 with cells of the reach).
+    xm = x.copy()
+    for j in range(n):
+        if vx[j] == 0.0 and vy[j] == 0.0:
+            xm[j] = np.nan
+    ix, iy, order, start, ny = _grid(xm, y, 0.5 * reach)
     nx = (start.shape[0] - 1) // ny
     # the points in cell order: the inner loop then reads memory in sequence
     m = order.shape[0]
@@ -471,11 +497,11 @@ def oncoming_turns(x, y, vx, vy, who, radius, horizon, head_on_cos, reach, side_
             continue
         rightward = 0.0
         leftward = 0.0
-        for gx in range(max(ix[i] - 1, 0), min(ix[i] + 2, nx)):
+        for gx in range(max(ix[i] - 2, 0), min(ix[i] + 3, nx)):
             row = gx * ny
-            for s in range(start[row + max(iy[i] - 1, 0)], start[row + min(iy[i] + 2, ny)]):
+            for s in range(start[row + max(iy[i] - 2, 0)], start[row + min(iy[i] + 3, ny)]):
                 dx, dy = xs[s] - xi, ys[s] - yi
-                if dx * dx + dy * dy >= r2 or ss[s] == 0.0:
+                if dx * dx + dy * dy >= r2:
                     continue
                 if not -(vxi * vxs[s] + vyi * vys[s]) > head_on_cos * si * ss[s]:
                     continue  # not oncoming (nor i itself: its own velocity is not opposite)
@@ -518,6 +544,33 @@ def candidate_lists(x, y, r):
         cand[fill[j]] = i
         fill[j] += 1
     return start, cand
+
+
+@_njit
+def pairs_in_lists(x, y, r, start, cand):
+    """:func:`pairs_within` ``(x, y, r)`` with each point's search limited to its candidates
+    ``cand[start[i]:start[i + 1]]`` (which list both ways round): every pair ``i < j``
+    strictly closer than ``r`` among them, ``(i, j, distance)``, ordered by ``i``."""
+    n = x.shape[0]
+    r2 = r * r
+    m = 0
+    for i in range(n):
+        for s in range(start[i], start[i + 1]):
+            j = cand[s]
+            ex, ey = x[i] - x[j], y[i] - y[j]
+            if ex * ex + ey * ey < r2 and j > i:
+                m += 1
+    pi, pj, pd = np.empty(m, dtype=np.int64), np.empty(m, dtype=np.int64), np.empty(m)
+    m = 0
+    for i in range(n):
+        for s in range(start[i], start[i + 1]):
+            j = cand[s]
+            ex, ey = x[i] - x[j], y[i] - y[j]
+            d2 = ex * ex + ey * ey
+            if d2 < r2 and j > i:
+                pi[m], pj[m], pd[m] = i, j, np.sqrt(d2)
+                m += 1
+    return pi, pj, pd
 
 
 @_njit
@@ -603,6 +656,16 @@ class NeighbourCache:
         self._cand = np.empty(0, dtype=np.int64)
 
     def lists(self, x: np.ndarray, y: np.ndarray, k: int, reach: float) -> tuple[np.ndarray, np.ndarray]:
+        self._listed(x, y, reach)
+        return symmetric_knn_in_lists(x, y, k, reach, self._start, self._cand)
+
+    def pairs(self, x: np.ndarray, y: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:func:`pairs_within` ``(x, y, r)`` from the candidates (the same pairs, in another order)."""
+        self._listed(x, y, r)
+        return pairs_in_lists(x, y, r, self._start, self._cand)
+
+    def _listed(self, x: np.ndarray, y: np.ndarray, reach: float) -> None:
+        """List the candidates again unless they still hold every point within ``reach``."""
         moved = largest_move(x, y, self._x0, self._y0)
         if not (math.isfinite(self._r) and reach + 2.0 * moved <= self._r * (1.0 - 1e-9)):  # stale, never listed
             # (an infinite reach lists every time: inf <= inf would have kept lists of another size)
@@ -610,11 +673,10 @@ class NeighbourCache:
             self._start, self._cand = candidate_lists(x, y, self._r)
             self._x0, self._y0 = x.copy(), y.copy()
             self.listings += 1
-        return symmetric_knn_in_lists(x, y, k, reach, self._start, self._cand)
 
 
 KERNELS = (knn_within, symmetric_lists, filter_rows, pairs_within, neighbours_of, candidate_lists, largest_move,
-           symmetric_knn_in_lists, oncoming_turns) if AVAILABLE else ()
+           symmetric_knn_in_lists, oncoming_turns, pairs_in_lists) if AVAILABLE else ()
 
 
 def warm() -> None:
@@ -627,6 +689,7 @@ def warm() -> None:
     y = np.zeros(3)
     idx, valid = symmetric_lists(*knn_within(x, y, 2, 1.0))
     NeighbourCache().lists(x, y, 2, 1.0)
+    NeighbourCache().pairs(x, y, 1.0)
     z = np.zeros(3)
     filter_rows(x, y, z + 1.0, z.copy(), idx, valid, np.arange(3, dtype=np.int64), np.ones(3, dtype=np.bool_),
                 z + 1.0, z.copy(), z.copy(), z + 1.0, True, 0.4, 0.1, 0.1, 3.0, np.zeros(4), True, 1.0,

@@ -140,9 +140,10 @@ def test_compiled_neighbours_of_the_held_are_the_dense_ones(monkeypatch, rng):
     q = rng.uniform(0, 15, 300) + 1j * rng.uniform(0, 15, 300)
     q[7] = q[3]  # two on one spot
     q[11] = 4e4 - 2j  # one far away
+    corner = (q.real < 4) & (q.imag < 3)  # a few in one corner: queries beyond their grid on every side
     for r in (0.4, 1.3, 6.0):
         who = rng.choice(300, 40, replace=False)
-        for among in (None, rng.random(300) < 0.6):
+        for among in (None, rng.random(300) < 0.6, corner, corner & (rng.random(300) < 0.3)):
             b, j = safety.neighbours_of(q, who, r, among)
             with monkeypatch.context() as m:
                 m.setattr(safety, "KERNEL_MIN_ROBOTS", 10 ** 9)

@@ -76,3 +76,24 @@ def test_detection_faults(rng):
     far[0, :2] = [100, 0]  # outside the view: not detected
     pts, _ = detect(far, cam, intr, DetectionNoise(), rng)
     assert np.isnan(pts[0]).all() and not np.isnan(pts[1:]).any()
+
+
+@pytest.mark.parametrize("shape", ["uniform", "grid", "column", "cluster and strays", "tall and thin"])
+def test_closest_pair_of_many_is_the_brute_force_one(shape, rng):
+    """Beyond 64 points the sweep answers: the same distance, to the bit, as every pair's, on
+    shapes where a sweep along one axis has many points in one stripe."""
+    from skyherd.sim.kinematics import closest_pair
+
+    n = 400
+    pts = {
+        "uniform": lambda: rng.uniform(0, 100, (n, 2)),
+        "grid": lambda: np.stack(np.meshgrid(np.arange(20.0), np.arange(20.0)), -1).reshape(-1, 2) * 2.0,
+        "column": lambda: np.column_stack([np.zeros(n), rng.uniform(0, 10, n)]),
+        "cluster and strays": lambda: np.r_[rng.uniform(0, 1e-3, (n - 20, 2)), rng.uniform(0, 1e3, (20, 2))],
+        "tall and thin": lambda: np.column_stack([rng.uniform(0, 1e-6, n), np.arange(n, dtype=float)]),
+    }[shape]()
+    d2 = ((pts[:, None, :] - pts[None, :, :]) ** 2).sum(-1)
+    d2[np.tril_indices(n)] = np.inf
+    d, i, j = closest_pair(pts)
+    assert d == np.sqrt(d2.min())
+    assert i < j and ((pts[i] - pts[j]) ** 2).sum() == d2.min()
