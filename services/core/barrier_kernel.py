@@ -463,62 +463,109 @@ def neighbours_of(x, y, who, among, r):
     return out_b, out_j
 
 
+ONCOMING_SECTORS: int = 8  # directions of travel the oncoming rule's grid is split into
+
+
 @_njit
 def oncoming_turns(x, y, vx, vy, who, radius, horizon, head_on_cos, reach, side_bias):
-    """:func:`.safety.oncoming_turns` robot by robot over the cell grid (the same pairs, tests
+    """:func:`.safety.oncoming_turns` robot by robot over a cell grid (the same pairs, tests
     and tie rule; square roots only for pairs in conflict): at 1000 robots the numpy pair
-    arrays cost 1.5 ms a tick."""
+    arrays cost 1.5 ms a tick.
+
+    Only moving robots are traffic, so only they enter the grid, and each cell's robots are
+    kept apart by their direction of travel (:data:`ONCOMING_SECTORS` sectors): a robot visits
+    only the sectors within ``acos(head_on_cos)`` of its opposite, 3-4 of 8. At 1000 robots
+    that is 0.42 -> 0.24 ms a tick; finer sectors or cells cost more in short, unpredictable
+    loops than they save in robots visited (16 sectors of half-reach cells: 0.30 ms)."""
     n = x.shape[0]
     out = np.zeros(n)
-    # Only moving robots are traffic, so only they enter the grid; its cells are half the reach
-    # (5 x 5 of them cover it: 6.25 reach^2 visited against 9 with cells of the reach).
-    xm = x.copy()
+    S = ONCOMING_SECTORS
+    c = reach
+    x0, y0, x1, y1 = np.inf, np.inf, -np.inf, -np.inf
+    moving = np.zeros(n, dtype=np.bool_)
     for j in range(n):
-        if vx[j] == 0.0 and vy[j] == 0.0:
-            xm[j] = np.nan
-    ix, iy, order, start, ny = _grid(xm, y, 0.5 * reach)
-    nx = (start.shape[0] - 1) // ny
-    # the points in cell order: the inner loop then reads memory in sequence
-    m = order.shape[0]
+        if np.isfinite(x[j]) and np.isfinite(y[j]) and (vx[j] != 0.0 or vy[j] != 0.0):
+            moving[j] = True
+            x0, x1 = min(x0, x[j]), max(x1, x[j])
+            y0, y1 = min(y0, y[j]), max(y1, y[j])
+    if not x0 <= x1:
+        return out
+    nx = int((x1 - x0) / c) + 1
+    ny = int((y1 - y0) / c) + 1
+    cap = 4 * n + 64
+    while nx * ny > cap:  # a far outlier: larger cells cost candidates, never answers
+        c *= 1.5
+        nx = int((x1 - x0) / c) + 1
+        ny = int((y1 - y0) / c) + 1
+    cells = nx * ny
+    ix = np.full(n, -1, dtype=np.int64)
+    iy = np.full(n, -1, dtype=np.int64)
+    sector = np.zeros(n, dtype=np.int64)
+    count = np.zeros(S * cells + 1, dtype=np.int64)
+    turn = 2.0 * math.pi
+    for j in range(n):
+        if moving[j]:
+            ix[j] = min(int((x[j] - x0) / c), nx - 1)
+            iy[j] = min(int((y[j] - y0) / c), ny - 1)
+            sector[j] = min(int((math.atan2(vy[j], vx[j]) + math.pi) / turn * S), S - 1)
+            count[sector[j] * cells + ix[j] * ny + iy[j] + 1] += 1
+    start = np.cumsum(count)
+    fill = start[:-1].copy()
+    m = start[-1]
+    # the points in (sector, cell) order: the inner loop then reads memory in sequence
     xs, ys, vxs, vys, ss = np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(m)
-    for s in range(m):
-        j = order[s]
-        xs[s], ys[s], vxs[s], vys[s] = x[j], y[j], vx[j], vy[j]
-        ss[s] = math.hypot(vx[j], vy[j])
+    for j in range(n):
+        if moving[j]:
+            key = sector[j] * cells + ix[j] * ny + iy[j]
+            s = fill[key]
+            fill[key] += 1
+            xs[s], ys[s], vxs[s], vys[s] = x[j], y[j], vx[j], vy[j]
+            ss[s] = math.hypot(vx[j], vy[j])
+    # The cone of directions a robot's oncoming traffic may have, about its opposite (a little
+    # wider, for the rounding of the angles: the dot-product test below still decides).
+    if head_on_cos <= -1.0:
+        half = math.pi
+    else:
+        half = math.acos(min(head_on_cos, 1.0)) + 1e-6
     r2 = reach * reach
     rad2 = radius * radius
     for b in range(who.shape[0]):
         i = who[b]
         if ix[i] < 0:
-            continue
+            continue  # not seen, or not moving
         xi, yi, vxi, vyi = x[i], y[i], vx[i], vy[i]
         si = math.hypot(vxi, vyi)
-        if si == 0.0:
-            continue
         rightward = 0.0
         leftward = 0.0
-        for gx in range(max(ix[i] - 2, 0), min(ix[i] + 3, nx)):
-            row = gx * ny
-            for s in range(start[row + max(iy[i] - 2, 0)], start[row + min(iy[i] + 3, ny)]):
-                dx, dy = xs[s] - xi, ys[s] - yi
-                if dx * dx + dy * dy >= r2:
-                    continue
-                if not -(vxi * vxs[s] + vyi * vys[s]) > head_on_cos * si * ss[s]:
-                    continue  # not oncoming (nor i itself: its own velocity is not opposite)
-                wx, wy = vxs[s] - vxi, vys[s] - vyi
-                closing = -(dx * wx + dy * wy)
-                if not closing > 0.0:
-                    continue
-                t = min(closing / max(wx * wx + wy * wy, 1e-300), horizon)
-                ex, ey = dx + wx * t, dy + wy * t
-                if not ex * ex + ey * ey < rad2:
-                    continue
-                right = ey * (vxi / si) - ex * (vyi / si)  # + where j passes on i's right
-                dist = max(math.sqrt(dx * dx + dy * dy), 1e-300)
-                if right > side_bias * radius:
-                    leftward = max(leftward, math.asin(min((radius - right) / dist, 1.0)))
-                else:
-                    rightward = max(rightward, math.asin(min((radius + right) / dist, 1.0)))
+        away = math.atan2(vyi, vxi)  # its opposite is away + pi: sectors from (away - half) + pi on
+        k_lo = int(math.floor((away - half + math.pi + math.pi) / turn * S))
+        k_hi = int(math.floor((away + half + math.pi + math.pi) / turn * S))
+        if k_hi - k_lo >= S - 1:
+            k_lo, k_hi = 0, S - 1
+        for kk in range(k_lo, k_hi + 1):
+            base = (kk % S) * cells
+            for gx in range(max(ix[i] - 1, 0), min(ix[i] + 2, nx)):
+                row = base + gx * ny
+                for s in range(start[row + max(iy[i] - 1, 0)], start[row + min(iy[i] + 2, ny)]):
+                    dx, dy = xs[s] - xi, ys[s] - yi
+                    if dx * dx + dy * dy >= r2:
+                        continue
+                    if not -(vxi * vxs[s] + vyi * vys[s]) > head_on_cos * si * ss[s]:
+                        continue  # not oncoming (nor i itself: its own velocity is not opposite)
+                    wx, wy = vxs[s] - vxi, vys[s] - vyi
+                    closing = -(dx * wx + dy * wy)
+                    if not closing > 0.0:
+                        continue
+                    t = min(closing / max(wx * wx + wy * wy, 1e-300), horizon)
+                    ex, ey = dx + wx * t, dy + wy * t
+                    if not ex * ex + ey * ey < rad2:
+                        continue
+                    right = ey * (vxi / si) - ex * (vyi / si)  # + where j passes on i's right
+                    dist = max(math.sqrt(dx * dx + dy * dy), 1e-300)
+                    if right > side_bias * radius:
+                        leftward = max(leftward, math.asin(min((radius - right) / dist, 1.0)))
+                    else:
+                        rightward = max(rightward, math.asin(min((radius + right) / dist, 1.0)))
         out[i] = -leftward if leftward > rightward else rightward
     return out
 

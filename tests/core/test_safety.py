@@ -397,6 +397,27 @@ def test_oncoming_turns_find_the_same_pairs_through_the_cell_grid(rng):
     np.testing.assert_allclose(fast, dense)
 
 
+@pytest.mark.parametrize("head_on_cos", [-1.0, 0.0, 0.7, 0.999])
+def test_oncoming_turns_through_the_direction_sectors_miss_no_pair(head_on_cos, rng):
+    """The compiled grid keeps robots apart by direction of travel (sectors of 45 degrees):
+    headings on the sectors' edges and every cone width find the pairs the pair-by-pair rule
+    finds."""
+    n = 80
+    q = rng.uniform(0, 3, n) + 1j * rng.uniform(0, 3, n)
+    edges = np.radians(45.0 * rng.integers(-4, 5, n)) + rng.choice([0.0, 1e-15, -1e-15, 1e-9], n)
+    vel = 0.3 * np.exp(1j * edges)
+    fast = oncoming_turns(q, vel, np.ones(n, dtype=bool), 0.3, 2.0, head_on_cos)
+    dense = np.zeros(n)
+    for i in range(n):
+        for j in range(n):
+            if j != i:
+                t = oncoming_turns(q[[i, j]], vel[[i, j]], np.array([True, False]), 0.3, 2.0, head_on_cos)[0]
+                if abs(t) > abs(dense[i]) or (abs(t) == abs(dense[i]) and t > 0):
+                    dense[i] = t
+    assert np.count_nonzero(dense) > 0 or head_on_cos == 0.999
+    np.testing.assert_allclose(fast, dense)
+
+
 def passing(q, goal, standing, radius=0.3, reach=5.0, who=None):
     q, goal = np.asarray(q, dtype=complex), np.asarray(goal, dtype=complex)
     who = np.asarray(standing) == 0 if who is None else np.asarray(who)
