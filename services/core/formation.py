@@ -647,6 +647,7 @@ class FormationController:
             self._seen_age[:] = 0.0
         # Deadlock detours: aim right of the goal while the filter has held the robot.
         dl = p.deadlock
+        unit = None  # exp(i heading_t), once something has needed it
         detour = self._detour[sel]
         if dl.enabled:
             # Without a detour the nominal command is the law's (the same products, bit for bit).
@@ -681,7 +682,8 @@ class FormationController:
             if dl.anticipate_s > 0.0:
                 # Oncoming robots: both turn apart.
                 if free.any():
-                    vel = v_nom * np.exp(1j * heading_t)
+                    unit = np.exp(1j * heading_t)  # (the filter's too: heading_t does not change again)
+                    vel = v_nom * unit
                     # where the robots will be when these commands act (the frame's latency)
                     at = q + vel * self._latency_s if self._latency_s > 0 else q
                     turn = oncoming_turns(at, vel, free, p.safety.radius_m, dl.anticipate_s, dl.head_on_cos)
@@ -721,6 +723,8 @@ class FormationController:
         if obstacles is not None:
             q = np.concatenate([q, obstacles])
             heading_all = np.concatenate([heading_t, np.full(obstacles.size, np.nan)])
+            if unit is not None:
+                unit = np.concatenate([unit, np.ones(obstacles.size, dtype=complex)])
             movable = np.concatenate([movable, np.zeros(obstacles.size, dtype=bool)])
             v_nom = np.concatenate([v_nom, np.zeros(obstacles.size)])
             omega_nom = np.concatenate([omega_nom, np.zeros(obstacles.size)])
@@ -765,7 +769,7 @@ class FormationController:
         res = barrier_filter(q, heading_all, v_nom, omega_nom, movable, p.safety, lim, priority=prio,
                              inflate_m=self._unseen_travel(sel, dt, rows),
                              gamma=frame_gamma(p.safety, self._period_s), walls=walls, drift=drift,
-                             neighbours=self._neighbour_cache(q.shape[0]), resting=resting)
+                             neighbours=self._neighbour_cache(q.shape[0]), resting=resting, unit=unit)
         v_f, w_f = res.v[:m], res.omega[:m]
         v_nom = v_nom[:m]
         if unknown is not None and unknown.any():

@@ -462,7 +462,8 @@ def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_
                    reach_m: float | None = None, priority: np.ndarray | None = None,
                    inflate_m: np.ndarray | None = None, gamma: float | None = None,
                    walls: tuple[float, float, float, float] | None = None,
-                   drift: np.ndarray | None = None, neighbours=None, resting: np.ndarray | None = None) -> FilterResult:
+                   drift: np.ndarray | None = None, neighbours=None, resting: np.ndarray | None = None,
+                   unit: np.ndarray | None = None) -> FilterResult:
     """Filter nominal commands of N robots so that every pair keeps ``params.safety_m``.
 
     ``p`` (N,) complex positions in metres, image frame (the calibrated image point times the
@@ -491,8 +492,9 @@ def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_
     Measured, parked neighbours whose goals stand about ``D`` apart (the radius is fitted to a
     tight target) read inside it on every other frame of noise, and the filter shoved them:
     0.5-0.8 m driven in the last 10 s by robots at their goals. Standing still, they do not
-    approach each other; a robot that moves keeps its whole constraint. Returns commands inside
-    ``limits``.
+    approach each other; a robot that moves keeps its whole constraint. ``unit`` (N,) complex:
+    ``exp(i heading)`` where the caller has it already (any value where the heading is unknown).
+    Returns commands inside ``limits``.
 
     In the image, world-left is ``-i u`` (the mirror), so ``q' = v u - i l omega u``.
     """
@@ -505,7 +507,7 @@ def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_
     act = np.flatnonzero(movable & known)
     if n >= 2 and act.size:
         l = params.lookahead_m
-        u = np.exp(1j * np.where(known, heading, 0.0))
+        u = np.exp(1j * np.where(known, heading, 0.0)) if unit is None else np.where(known, unit, 1.0 + 0j)
         q = np.where(known, p + l * u, p)  # unknown heading: the centre itself
         D = params.radius_m
         reach = reach_m if reach_m is not None else D + 2.0 * (limits.v_max + 1e-9) + 2.0 * l
