@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .camera import CameraPose, Intrinsics, heading_to_image, project
+from .kinematics import COMPILED_FROM, compiled_fleet_kernel
 
 
 @dataclass(frozen=True)
@@ -44,8 +45,13 @@ def detect(world_pose: np.ndarray, cam: CameraPose, intr: Intrinsics, noise: Det
     Returns ``(points, headings)`` in calibrated image coordinates / image angles.
     """
     n = world_pose.shape[0]
-    pix = intr.to_pixels(project(world_pose[:, :2], cam))
-    heading = heading_to_image(world_pose[:, 2], cam)
+    if n >= COMPILED_FROM and (kernel := compiled_fleet_kernel()) is not None:
+        pix, heading = kernel.seen_from(np.ascontiguousarray(world_pose, dtype=float), float(cam.x), float(cam.y),
+                                        float(np.cos(cam.yaw)), float(np.sin(cam.yaw)), 1.0 / cam.height,
+                                        float(intr.fx), float(intr.fy), float(intr.cx), float(intr.cy))
+    else:
+        pix = intr.to_pixels(project(world_pose[:, :2], cam))
+        heading = heading_to_image(world_pose[:, 2], cam)
     visible = intr.in_view(pix, noise.margin_px)
     if noise.pixel_std > 0:
         pix = pix + rng.normal(0.0, noise.pixel_std, size=pix.shape)

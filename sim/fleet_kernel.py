@@ -1,0 +1,81 @@
+"""The simulated fleet's per-step arithmetic compiled for large fleets (numba, optional).
+
+:func:`.kinematics.step_unicycle` and the geometry of :func:`.detection.detect` are a dozen
+whole-array numpy passes each, a few microseconds apiece, which at 1000 robots come to a third
+of a millisecond a step, as much as the controller's neighbour search. Here each robot is one
+pass of the same operations in the same order, so the results are the same to the bit (libm's
+sine and cosine are numpy's on this platform; ``tests/sim/test_fleet_kernel.py`` holds the two
+equal). The numpy functions remain the definition and serve small fleets and machines without
+numba (:data:`AVAILABLE`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+try:
+    import numba
+except ImportError:  # optional: the numpy path is complete on its own
+    numba = None
+
+AVAILABLE = numba is not None
+
+
+def _njit(f):
+    return numba.njit(cache=True, nogil=True)(f) if numba is not None else f
+
+
+@_njit
+def step_unicycle(pose, v, omega, dt, straight_below):
+    """:func:`.kinematics.step_unicycle`, robot by robot."""
+    n = pose.shape[0]
+    out = np.empty_like(pose)
+    for i in range(n):
+        x, y, phi = pose[i, 0], pose[i, 1], pose[i, 2]
+        dphi = omega[i] * dt
+        phi1 = phi + dphi
+        if abs(dphi) < straight_below:
+            mid = phi + 0.5 * dphi
+            dx = -v[i] * dt * math.sin(mid)
+            dy = v[i] * dt * math.cos(mid)
+        else:
+            k = v[i] / omega[i]
+            dx = k * (math.cos(phi1) - math.cos(phi))
+            dy = k * (math.sin(phi1) - math.sin(phi))
+        out[i, 0] = x + dx
+        out[i, 1] = y + dy
+        out[i, 2] = np.remainder(phi1 + np.pi, 2.0 * np.pi) - np.pi
+    return out
+
+
+@_njit
+def seen_from(pose, cx, cy, c, s, inv_d, fx, fy, ppx, ppy):
+    """Each robot's pixel ``(N, 2)`` and image heading ``(N,)`` from a camera at ``(cx, cy)``
+    with ``c, s`` the cosine and sine of its yaw, ``inv_d`` its inverse height:
+    :func:`.camera.project` then ``Intrinsics.to_pixels``, and :func:`.camera.heading_to_image`."""
+    n = pose.shape[0]
+    pix = np.empty((n, 2))
+    heading = np.empty(n)
+    for i in range(n):
+        dx = pose[i, 0] - cx
+        dy = pose[i, 1] - cy
+        pix[i, 0] = (c * dx + s * dy) * inv_d * fx + ppx
+        pix[i, 1] = (s * dx - c * dy) * inv_d * fy + ppy
+        hx, hy = -math.sin(pose[i, 2]), math.cos(pose[i, 2])
+        heading[i] = math.atan2(s * hx - c * hy, c * hx + s * hy)
+    return pix, heading
+
+
+KERNELS = (step_unicycle, seen_from) if AVAILABLE else ()
+
+
+def warm() -> None:
+    """Compile (or load from the disk cache) both kernels for the types the simulator passes."""
+    if not AVAILABLE:
+        return
+    pose = np.zeros((2, 3))
+    z = np.zeros(2)
+    step_unicycle(pose, z, z + 1.0, 0.1, 1e-6)
+    seen_from(pose, 0.0, 0.0, 1.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0)
