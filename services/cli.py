@@ -1028,5 +1028,26 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def entry() -> None:
+    """The ``skyherd`` console command: :func:`main`, then the process's exit. A finished
+    ``simulate`` leaves without the interpreter's teardown: unloading numba's compiled modules
+    and scipy took 0.25-0.3 s after a 1000-robot run had printed its figures (4 % of the
+    command), and nothing is left to do but free memory the system frees anyway."""
+    import os
+
+    code = main()
+    if sys.argv[1:2] == ["simulate"] and code == 0:
+        import logging
+
+        logging.shutdown()
+        try:
+            sys.stdout.flush()
+            sys.stderr.flush()
+        except BrokenPipeError:  # the reader left: as main() treats it
+            pass
+        os._exit(0)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

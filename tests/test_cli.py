@@ -41,6 +41,19 @@ def test_simulate_wall_time_counts_the_process_from_its_start():
     assert out["speedup"] == pytest.approx(out["sim_s"] / out["wall_s"])
 
 
+def test_simulate_leaves_quietly_when_its_reader_has_gone():
+    """A finished simulate exits without the interpreter's teardown; its last flush may meet a
+    closed pipe (``| head -c 0``): still exit 0, no traceback."""
+    import os
+
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}  # buffered: the last flush writes
+    proc = subprocess.Popen([sys.executable, "-m", "skyherd.services.cli", "simulate", "suite:crowd20_circle/lab/static",
+                             "--duration", "2", "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+    proc.stdout.close()  # gone before the JSON is written
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=120) == 0 and "Traceback" not in err, err
+
+
 def test_simulate_table_and_no_avoidance_flag():
     text = run("simulate", "square20", "--no-avoidance").stdout
     assert "avoidance off" in text and "collisions" in text
