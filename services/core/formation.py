@@ -504,7 +504,7 @@ class FormationController:
             beta[unknown] = 0.0
         if self.params.method == "cbf":
             v, omega, code, omega_ca = self._cbf_commands(z, goals, heading, rho, beta, idx, height_m, dt,
-                                                          all_known, image_motion, z_all)
+                                                          all_known, image_motion, z_all, u_conj)
         else:
             v, omega, code, omega_ca = self._paper_commands(z, heading, u_conj, rho, beta, idx, height_m,
                                                             all_known)
@@ -549,7 +549,8 @@ class FormationController:
         self._store_parked(parked, idx)
         return v, omega, code, omega_ca
 
-    def _cbf_commands(self, z, goals, heading, rho, beta, idx, height_m, dt, all_known, image_motion, z_all):
+    def _cbf_commands(self, z, goals, heading, rho, beta, idx, height_m, dt, all_known, image_motion, z_all,
+                      u_conj):
         """The aligned law (both ways), a noise-aware dead-band, deadlock detours, the barrier filter.
 
         Each robot drives towards its goal forwards or, when the goal lies behind it, backwards
@@ -665,7 +666,7 @@ class FormationController:
             if room.any():
                 # In a held robot's way: step aside along the given direction (forwards or
                 # backwards, whichever is nearer); afterwards the law brings it back to its goal.
-                off = np.angle(self._room_dir[sel][room] * np.exp(-1j * heading[room]))
+                off = np.angle(self._room_dir[sel][room] * u_conj[room])
                 back = np.abs(off) > 0.5 * np.pi
                 off = np.where(back, wrap_angle(off + np.pi), off)
                 sign[room] = np.where(back, -1.0, 1.0)
@@ -682,7 +683,12 @@ class FormationController:
             if dl.anticipate_s > 0.0:
                 # Oncoming robots: both turn apart.
                 if free.any():
-                    unit = np.exp(1j * heading_t)  # (the filter's too: heading_t does not change again)
+                    # exp(i heading_t), the filter's too (heading_t does not change again): the
+                    # conjugate of the tick's exp(-i heading) where heading_t is the heading (the
+                    # same bits), a fresh one only where the robot travels backwards or steps aside
+                    unit = u_conj.conjugate()
+                    k = np.flatnonzero(heading_t != heading)  # (and NaN: unknown)
+                    unit[k] = np.exp(1j * heading_t[k])
                     vel = v_nom * unit
                     # where the robots will be when these commands act (the frame's latency)
                     at = q + vel * self._latency_s if self._latency_s > 0 else q
