@@ -16,8 +16,8 @@ import numpy as np
 from skyherd.sim.camera import CameraPose, project
 from skyherd.sim.detection import detect, frame_dropped
 from skyherd.sim.kinematics import COMPILED_FROM, compiled_fleet_kernel, step_unicycle
-from skyherd.sim.metrics import (Contacts, omega_sign_flips_per_min, path_lengths_m, settled_path_m,
-                                 time_limit_assigned_s, time_limit_s, wheel_infeasible_fraction)
+from skyherd.sim.metrics import (Contacts, formation_error_m, omega_sign_flips_per_min, path_lengths_m,
+                                 settled_path_m, time_limit_assigned_s, time_limit_s, wheel_infeasible_fraction)
 from skyherd.sim.scenario import CameraRig, Scenario, World
 
 from .core.avoidance import AvoidanceParams
@@ -27,8 +27,7 @@ from .core.safety import KERNEL_MIN_ROBOTS, Limits, SafetyParams, compiled_kerne
 from .core.gating import DetectionGate, GateParams
 from .core.multicam import MultiCameraController, Responsibility
 from .core.viewkeeping import KeepParams, ViewKeeper
-from .core.homography import (as_complex, as_real, fit_similarity_c, pairwise_homographies, rigid_alignment_rms,
-                              rigid_placement)
+from .core.homography import as_complex, as_real, fit_similarity_c, pairwise_homographies, rigid_placement
 
 # Pairwise homographies are recorded (for plots) only up to this many robots: N(N-1)/2 grows fast.
 PAIRWISE_RECORD_MAX: int = 20
@@ -265,7 +264,7 @@ def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = Non
             entries, _ = pairwise_homographies(points, as_real(ctl.target_at(cam.height)))
             tr.pairwise.append(entries)
         tr.min_distance.append(contacts.update(pose[:, :2]))
-        tr.formation_error.append(rigid_alignment_rms(pose[:, :2], shape[ctl.perm]))
+        tr.formation_error.append(formation_error_m(pose[:, :2], shape[ctl.perm]))
         tr.held.append(n if res is None else int(np.count_nonzero(res.status >= Hold.NOT_DETECTED)))
         pose = step_unicycle(pose, v, omega, dt)
         if bar is not None:
@@ -288,7 +287,7 @@ def _scored(sc: Scenario, world: World, params: ControllerParams, tr: Trace, pos
     tr.t.append(sim_s)
     tr.pose.append(pose)
     tr.min_distance.append(contacts.update(pose[:, :2]))
-    tr.formation_error.append(rigid_alignment_rms(pose[:, :2], shape[perm]))
+    tr.formation_error.append(formation_error_m(pose[:, :2], shape[perm]))
 
     path = path_lengths_m(tr.pose)
     err = np.asarray(tr.formation_error)
@@ -468,7 +467,7 @@ def simulate_cameras(sc: Scenario, world: World, avoidance: bool | None, seed: i
         tr.responsible.append(answer.copy() if answer is not None else np.full(n, -1))
         tr.min_distance.append(contacts.update(pose[:, :2]))
         perm = mctl.perm()
-        tr.formation_error.append(rigid_alignment_rms(pose[:, :2], world.target_shape_m[perm]))
+        tr.formation_error.append(formation_error_m(pose[:, :2], world.target_shape_m[perm]))
         tr.held.append(n if res is None else int(np.count_nonzero(res.status >= Hold.NOT_DETECTED)))
         pose = step_unicycle(pose, v, omega, dt)
         if bar is not None:

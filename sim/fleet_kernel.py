@@ -68,7 +68,38 @@ def seen_from(pose, cx, cy, c, s, inv_d, fx, fy, ppx, ppy):
     return pix, heading
 
 
-KERNELS = (step_unicycle, seen_from) if AVAILABLE else ()
+@_njit
+def alignment_rms(x, y, sx, sy):
+    """:func:`.homography.rigid_alignment_rms` of the points ``(x, y)`` against the shape
+    ``(sx, sy)`` (the shape turned and moved onto them, scale fixed), in three passes instead of
+    a dozen array operations; it sums in order where numpy sums pairwise, so the two agree to
+    rounding (1e-15 relative), not to the bit: the formation error is a figure of the run, never
+    fed back."""
+    n = x.shape[0]
+    ax = ay = bx = by = 0.0
+    for i in range(n):
+        ax += x[i]
+        ay += y[i]
+        bx += sx[i]
+        by += sy[i]
+    ax, ay, bx, by = ax / n, ay / n, bx / n, by / n
+    re = im = 0.0  # sum conj(b - cb) (a - ca): the rotation's direction
+    for i in range(n):
+        px, py, qx, qy = x[i] - ax, y[i] - ay, sx[i] - bx, sy[i] - by
+        re += qx * px + qy * py
+        im += qx * py - qy * px
+    mag = math.hypot(re, im)
+    cr, ci = (re / mag, im / mag) if mag > 0.0 else (1.0, 0.0)
+    total = 0.0
+    for i in range(n):
+        qx, qy = sx[i] - bx, sy[i] - by
+        ex = x[i] - ax - (cr * qx - ci * qy)
+        ey = y[i] - ay - (ci * qx + cr * qy)
+        total += ex * ex + ey * ey
+    return math.sqrt(total / n)
+
+
+KERNELS = (step_unicycle, seen_from, alignment_rms) if AVAILABLE else ()
 
 
 def warm() -> None:
@@ -79,3 +110,4 @@ def warm() -> None:
     z = np.zeros(2)
     step_unicycle(pose, z, z + 1.0, 0.1, 1e-6)
     seen_from(pose, 0.0, 0.0, 1.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0)
+    alignment_rms(z, z, z, z)

@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from .kinematics import closest_pair
+from .kinematics import COMPILED_FROM, closest_pair, compiled_fleet_kernel
 
 __all__ = [
     "min_enclosing_circle",
@@ -598,6 +598,18 @@ def wheel_infeasible_fraction(v: np.ndarray, omega: np.ndarray, wheel_base_m: fl
         return 0.0
     bad = moving & (v + w * (0.5 * float(wheel_base_m)) > float(wheel_max_mps) + tol)
     return float(bad.sum()) / n
+
+
+def formation_error_m(xy: np.ndarray, shape: np.ndarray) -> float:
+    """RMS distance of the robots ``xy`` (N, 2) from the target ``shape`` (N, 2) placed on them
+    by the best rotation and translation (:func:`.homography.rigid_alignment_rms`); compiled
+    for large fleets, where the dozen array passes cost 0.1 ms a step at 1000 robots."""
+    if xy.shape[0] >= COMPILED_FROM and (kernel := compiled_fleet_kernel()) is not None:
+        c = np.ascontiguousarray
+        return kernel.alignment_rms(c(xy[:, 0]), c(xy[:, 1]), c(shape[:, 0], dtype=float), c(shape[:, 1], dtype=float))
+    from skyherd.services.core.homography import rigid_alignment_rms
+
+    return rigid_alignment_rms(xy, shape)
 
 
 class Contacts:

@@ -63,3 +63,17 @@ def test_warm_compiles_both_kernels_for_the_types_the_simulator_passes(rng):
     step_unicycle(pose, v, w, 0.05)
     detect(pose, CameraPose(0.0, 0.0, 0.3, 40.0), Intrinsics(), DetectionNoise(), rng)
     assert {f: len(f.signatures) for f in fleet_kernel.KERNELS} == before
+
+
+def test_compiled_formation_error_is_the_rigid_alignment_rms(rng):
+    """The run's formation error, compiled from 64 robots: numpy's figure to rounding, for a
+    formation turned and moved off its target, a noisy one, one exactly on it, and a point cloud."""
+    from skyherd.services.core.homography import rigid_alignment_rms
+    from skyherd.sim.metrics import formation_error_m
+
+    shape = rng.uniform(-30, 30, (300, 2))
+    turn = np.array([[np.cos(0.7), -np.sin(0.7)], [np.sin(0.7), np.cos(0.7)]])
+    for xy in (shape @ turn.T + [40.0, -12.0], shape @ turn.T + rng.normal(0, 0.3, shape.shape), shape.copy(),
+               rng.uniform(-5, 5, (300, 2))):
+        assert formation_error_m(xy, shape) == pytest.approx(rigid_alignment_rms(xy, shape), rel=1e-12, abs=1e-9)
+    assert formation_error_m(shape @ turn.T + [40.0, -12.0], shape) < 1e-9
