@@ -15,7 +15,7 @@ import numpy as np
 
 from skyherd.sim.camera import CameraPose, project
 from skyherd.sim.detection import detect, frame_dropped
-from skyherd.sim.kinematics import COMPILED_FROM, compiled_fleet_kernel, step_unicycle
+from skyherd.sim.kinematics import COMPILED_FROM, compiled_sim, step_unicycle
 from skyherd.sim.metrics import (Contacts, formation_error_m, omega_sign_flips_per_min, path_lengths_m,
                                  settled_path_m, time_limit_assigned_s, time_limit_s, wheel_infeasible_fraction)
 from skyherd.sim.scenario import CameraRig, Scenario, World
@@ -187,8 +187,8 @@ def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = Non
     world = World.from_scenario(sc, seed)
     if world.n >= KERNEL_MIN_ROBOTS and (kernel := compiled_kernel()) is not None:
         kernel.warm()  # compiled or loaded before the loop, so tick_ms is the tick's
-    if world.n >= COMPILED_FROM and (fleet := compiled_fleet_kernel()) is not None:
-        fleet.warm()  # (the progress bar's first steps are then the loop's)
+    if world.n >= COMPILED_FROM and (sim_kernels := compiled_sim()) is not None:
+        sim_kernels.warm()  # (the progress bar's first steps are then the loop's)
     if len(world.cameras) > 1 or world.cameras[0].spec.trajectory.keep_in_view:
         return simulate_cameras(sc, world, avoidance, seed, progress, method, t_start)
     run_seed = sc.seed if seed is None else seed

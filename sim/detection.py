@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .camera import CameraPose, Intrinsics, heading_to_image, project
-from .kinematics import COMPILED_FROM, compiled_fleet_kernel
+from .kinematics import COMPILED_FROM, compiled_sim
 
 
 @dataclass(frozen=True)
@@ -45,7 +45,7 @@ def detect(world_pose: np.ndarray, cam: CameraPose, intr: Intrinsics, noise: Det
     Returns ``(points, headings)`` in calibrated image coordinates / image angles.
     """
     n = world_pose.shape[0]
-    if n >= COMPILED_FROM and (kernel := compiled_fleet_kernel()) is not None:
+    if n >= COMPILED_FROM and (kernel := compiled_sim()) is not None:
         pix, heading = kernel.seen_from(np.ascontiguousarray(world_pose, dtype=float), float(cam.x), float(cam.y),
                                         float(np.cos(cam.yaw)), float(np.sin(cam.yaw)), 1.0 / cam.height,
                                         float(intr.fx), float(intr.fy), float(intr.cx), float(intr.cy))

@@ -12,15 +12,15 @@ import numpy as np
 
 # Below this |omega dt| the arc is replaced by its second-order expansion (no 0/0).
 _STRAIGHT: float = 1e-6
-# From this many robots the step runs compiled (the same bits, see fleet_kernel).
+# From this many robots the step runs compiled (the same bits, see compiled.py).
 COMPILED_FROM: int = 64
 
 
-def compiled_fleet_kernel():
-    """:mod:`.fleet_kernel` if numba is installed, else None (imported on first use)."""
-    from . import fleet_kernel
+def compiled_sim():
+    """:mod:`.compiled` if numba is installed, else None (imported on first use)."""
+    from . import compiled
 
-    return fleet_kernel if fleet_kernel.AVAILABLE else None
+    return compiled if compiled.AVAILABLE else None
 
 
 def step_unicycle(pose: np.ndarray, v: np.ndarray, omega: np.ndarray, dt: float) -> np.ndarray:
@@ -32,7 +32,7 @@ def step_unicycle(pose: np.ndarray, v: np.ndarray, omega: np.ndarray, dt: float)
     >>> step_unicycle(np.array([[0.0, 0.0, 0.0]]), np.array([1.0]), np.array([0.0]), 2.0).round(6).tolist()
     [[0.0, 2.0, 0.0]]
     """
-    if pose.shape[0] >= COMPILED_FROM and (kernel := compiled_fleet_kernel()) is not None:
+    if pose.shape[0] >= COMPILED_FROM and (kernel := compiled_sim()) is not None:
         return kernel.step_unicycle(pose, v, omega, float(dt), _STRAIGHT)
     x, y, phi = pose[:, 0], pose[:, 1], pose[:, 2]
     dphi = omega * dt

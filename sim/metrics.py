@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from .kinematics import COMPILED_FROM, closest_pair, compiled_fleet_kernel
+from .kinematics import COMPILED_FROM, closest_pair, compiled_sim
 
 __all__ = [
     "min_enclosing_circle",
@@ -141,8 +141,14 @@ def _mec(points: np.ndarray, order: np.ndarray, tol: float | None = None
     p = p - mid
     if tol is None:
         tol = _MEC_REL_TOL * float(np.abs(p).max())
-    welzl = _welzl_py if p.shape[0] <= _PY_WELZL_MAX else _welzl_np
-    cx, cy, r, sup = welzl(p, tol)
+    if p.shape[0] <= _PY_WELZL_MAX:
+        cx, cy, r, sup = _welzl_py(p, tol)
+    elif (kernel := compiled_sim()) is not None:  # the scalar loops compiled: the same circle
+        cx, cy, r, s, m = kernel.welzl(np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1]), float(tol),
+                                       _COLLINEAR_SIN)
+        sup = tuple(int(i) for i in s[:m])
+    else:
+        cx, cy, r, sup = _welzl_np(p, tol)
     return np.array([cx + mid[0], cy + mid[1]]), r, order[list(sup)]
 
 
@@ -604,7 +610,7 @@ def formation_error_m(xy: np.ndarray, shape: np.ndarray) -> float:
     """RMS distance of the robots ``xy`` (N, 2) from the target ``shape`` (N, 2) placed on them
     by the best rotation and translation (:func:`.homography.rigid_alignment_rms`); compiled
     for large fleets, where the dozen array passes cost 0.1 ms a step at 1000 robots."""
-    if xy.shape[0] >= COMPILED_FROM and (kernel := compiled_fleet_kernel()) is not None:
+    if xy.shape[0] >= COMPILED_FROM and (kernel := compiled_sim()) is not None:
         c = np.ascontiguousarray
         return kernel.alignment_rms(c(xy[:, 0]), c(xy[:, 1]), c(shape[:, 0], dtype=float), c(shape[:, 1], dtype=float))
     from skyherd.services.core.homography import rigid_alignment_rms

@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from skyherd.sim import detection, fleet_kernel, kinematics
+from skyherd.sim import compiled, detection, kinematics
 from skyherd.sim.camera import CameraPose, Intrinsics
 from skyherd.sim.detection import DetectionNoise, detect
 from skyherd.sim.kinematics import step_unicycle
 
-pytestmark = pytest.mark.skipif(not fleet_kernel.AVAILABLE, reason="numba is not installed: no compiled path")
+pytestmark = pytest.mark.skipif(not compiled.AVAILABLE, reason="numba is not installed: no compiled path")
 
 
 def _numpy_only(monkeypatch):
@@ -57,12 +57,12 @@ def test_compiled_detections_are_the_numpy_ones_to_the_bit(noisy, monkeypatch, r
 
 
 def test_warm_compiles_both_kernels_for_the_types_the_simulator_passes(rng):
-    fleet_kernel.warm()
-    before = {f: len(f.signatures) for f in fleet_kernel.KERNELS}
+    compiled.warm()
+    before = {f: len(f.signatures) for f in compiled.KERNELS}
     pose, v, w = _fleet(rng, 100)
     step_unicycle(pose, v, w, 0.05)
     detect(pose, CameraPose(0.0, 0.0, 0.3, 40.0), Intrinsics(), DetectionNoise(), rng)
-    assert {f: len(f.signatures) for f in fleet_kernel.KERNELS} == before
+    assert {f: len(f.signatures) for f in compiled.KERNELS} == before
 
 
 def test_compiled_formation_error_is_the_rigid_alignment_rms(rng):
@@ -77,3 +77,23 @@ def test_compiled_formation_error_is_the_rigid_alignment_rms(rng):
                rng.uniform(-5, 5, (300, 2))):
         assert formation_error_m(xy, shape) == pytest.approx(rigid_alignment_rms(xy, shape), rel=1e-12, abs=1e-9)
     assert formation_error_m(shape @ turn.T + [40.0, -12.0], shape) < 1e-9
+
+
+@pytest.mark.parametrize("shape", ["cloud", "line", "duplicates", "circle"])
+def test_compiled_enclosing_circle_is_the_vectorised_one(shape, rng):
+    """Large sets' enclosing circle (the time limit asks it ~100 times round the rotations):
+    compiled, the same circle and support as the vectorised scans, to the bit."""
+    from skyherd.sim import metrics
+
+    n = 1500
+    p = {"cloud": lambda: rng.normal(size=(n, 2)) * 40.0,
+         "line": lambda: np.column_stack([np.linspace(0.0, 1.0, n), np.zeros(n)]),
+         "duplicates": lambda: np.round(rng.normal(size=(n, 2)), 1),
+         "circle": lambda: np.exp(1j * rng.uniform(0, 2 * np.pi, n)).view(float).reshape(n, 2)}[shape]()
+    p = p[rng.permutation(n)]
+    p = p - 0.5 * (p.min(axis=0) + p.max(axis=0))
+    tol = 1e-12 * float(np.abs(p).max())
+    cx, cy, r, sup, m = compiled.welzl(p[:, 0].copy(), p[:, 1].copy(), tol, metrics._COLLINEAR_SIN)
+    assert (cx, cy, r, tuple(int(i) for i in sup[:m])) == metrics._welzl_np(p, tol)
+    d = np.hypot(p[:, 0] - cx, p[:, 1] - cy)
+    assert d.max() <= r + 2 * tol

@@ -4,7 +4,7 @@
 whole-array numpy passes each, a few microseconds apiece, which at 1000 robots come to a third
 of a millisecond a step, as much as the controller's neighbour search. Here each robot is one
 pass of the same operations in the same order, so the results are the same to the bit (libm's
-sine and cosine are numpy's on this platform; ``tests/sim/test_fleet_kernel.py`` holds the two
+sine and cosine are numpy's on this platform; ``tests/sim/test_compiled.py`` holds the two
 equal). The numpy functions remain the definition and serve small fleets and machines without
 numba (:data:`AVAILABLE`).
 """
@@ -99,7 +99,55 @@ def alignment_rms(x, y, sx, sy):
     return math.sqrt(total / n)
 
 
-KERNELS = (step_unicycle, seen_from, alignment_rms) if AVAILABLE else ()
+@_njit
+def _circle2(ax, ay, bx, by):
+    cx, cy = 0.5 * (ax + bx), 0.5 * (ay + by)
+    return cx, cy, math.hypot(ax - cx, ay - cy)
+
+
+@_njit
+def _circle3(ax, ay, bx, by, cx, cy, collinear_sin):
+    abx, aby, acx, acy = bx - ax, by - ay, cx - ax, cy - ay
+    cross = abx * acy - aby * acx
+    nab, nac = abx * abx + aby * aby, acx * acx + acy * acy
+    if abs(cross) <= collinear_sin * math.sqrt(nab * nac):
+        nbc = (cx - bx) ** 2 + (cy - by) ** 2
+        if nab >= nac and nab >= nbc:
+            return _circle2(ax, ay, bx, by)
+        if nac >= nbc:
+            return _circle2(ax, ay, cx, cy)
+        return _circle2(bx, by, cx, cy)
+    ux = (acy * nab - aby * nac) / (2.0 * cross)
+    uy = (abx * nac - acx * nab) / (2.0 * cross)
+    return ax + ux, ay + uy, math.hypot(ux, uy)
+
+
+@_njit
+def welzl(xs, ys, tol, collinear_sin):
+    """:func:`.metrics._welzl_py` (the enclosing circle of the points in the given order):
+    ``(cx, cy, r, support (3,), support size)``. A time limit over a large fleet restarts it
+    some hundred times round the circle of rotations, each a pass over every robot."""
+    n = xs.shape[0]
+    sup = np.zeros(3, dtype=np.int64)
+    cx, cy, r, m = xs[0], ys[0], 0.0, 1
+    for i in range(1, n):
+        if (xs[i] - cx) ** 2 + (ys[i] - cy) ** 2 <= (r + tol) ** 2:
+            continue
+        cx, cy, r, m = xs[i], ys[i], 0.0, 1
+        sup[0] = i
+        for j in range(i):
+            if (xs[j] - cx) ** 2 + (ys[j] - cy) ** 2 <= (r + tol) ** 2:
+                continue
+            cx, cy, r = _circle2(xs[i], ys[i], xs[j], ys[j])
+            sup[0], sup[1], m = i, j, 2
+            for k in range(j):
+                if (xs[k] - cx) ** 2 + (ys[k] - cy) ** 2 > (r + tol) ** 2:
+                    cx, cy, r = _circle3(xs[i], ys[i], xs[j], ys[j], xs[k], ys[k], collinear_sin)
+                    sup[0], sup[1], sup[2], m = i, j, k, 3
+    return cx, cy, r, sup, m
+
+
+KERNELS = (step_unicycle, seen_from, alignment_rms, welzl) if AVAILABLE else ()
 
 
 def warm() -> None:
@@ -111,3 +159,4 @@ def warm() -> None:
     step_unicycle(pose, z, z + 1.0, 0.1, 1e-6)
     seen_from(pose, 0.0, 0.0, 1.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0)
     alignment_rms(z, z, z, z)
+    welzl(z, z, 0.0, 1e-12)
