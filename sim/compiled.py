@@ -51,21 +51,41 @@ def step_unicycle(pose, v, omega, dt, straight_below):
 
 
 @_njit
-def seen_from(pose, cx, cy, c, s, inv_d, fx, fy, ppx, ppy):
-    """Each robot's pixel ``(N, 2)`` and image heading ``(N,)`` from a camera at ``(cx, cy)``
-    with ``c, s`` the cosine and sine of its yaw, ``inv_d`` its inverse height:
-    :func:`.camera.project` then ``Intrinsics.to_pixels``, and :func:`.camera.heading_to_image`."""
+def seen_from(pose, cx, cy, c, s, inv_d, fx, fy, ppx, ppy, lo, hi_u, hi_v):
+    """Each robot's pixel ``(N, 2)``, image heading ``(N,)`` and whether it is in view ``(N,)``
+    from a camera at ``(cx, cy)`` with ``c, s`` the cosine and sine of its yaw, ``inv_d`` its
+    inverse height: :func:`.camera.project` then ``Intrinsics.to_pixels``,
+    :func:`.camera.heading_to_image`, and ``Intrinsics.in_view`` (``lo <= u < hi_u``,
+    ``lo <= v < hi_v``)."""
     n = pose.shape[0]
     pix = np.empty((n, 2))
     heading = np.empty(n)
+    visible = np.empty(n, dtype=np.bool_)
     for i in range(n):
         dx = pose[i, 0] - cx
         dy = pose[i, 1] - cy
-        pix[i, 0] = (c * dx + s * dy) * inv_d * fx + ppx
-        pix[i, 1] = (s * dx - c * dy) * inv_d * fy + ppy
+        u = (c * dx + s * dy) * inv_d * fx + ppx
+        v = (s * dx - c * dy) * inv_d * fy + ppy
+        pix[i, 0], pix[i, 1] = u, v
         hx, hy = -math.sin(pose[i, 2]), math.cos(pose[i, 2])
         heading[i] = math.atan2(s * hx - c * hy, c * hx + s * hy)
-    return pix, heading
+        visible[i] = u >= lo and u < hi_u and v >= lo and v < hi_v
+    return pix, heading, visible
+
+
+@_njit
+def calibrated(pix, heading, visible, fx, fy, ppx, ppy):
+    """``Intrinsics.to_calibrated`` of the pixels, NaN (and the heading NaN, in place) where
+    not ``visible``."""
+    n = pix.shape[0]
+    points = np.empty((n, 2))
+    for i in range(n):
+        if visible[i]:
+            points[i, 0], points[i, 1] = (pix[i, 0] - ppx) / fx, (pix[i, 1] - ppy) / fy
+        else:
+            points[i, 0] = points[i, 1] = np.nan
+            heading[i] = np.nan
+    return points
 
 
 @_njit
@@ -147,7 +167,7 @@ def welzl(xs, ys, tol, collinear_sin):
     return cx, cy, r, sup, m
 
 
-KERNELS = (step_unicycle, seen_from, alignment_rms, welzl) if AVAILABLE else ()
+KERNELS = (step_unicycle, seen_from, calibrated, alignment_rms, welzl) if AVAILABLE else ()
 
 
 def warm() -> None:
@@ -157,6 +177,7 @@ def warm() -> None:
     pose = np.zeros((2, 3))
     z = np.zeros(2)
     step_unicycle(pose, z, z + 1.0, 0.1, 1e-6)
-    seen_from(pose, 0.0, 0.0, 1.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0)
+    pix, heading, visible = seen_from(pose, 0.0, 0.0, 1.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 1.0, 1.0)
+    calibrated(pix, heading, visible, 1.0, 1.0, 0.0, 0.0)
     alignment_rms(z, z, z, z)
     welzl(z, z, 0.0, 1e-12)

@@ -45,14 +45,17 @@ def detect(world_pose: np.ndarray, cam: CameraPose, intr: Intrinsics, noise: Det
     Returns ``(points, headings)`` in calibrated image coordinates / image angles.
     """
     n = world_pose.shape[0]
-    if n >= COMPILED_FROM and (kernel := compiled_sim()) is not None:
-        pix, heading = kernel.seen_from(np.ascontiguousarray(world_pose, dtype=float), float(cam.x), float(cam.y),
-                                        float(np.cos(cam.yaw)), float(np.sin(cam.yaw)), 1.0 / cam.height,
-                                        float(intr.fx), float(intr.fy), float(intr.cx), float(intr.cy))
+    m = noise.margin_px
+    kernel = compiled_sim() if n >= COMPILED_FROM else None
+    if kernel is not None:
+        pix, heading, visible = kernel.seen_from(
+            np.ascontiguousarray(world_pose, dtype=float), float(cam.x), float(cam.y), float(np.cos(cam.yaw)),
+            float(np.sin(cam.yaw)), 1.0 / cam.height, float(intr.fx), float(intr.fy), float(intr.cx), float(intr.cy),
+            float(m), float(intr.width - m), float(intr.height - m))
     else:
         pix = intr.to_pixels(project(world_pose[:, :2], cam))
         heading = heading_to_image(world_pose[:, 2], cam)
-    visible = intr.in_view(pix, noise.margin_px)
+        visible = intr.in_view(pix, m)
     if noise.pixel_std > 0:
         pix = pix + rng.normal(0.0, noise.pixel_std, size=pix.shape)
     if noise.heading_std_deg > 0:
@@ -66,6 +69,9 @@ def detect(world_pose: np.ndarray, cam: CameraPose, intr: Intrinsics, noise: Det
         heading[[a, b]] = heading[[b, a]]
     if noise.dropout > 0:
         visible &= rng.random(n) >= noise.dropout
+    if kernel is not None:
+        return kernel.calibrated(pix, heading, visible, float(intr.fx), float(intr.fy), float(intr.cx),
+                                 float(intr.cy)), heading
     points = intr.to_calibrated(pix)
     points[~visible] = np.nan
     heading[~visible] = np.nan
