@@ -281,6 +281,35 @@ def _appended(idx, valid, missing, width):
 
 
 @_njit
+def _cells(wx, wy, c, n):
+    """``(nx, ny, c)``: columns and rows of cells at least ``c`` wide over a box ``wx`` by ``wy``,
+    no more than ``4 n + 64`` cells (a far outlier makes them larger: it costs candidates, never
+    answers). Sized in floats before any integer, so coordinates as large as 1e300 cannot
+    overflow the count (they wrote past the end of the cell array); a box wider than a float
+    holds, or an infinite ``c``, is one cell; ``c = 0`` (no pair is that near) any size."""
+    if not c > 0.0:
+        c = 1.0
+    if not (math.isfinite(wx) and math.isfinite(wy)) or c == math.inf:
+        return 1, 1, math.inf
+    cap = 4 * n + 64
+    while (wx / c + 1.0) * (wy / c + 1.0) > 4.0 * cap:  # then the integer count is above cap too
+        c *= 1.5
+    nx, ny = int(wx / c) + 1, int(wy / c) + 1
+    while nx * ny > cap:
+        c *= 1.5
+        nx, ny = int(wx / c) + 1, int(wy / c) + 1
+    return nx, ny, c
+
+
+@_njit
+def _cell(offset, c, cells):
+    """The cell (0 to ``cells - 1``) of a point ``offset`` >= 0 from the grid's origin."""
+    if c == math.inf:
+        return 0
+    return min(int(offset / c), cells - 1)
+
+
+@_njit
 def _grid(x, y, c):
     """``(ix, iy, order, start, ny)``: each point's cell (-1: not finite), the points sorted by
     cell, and where each cell's run starts in ``order`` (cell id ``ix * ny + iy``)."""
@@ -300,20 +329,13 @@ def _grid_of(x, y, c, use):
             y0, y1 = min(y0, y[i]), max(y1, y[i])
     if not x0 <= x1:
         x0 = x1 = y0 = y1 = 0.0
-    nx = int((x1 - x0) / c) + 1
-    ny = int((y1 - y0) / c) + 1
-    cap = 4 * n + 64
-    while nx * ny > cap:
-        c *= 1.5
-        nx = int((x1 - x0) / c) + 1
-        ny = int((y1 - y0) / c) + 1
+    nx, ny, c = _cells(x1 - x0, y1 - y0, c, n)
     ix = np.full(n, -1, dtype=np.int64)
     iy = np.full(n, -1, dtype=np.int64)
     count = np.zeros(nx * ny + 1, dtype=np.int64)
     for i in range(n):
         if use[i] and np.isfinite(x[i]) and np.isfinite(y[i]):
-            ix[i] = min(int((x[i] - x0) / c), nx - 1)
-            iy[i] = min(int((y[i] - y0) / c), ny - 1)
+            ix[i], iy[i] = _cell(x[i] - x0, c, nx), _cell(y[i] - y0, c, ny)
             count[ix[i] * ny + iy[i] + 1] += 1
     start = np.cumsum(count)
     fill = start[:-1].copy()
@@ -450,8 +472,11 @@ def neighbours_of(x, y, who, among, r):
     qx, qy = np.empty(who.shape[0], dtype=np.int64), np.empty(who.shape[0], dtype=np.int64)
     for b in range(who.shape[0]):
         i = who[b]
-        if np.isfinite(x[i]) and np.isfinite(y[i]):
+        if c == math.inf:  # one cell holds every point
+            qx[b] = qy[b] = 0 if np.isfinite(x[i]) and np.isfinite(y[i]) else -2
+        elif np.isfinite(x[i]) and np.isfinite(y[i]):
             # floor, not truncation: a query left of the grid's origin lies in a negative cell
+            # (clamped as floats: one 1e300 away must not overflow the integer)
             qx[b] = int(min(max(math.floor((x[i] - x0) / c), -2.0), nx + 1.0))
             qy[b] = int(min(max(math.floor((y[i] - y0) / c), -2.0), ny + 1.0))
         else:
@@ -490,13 +515,7 @@ def oncoming_turns(x, y, vx, vy, who, radius, horizon, head_on_cos, reach, side_
             y0, y1 = min(y0, y[j]), max(y1, y[j])
     if not x0 <= x1:
         return out
-    nx = int((x1 - x0) / c) + 1
-    ny = int((y1 - y0) / c) + 1
-    cap = 4 * n + 64
-    while nx * ny > cap:  # a far outlier: larger cells cost candidates, never answers
-        c *= 1.5
-        nx = int((x1 - x0) / c) + 1
-        ny = int((y1 - y0) / c) + 1
+    nx, ny, c = _cells(x1 - x0, y1 - y0, c, n)
     cells = nx * ny
     ix = np.full(n, -1, dtype=np.int64)
     iy = np.full(n, -1, dtype=np.int64)
@@ -505,8 +524,7 @@ def oncoming_turns(x, y, vx, vy, who, radius, horizon, head_on_cos, reach, side_
     turn = 2.0 * math.pi
     for j in range(n):
         if moving[j]:
-            ix[j] = min(int((x[j] - x0) / c), nx - 1)
-            iy[j] = min(int((y[j] - y0) / c), ny - 1)
+            ix[j], iy[j] = _cell(x[j] - x0, c, nx), _cell(y[j] - y0, c, ny)
             sector[j] = min(int((math.atan2(vy[j], vx[j]) + math.pi) / turn * S), S - 1)
             count[sector[j] * cells + ix[j] * ny + iy[j] + 1] += 1
     start = np.cumsum(count)

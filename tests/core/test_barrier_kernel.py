@@ -165,3 +165,43 @@ def test_warm_compiles_every_kernel_for_the_types_the_filter_uses(monkeypatch, r
     safety.neighbours_of(p, np.arange(5), 2.0, movable)
     safety.neighbours_of(p, np.arange(5), 2.0)
     assert {f: len(f.signatures) for f in barrier_kernel.KERNELS} == before
+
+
+_HUGE_PROBE = r"""
+import numpy as np
+from skyherd.services.core import barrier_kernel as bk, safety
+rng = np.random.default_rng(0)
+n = 40
+for big in (2.0 ** 32 - 1, 4e9, 1e20, 1e300, 1.7e308):
+    for both in (False, True):
+        x, y = rng.uniform(0, 5, n), rng.uniform(0, 5, n)
+        x[0] = big
+        if both:
+            y[0], x[1] = big, -big  # a box as wide as floats hold, or wider
+        among = rng.random(n) < 0.7
+        b, j = bk.neighbours_of(x, y, np.arange(n), among, 1.0)
+        with np.errstate(over="ignore", invalid="ignore"):
+            d2 = (x[:, None] - x[None, :]) ** 2 + (y[:, None] - y[None, :]) ** 2
+        near = (d2 < 1.0) & among[None, :]
+        np.fill_diagonal(near, False)
+        want = np.nonzero(near)
+        assert (b == want[0]).all() and (j == want[1]).all(), big
+        i, jj, _ = bk.pairs_within(x, y, 1.0)
+        assert {(int(a), int(c)) for a, c in zip(i, jj)} == {(a, c) for a, c in zip(*np.nonzero(np.triu(d2 < 1.0, 1)))}
+        bk.knn_within(x, y, 4, 2.0)
+        q = x + 1j * y
+        safety.oncoming_turns(q, np.exp(1j * rng.uniform(-3, 3, n)), np.ones(n, dtype=bool), 0.5, 2.0)
+print("ok")
+"""
+
+
+def test_coordinates_far_out_neither_crash_the_grid_nor_lose_pairs():
+    """A detection 1e300 away (or at 2^32 m on both axes) sized the cell grid in integers that
+    overflowed, and the kernels wrote past the end of the cell array: the controller process
+    died (SIGSEGV). Now the grid is sized in floats; the pairs are the brute-force ones. Run in
+    a child process, so a crash is a failure here, not the end of the test session."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", _HUGE_PROBE], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", (out.returncode, out.stderr[-2000:])
