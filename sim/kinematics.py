@@ -69,7 +69,10 @@ def closest_pair(xy: np.ndarray) -> tuple[float, int, int]:
         dist2[np.tril_indices(n)] = np.inf
         i, j = np.unravel_index(int(np.argmin(dist2)), dist2.shape)
         return float(np.sqrt(dist2[i, j])), int(i), int(j)
-    axis = 0 if np.ptp(xy[:, 0]) >= np.ptp(xy[:, 1]) else 1
+    # along the axis the bulk spreads wider (interquartile range: one far robot must not turn a
+    # long column into a single stripe, n rounds)
+    (x_lo, y_lo), (x_hi, y_hi) = np.percentile(xy, [25.0, 75.0], axis=0)
+    axis = 0 if x_hi - x_lo >= y_hi - y_lo else 1
     order = np.argsort(xy[:, axis], kind="stable")
     p = xy[order]
     along = p[:, axis]
@@ -80,7 +83,8 @@ def closest_pair(xy: np.ndarray) -> tuple[float, int, int]:
         t = int(np.argmin(d2))
         if d2[t] < best2:
             best2, bi, bj = float(d2[t]), int(order[t]), int(order[t + k])
-        if not float((along[k:] - along[:-k]).min()) ** 2 < best2:
+        gap = float((along[k:] - along[:-k]).min())
+        if not gap * gap < best2:  # (squared as d2 is: rounding cannot stop the sweep a round early)
             break
     return float(np.sqrt(best2)), min(bi, bj), max(bi, bj)
 

@@ -78,7 +78,8 @@ def test_detection_faults(rng):
     assert np.isnan(pts[0]).all() and not np.isnan(pts[1:]).any()
 
 
-@pytest.mark.parametrize("shape", ["uniform", "grid", "column", "cluster and strays", "tall and thin"])
+@pytest.mark.parametrize("shape", ["uniform", "grid", "column", "cluster and strays", "tall and thin",
+                                   "column and a far stray"])
 def test_closest_pair_of_many_is_the_brute_force_one(shape, rng):
     """Beyond 64 points the sweep answers: the same distance, to the bit, as every pair's, on
     shapes where a sweep along one axis has many points in one stripe."""
@@ -91,6 +92,7 @@ def test_closest_pair_of_many_is_the_brute_force_one(shape, rng):
         "column": lambda: np.column_stack([np.zeros(n), rng.uniform(0, 10, n)]),
         "cluster and strays": lambda: np.r_[rng.uniform(0, 1e-3, (n - 20, 2)), rng.uniform(0, 1e3, (20, 2))],
         "tall and thin": lambda: np.column_stack([rng.uniform(0, 1e-6, n), np.arange(n, dtype=float)]),
+        "column and a far stray": lambda: np.r_[[[1e3, 0.0]], np.column_stack([np.zeros(n - 1), rng.uniform(0, 10, n - 1)])],
     }[shape]()
     d2 = ((pts[:, None, :] - pts[None, :, :]) ** 2).sum(-1)
     d2[np.tril_indices(n)] = np.inf
