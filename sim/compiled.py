@@ -24,7 +24,8 @@ AVAILABLE = numba is not None
 
 
 def _njit(f):
-    return numba.njit(cache=True, nogil=True)(f) if numba is not None else f
+    # numpy's error model: a division by zero gives inf or NaN, as the numpy definitions do
+    return numba.njit(cache=True, nogil=True, error_model="numpy")(f) if numba is not None else f
 
 
 @_njit
@@ -120,18 +121,27 @@ def alignment_rms(x, y, sx, sy):
 
 
 @_njit
+def _d2(x, y, cx, cy):
+    """Squared distance as the vectorised scans compute it (products; Python's ``** 2`` is libm's
+    pow, which rounds differently in a few cases in a thousand, and LLVM turns a pow by the
+    constant 2 into a product: hence ``two``, a run-time exponent, where pow is wanted)."""
+    dx, dy = x - cx, y - cy
+    return dx * dx + dy * dy
+
+
+@_njit
 def _circle2(ax, ay, bx, by):
     cx, cy = 0.5 * (ax + bx), 0.5 * (ay + by)
     return cx, cy, math.hypot(ax - cx, ay - cy)
 
 
 @_njit
-def _circle3(ax, ay, bx, by, cx, cy, collinear_sin):
+def _circle3(ax, ay, bx, by, cx, cy, collinear_sin, two):
     abx, aby, acx, acy = bx - ax, by - ay, cx - ax, cy - ay
     cross = abx * acy - aby * acx
     nab, nac = abx * abx + aby * aby, acx * acx + acy * acy
     if abs(cross) <= collinear_sin * math.sqrt(nab * nac):
-        nbc = (cx - bx) ** 2 + (cy - by) ** 2
+        nbc = math.pow(cx - bx, two) + math.pow(cy - by, two)  # Python's ** 2
         if nab >= nac and nab >= nbc:
             return _circle2(ax, ay, bx, by)
         if nac >= nbc:
@@ -143,26 +153,27 @@ def _circle3(ax, ay, bx, by, cx, cy, collinear_sin):
 
 
 @_njit
-def welzl(xs, ys, tol, collinear_sin):
-    """:func:`.metrics._welzl_py` (the enclosing circle of the points in the given order):
+def welzl(xs, ys, tol, collinear_sin, two):
+    """:func:`.metrics._welzl_np` (the enclosing circle of the points in the given order), in
+    its arithmetic to the bit:
     ``(cx, cy, r, support (3,), support size)``. A time limit over a large fleet restarts it
     some hundred times round the circle of rotations, each a pass over every robot."""
     n = xs.shape[0]
     sup = np.zeros(3, dtype=np.int64)
     cx, cy, r, m = xs[0], ys[0], 0.0, 1
     for i in range(1, n):
-        if (xs[i] - cx) ** 2 + (ys[i] - cy) ** 2 <= (r + tol) ** 2:
+        if _d2(xs[i], ys[i], cx, cy) <= math.pow(r + tol, two):
             continue
         cx, cy, r, m = xs[i], ys[i], 0.0, 1
         sup[0] = i
         for j in range(i):
-            if (xs[j] - cx) ** 2 + (ys[j] - cy) ** 2 <= (r + tol) ** 2:
+            if _d2(xs[j], ys[j], cx, cy) <= math.pow(r + tol, two):
                 continue
             cx, cy, r = _circle2(xs[i], ys[i], xs[j], ys[j])
             sup[0], sup[1], m = i, j, 2
             for k in range(j):
-                if (xs[k] - cx) ** 2 + (ys[k] - cy) ** 2 > (r + tol) ** 2:
-                    cx, cy, r = _circle3(xs[i], ys[i], xs[j], ys[j], xs[k], ys[k], collinear_sin)
+                if _d2(xs[k], ys[k], cx, cy) > math.pow(r + tol, two):
+                    cx, cy, r = _circle3(xs[i], ys[i], xs[j], ys[j], xs[k], ys[k], collinear_sin, two)
                     sup[0], sup[1], sup[2], m = i, j, k, 3
     return cx, cy, r, sup, m
 
@@ -180,4 +191,4 @@ def warm() -> None:
     pix, heading, visible = seen_from(pose, 0.0, 0.0, 1.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 1.0, 1.0)
     calibrated(pix, heading, visible, 1.0, 1.0, 0.0, 0.0)
     alignment_rms(z, z, z, z)
-    welzl(z, z, 0.0, 1e-12)
+    welzl(z, z, 0.0, 1e-12, 2.0)

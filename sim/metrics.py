@@ -145,7 +145,7 @@ def _mec(points: np.ndarray, order: np.ndarray, tol: float | None = None
         cx, cy, r, sup = _welzl_py(p, tol)
     elif (kernel := compiled_sim()) is not None:  # the scalar loops compiled: the same circle
         cx, cy, r, s, m = kernel.welzl(np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1]), float(tol),
-                                       _COLLINEAR_SIN)
+                                       _COLLINEAR_SIN, 2.0)
         sup = tuple(int(i) for i in s[:m])
     else:
         cx, cy, r, sup = _welzl_np(p, tol)

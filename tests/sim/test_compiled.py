@@ -93,7 +93,7 @@ def test_compiled_enclosing_circle_is_the_vectorised_one(shape, rng):
     p = p[rng.permutation(n)]
     p = p - 0.5 * (p.min(axis=0) + p.max(axis=0))
     tol = 1e-12 * float(np.abs(p).max())
-    cx, cy, r, sup, m = compiled.welzl(p[:, 0].copy(), p[:, 1].copy(), tol, metrics._COLLINEAR_SIN)
+    cx, cy, r, sup, m = compiled.welzl(p[:, 0].copy(), p[:, 1].copy(), tol, metrics._COLLINEAR_SIN, 2.0)
     assert (cx, cy, r, tuple(int(i) for i in sup[:m])) == metrics._welzl_np(p, tol)
     d = np.hypot(p[:, 0] - cx, p[:, 1] - cy)
     assert d.max() <= r + 2 * tol
