@@ -1040,11 +1040,11 @@ def entry() -> None:
         import logging
 
         logging.shutdown()
-        try:
-            sys.stdout.flush()
-            sys.stderr.flush()
-        except BrokenPipeError:  # the reader left: as main() treats it
-            pass
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except BrokenPipeError:  # the reader left: as main() treats it
+                pass
         os._exit(0)
     sys.exit(code)
 
