@@ -79,6 +79,14 @@ class Detections(_Msg, tag=_tag("Detections")):
 
     def __post_init__(self) -> None:
         _same_length(self, "ids", "x", "y", "heading")
+        # A robot found in an image is a finite point within the image's cone: one 1e300 away
+        # reached the controller's cell grids, whose integer sizes it overflowed.
+        # (built-in sums and extremes, C loops: a Python loop cost 0.15 ms a frame at 1000 robots;
+        # a finite sum rules out NaN and infinities, and these cannot overflow one)
+        if self.x and not (math.isfinite(sum(self.x) + sum(self.y)) and -MAX_CALIBRATED <= min(self.x)
+                           and max(self.x) <= MAX_CALIBRATED and -MAX_CALIBRATED <= min(self.y)
+                           and max(self.y) <= MAX_CALIBRATED):
+            raise ValueError(f"`x` and `y` must be finite calibrated coordinates within +-{MAX_CALIBRATED:g}")
         if self.view is not None:
             x0, x1, y0, y1 = self.view
             if not (all(math.isfinite(v) and abs(v) <= MAX_CALIBRATED for v in self.view) and x0 < x1 and y0 < y1):

@@ -120,6 +120,11 @@ def test_parallel_arrays_and_ids_are_checked_on_decode():
         raw["view"] = bad  # the image box the controller keeps the goals in: a bad one holds nothing
         with pytest.raises(DecodeError, match="view"):
             Codec(Detections).decode(msgspec.msgpack.encode(raw))
+    for field, bad in (("x", [0.1, 1e300]), ("y", [math.nan, 0.0]), ("x", [math.inf, 0.2]), ("y", [0.0, -101.0])):
+        raw = msgspec.to_builtins(SAMPLES[0])
+        raw[field] = bad  # a robot no image can show: refused, not passed on to the controller's grids
+        with pytest.raises(DecodeError, match="finite calibrated coordinates"):
+            Codec(Detections).decode(msgspec.msgpack.encode(raw))
 
 
 def test_keys_are_rooted_at_the_fleet():
