@@ -14,7 +14,7 @@
 from __future__ import annotations
 
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -143,6 +143,9 @@ def detector_parameters(min_marker_px: float = 8.0, image_px: int = 1280) -> cv2
     return p
 
 
+COST_WINDOW = 8  # searches of each kind whose least cost decides between windows and whole frames
+
+
 class MarkerDetector:
     """ArUco markers in BGR or grey frames -> :class:`Markers` for the ``fleet_ids`` only.
 
@@ -170,7 +173,10 @@ class MarkerDetector:
         self._side = np.full(n, np.nan)
         self._missed = np.zeros(n, dtype=np.int64)
         self._mosaic_detectors: dict[int, cv2.aruco.ArucoDetector] = {}
-        self._cost = {"full": 0.0, "roi": 0.0}  # smoothed seconds per search of each kind
+        # Seconds per search of each kind, the last COST_WINDOW of them: compared by their least,
+        # which a preempted search cannot raise (a smoothed mean was, once a loaded machine
+        # stalled one window search, and the detector searched whole frames for 100 frames).
+        self._cost = {"full": deque(maxlen=COST_WINDOW), "roi": deque(maxlen=COST_WINDOW)}
 
     # -- detection ----------------------------------------------------------------------------
     def detect(self, frame: np.ndarray) -> Markers:
@@ -179,7 +185,8 @@ class MarkerDetector:
         grey = frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
         tracked = np.isfinite(self._pos[:, 0])
         full = not self.roi or self._frames % self.full_every == 1 or not tracked.any()
-        if not full and self._cost["roi"] > self._cost["full"] and self._frames % 100:
+        roi_s, full_s = self._cost["roi"], self._cost["full"]
+        if not full and roi_s and full_s and min(roi_s) > min(full_s) and self._frames % 100:
             # With many markers the detector's cost is per marker, not per pixel, and the
             # windows stop paying: measured, not guessed (windows are re-tried every 100 frames).
             full = True
@@ -200,8 +207,7 @@ class MarkerDetector:
                 corners, ids = self._detect_full(grey)
                 full = True
         mode = "full" if full else "roi"
-        cost = time.perf_counter() - t0
-        self._cost[mode] = cost if self._cost[mode] == 0.0 else 0.8 * self._cost[mode] + 0.2 * cost
+        self._cost[mode].append(time.perf_counter() - t0)
         self.counters["full_frame" if full else "roi_frames"] += 1
         return self._finish(corners, ids, full)
 

@@ -360,3 +360,35 @@ def test_markers_too_wide_for_the_safety_radius_are_a_load_error():
 
     with pytest.raises(ScenarioError, match=r"vision.marker_size_m.*overlap.*at most 0.106"):
         parse((LAB_RING + "[vision]\nmarker_size_m = 0.5\n").encode(), "lab_ring.toml")
+
+
+def test_one_stalled_window_search_does_not_switch_to_whole_frames(rng, monkeypatch):
+    """The detector chooses windows or whole frames by what each search costs. On a loaded
+    machine one window search stalled (the process preempted), its smoothed cost passed the
+    whole frame's, and the detector searched whole frames for the next 100 frames (a CI run:
+    2 window searches against 145). The least of the recent costs is what a search costs."""
+    n = 6
+    pose = grid_fleet(n, 3.0, rng)
+    renderer = Renderer(INTR, np.arange(n))
+    det = MarkerDetector(CameraModel.from_intrinsics(INTR), range(n), roi=True)
+    cam = CameraPose(0, 0, 0, 20.0)
+    frame = renderer.render(pose, cam)
+    for _ in range(5):
+        det.detect(frame)
+    windows = det._detect_windows
+    stalled = {"done": False}
+
+    def stall_once(*args):
+        out = windows(*args)
+        if not stalled["done"]:
+            stalled["done"] = True
+            import time
+
+            time.sleep(0.2)  # a preemption: 100x what the search costs
+        return out
+
+    monkeypatch.setattr(det, "_detect_windows", stall_once)
+    before = det.counters["roi_frames"]
+    for _ in range(20):
+        det.detect(frame)
+    assert stalled["done"] and det.counters["roi_frames"] - before >= 19  # the periodic full search aside
