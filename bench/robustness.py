@@ -125,7 +125,11 @@ def malformed(session: zenoh.Session, keys: Keys, seconds: float = 0.0, distinct
                                                                 ids=[0], v=[1.0], omega=[0.0], status=[0]))],
         keys.detections: [Codec(Detections).encode(Detections(header=FrameHeader(seq=10**8, stamp_ns=now),
                                                               height_m=20.0, ids=[0, 1], x=[0.0, 0.1], y=[0.0, 0.1],
-                                                              heading=[0.0, 0.0]))],
+                                                              heading=[0.0, 0.0])),
+                          # a robot 1e300 away: it once reached the controller's cell grids
+                          msgspec.msgpack.encode({"type": "Detections/1", "header": {"seq": 10**8 + 1, "stamp_ns": now},
+                                                  "height_m": 20.0, "ids": [0, 1], "x": [0.0, 1e300], "y": [0.0, 0.1],
+                                                  "heading": [0.0, 0.0]})],
         keys.target_set: [msgspec.msgpack.encode({"type": "Target/1", "ids": [0, 1], "x": [0.0, 1e308],
                                                   "y": [0.0, 0.0], "height_m": 5e-324})],
         keys.estop("x"): [Codec(EStop).encode(EStop(engaged=True, source="x" * (8 << 20)))],
