@@ -91,6 +91,15 @@ class Detections(_Msg, tag=_tag("Detections")):
             x0, x1, y0, y1 = self.view
             if not (all(math.isfinite(v) and abs(v) <= MAX_CALIBRATED for v in self.view) and x0 < x1 and y0 < y1):
                 raise ValueError(f"`view` must be a calibrated box x0 < x1, y0 < y1 within +-{MAX_CALIBRATED:g}")
+        if self.frame_motion is not None:
+            # p_now = A p_prev + t from one frame to the next: a turn and at most a hundredfold zoom,
+            # a shift within ten image widths. The controller moves its heading anchors and the
+            # headings it keeps by it: no camera moves the image further between two frames.
+            a, b, c, d = self.frame_motion
+            if not (all(math.isfinite(v) for v in self.frame_motion) and 0.01 <= math.hypot(a, b) <= 100.0
+                    and math.hypot(c, d) <= 10.0 * MAX_CALIBRATED):
+                raise ValueError("`frame_motion` must be finite, |A| in [0.01, 100] and |t| within "
+                                 f"{10.0 * MAX_CALIBRATED:g}")
 
 
 class CommandBatch(_Msg, tag=_tag("CommandBatch")):

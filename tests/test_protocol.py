@@ -120,6 +120,15 @@ def test_parallel_arrays_and_ids_are_checked_on_decode():
         raw["view"] = bad  # the image box the controller keeps the goals in: a bad one holds nothing
         with pytest.raises(DecodeError, match="view"):
             Codec(Detections).decode(msgspec.msgpack.encode(raw))
+    for bad in ([1.0, 0.0, math.inf, 0.0], [1e-9, 0.0, 0.0, 0.0], [500.0, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0, -1e300],
+                [math.nan, 1.0, 0.0, 0.0]):
+        raw = msgspec.to_builtins(SAMPLES[0])
+        raw["frame_motion"] = bad  # no camera moves the image that way between two frames
+        with pytest.raises(DecodeError, match="frame_motion"):
+            Codec(Detections).decode(msgspec.msgpack.encode(raw))
+    raw = msgspec.to_builtins(SAMPLES[0])
+    raw["frame_motion"] = [0.99, 0.05, 0.02, -0.01]  # a small turn, zoom and shift: fine
+    assert Codec(Detections).decode(msgspec.msgpack.encode(raw)).frame_motion == (0.99, 0.05, 0.02, -0.01)
     for field, bad in (("x", [0.1, 1e300]), ("y", [math.nan, 0.0]), ("x", [math.inf, 0.2]), ("y", [0.0, -101.0])):
         raw = msgspec.to_builtins(SAMPLES[0])
         raw[field] = bad  # a robot no image can show: refused, not passed on to the controller's grids
