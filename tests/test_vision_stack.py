@@ -40,7 +40,14 @@ def test_fig5_converges_from_pixels_through_the_services():
         rep = mon.report(tol)
         assert rep["min_distance_m"] > stack.scenario.avoidance.safety_radius_m
         camera = stack.running["camera"].runtime.counters
-        assert camera["frames"] > 50 and camera["roi_searches"] > camera["full_frame_searches"]
+        # The live camera searches windows once robots are tracked (the first window search
+        # comes before any comparison of costs). How often after that is the detector's choice
+        # by measured wall time: in two of four clean-clone CI runs this session it took whole
+        # frames for long stretches (2 and 52 windows against 145 and 100 whole frames; 145
+        # against 5 on a quiet machine); probably the stack's other threads holding the GIL
+        # through the windows' many short calls (not proven). tests/test_vision.py holds the
+        # choice itself.
+        assert camera["frames"] > 50 and camera["roi_searches"] >= 1, dict(camera)
         # Telemetry frames: JPEG, at about the display rate, decodable.
         assert 0 < len(images) < camera["frames"] / 3
         frame = cv2.imdecode(np.frombuffer(images[-1].data, np.uint8), cv2.IMREAD_COLOR)
