@@ -636,7 +636,7 @@ class Contacts:
             if (kernel := compiled_kernel()) is not None:
                 # Candidate pairs kept across steps (listed again once some robot has moved a
                 # quarter of the bound): a step then visits a robot's one or two candidates,
-                # not every robot in the cells around it (1000 robots: 0.15 -> ~0.03 ms a step).
+                # not every robot in the cells around it (1000 robots: 0.15 -> 0.10 ms a step, in a run).
                 self._pairs = kernel.NeighbourCache(skin=0.5).pairs
 
     def update(self, xy: np.ndarray) -> float:

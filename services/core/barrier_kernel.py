@@ -313,14 +313,17 @@ def _cell(offset, c, cells):
 def _grid(x, y, c):
     """``(ix, iy, order, start, ny)``: each point's cell (-1: not finite), the points sorted by
     cell, and where each cell's run starts in ``order`` (cell id ``ix * ny + iy``)."""
-    ix, iy, order, start, ny, _, _, _ = _grid_of(x, y, c, np.ones(x.shape[0], dtype=np.bool_))
+    n = x.shape[0]
+    ix, iy, order, start, ny, _, _, _ = _grid_of(x, y, c, np.ones(n, dtype=np.bool_), np.zeros(n, dtype=np.int64), 1)
     return ix, iy, order, start, ny
 
 
 @_njit
-def _grid_of(x, y, c, use):
+def _grid_of(x, y, c, use, layer, layers):
     """:func:`_grid` of the finite points with ``use`` (the others get cell -1), and the grid's
-    origin and cell size ``(..., x0, y0, c)``, so that other points can be placed in it."""
+    origin and cell size ``(..., x0, y0, c)``, so that other points can be placed in it. Each
+    point also lies in one of ``layers`` layers (``layer``, 0 to ``layers - 1``), stored one
+    after another: cell id ``layer * nx * ny + ix * ny + iy``."""
     n = x.shape[0]
     x0, y0, x1, y1 = np.inf, np.inf, -np.inf, -np.inf
     for i in range(n):
@@ -330,19 +333,20 @@ def _grid_of(x, y, c, use):
     if not x0 <= x1:
         x0 = x1 = y0 = y1 = 0.0
     nx, ny, c = _cells(x1 - x0, y1 - y0, c, n)
+    cells = nx * ny
     ix = np.full(n, -1, dtype=np.int64)
     iy = np.full(n, -1, dtype=np.int64)
-    count = np.zeros(nx * ny + 1, dtype=np.int64)
+    count = np.zeros(layers * cells + 1, dtype=np.int64)
     for i in range(n):
         if use[i] and np.isfinite(x[i]) and np.isfinite(y[i]):
             ix[i], iy[i] = _cell(x[i] - x0, c, nx), _cell(y[i] - y0, c, ny)
-            count[ix[i] * ny + iy[i] + 1] += 1
+            count[layer[i] * cells + ix[i] * ny + iy[i] + 1] += 1
     start = np.cumsum(count)
     fill = start[:-1].copy()
     order = np.empty(start[-1], dtype=np.int64)
     for i in range(n):
         if ix[i] >= 0:
-            cell = ix[i] * ny + iy[i]
+            cell = layer[i] * cells + ix[i] * ny + iy[i]
             order[fill[cell]] = i
             fill[cell] += 1
     return ix, iy, order, start, ny, x0, y0, c
@@ -467,7 +471,7 @@ def neighbours_of(x, y, who, among, r):
     within ``r`` of it: ``(b, j)`` ordered by ``b``, then ``j`` (the order ``np.nonzero`` gives
     on the dense (B, N) block it replaces). Only the points ``among`` enter the grid: the
     robots standing still, say, when moving ones ask which stand in their way."""
-    _, _, order, start, ny, x0, y0, c = _grid_of(x, y, r, among)
+    _, _, order, start, ny, x0, y0, c = _grid_of(x, y, r, among, np.zeros(x.shape[0], dtype=np.int64), 1)
     nx = (start.shape[0] - 1) // ny
     qx, qy = np.empty(who.shape[0], dtype=np.int64), np.empty(who.shape[0], dtype=np.int64)
     for b in range(who.shape[0]):
@@ -505,40 +509,23 @@ def oncoming_turns(x, y, vx, vy, who, radius, horizon, head_on_cos, reach, side_
     n = x.shape[0]
     out = np.zeros(n)
     S = ONCOMING_SECTORS
-    c = reach
-    x0, y0, x1, y1 = np.inf, np.inf, -np.inf, -np.inf
-    moving = np.zeros(n, dtype=np.bool_)
-    for j in range(n):
-        if np.isfinite(x[j]) and np.isfinite(y[j]) and (vx[j] != 0.0 or vy[j] != 0.0):
-            moving[j] = True
-            x0, x1 = min(x0, x[j]), max(x1, x[j])
-            y0, y1 = min(y0, y[j]), max(y1, y[j])
-    if not x0 <= x1:
-        return out
-    nx, ny, c = _cells(x1 - x0, y1 - y0, c, n)
-    cells = nx * ny
-    ix = np.full(n, -1, dtype=np.int64)
-    iy = np.full(n, -1, dtype=np.int64)
-    sector = np.zeros(n, dtype=np.int64)
-    count = np.zeros(S * cells + 1, dtype=np.int64)
     turn = 2.0 * math.pi
+    moving = np.zeros(n, dtype=np.bool_)
+    sector = np.zeros(n, dtype=np.int64)
     for j in range(n):
-        if moving[j]:
-            ix[j], iy[j] = _cell(x[j] - x0, c, nx), _cell(y[j] - y0, c, ny)
+        if vx[j] != 0.0 or vy[j] != 0.0:
+            moving[j] = True
             sector[j] = min(int((math.atan2(vy[j], vx[j]) + math.pi) / turn * S), S - 1)
-            count[sector[j] * cells + ix[j] * ny + iy[j] + 1] += 1
-    start = np.cumsum(count)
-    fill = start[:-1].copy()
-    m = start[-1]
+    ix, iy, order, start, ny, _, _, _ = _grid_of(x, y, reach, moving, sector, S)
+    cells = (start.shape[0] - 1) // S
+    nx = cells // ny
     # the points in (sector, cell) order: the inner loop then reads memory in sequence
+    m = order.shape[0]
     xs, ys, vxs, vys, ss = np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(m)
-    for j in range(n):
-        if moving[j]:
-            key = sector[j] * cells + ix[j] * ny + iy[j]
-            s = fill[key]
-            fill[key] += 1
-            xs[s], ys[s], vxs[s], vys[s] = x[j], y[j], vx[j], vy[j]
-            ss[s] = math.hypot(vx[j], vy[j])
+    for s in range(m):
+        j = order[s]
+        xs[s], ys[s], vxs[s], vys[s] = x[j], y[j], vx[j], vy[j]
+        ss[s] = math.hypot(vx[j], vy[j])
     # The cone of directions a robot's oncoming traffic may have, about its opposite (a little
     # wider, for the rounding of the angles: the dot-product test below still decides).
     if head_on_cos <= -1.0:
