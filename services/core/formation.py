@@ -772,6 +772,13 @@ class FormationController:
         # Robots at rest (parked, commanded zero): two of them are not pushed apart by noise.
         resting = np.zeros(q.shape[0], dtype=bool)
         resting[:m] = parked & (v_nom[:m] == 0.0) & (omega_nom[:m] == 0.0)
+        if noisy:
+            # ...nor a robot within the noise band of its goal (on its low-passed error) that has
+            # not parked, and a resting neighbour: neither may close, neither is pushed off when
+            # noise reads them inside the radius. In ring40 at paper scale under faults one such
+            # robot, 5 cm from its goal between parked neighbours read inside the radius every
+            # other frame, was pushed to and fro at up to 0.3 m/s: 5 cm in the last 10 s.
+            resting[:m] |= ~parked & (np.abs(ef) * height_m < band_m)
         res = barrier_filter(q, heading_all, v_nom, omega_nom, movable, p.safety, lim, priority=prio,
                              inflate_m=self._unseen_travel(sel, dt, rows),
                              gamma=frame_gamma(p.safety, self._period_s), walls=walls, drift=drift,
