@@ -97,6 +97,7 @@ class CameraFeed:
         self.arrived: float | None = None  # monotonic arrival of its last frame
         self.points = np.full((n, 2), np.nan)
         self.heading: np.ndarray | None = None
+        self.untracked: np.ndarray | None = None  # its gate's sightings of robots with no track
         self.height_m = 1.0
         self.lost_logged = False
         self.period_s = 0.0  # its frame interval, smoothed
@@ -232,7 +233,7 @@ class ControllerService:
             t_read = time.perf_counter()  # from here to publishing: the compute time the next frames allow for
             latency = self.latency.frame(hdr.stamp_ns, hdr.frame_time_s, time.time_ns())
             res = self.ctl.tick(g.points, det.height_m, g.heading, dt, motion, g.motion, latency_s=latency,
-                                view=det.view)
+                                view=det.view, untracked=g.untracked)
             if self.ctl.fits_view != self._fits_view:
                 self._fits_view = self.ctl.fits_view
                 if self._fits_view:
@@ -276,6 +277,7 @@ class ControllerService:
                 self.rt.counters["coasted"] += int(g.coasted.sum())
             now = time.monotonic()
             feed.points, feed.heading, feed.height_m = g.points, g.heading, det.height_m
+            feed.untracked = g.untracked
             feed.arrive(now)
             young = [f.young(now, FEED_MAX_AGE_S) for f in self.feeds]
             n = len(self.ids)
@@ -295,7 +297,8 @@ class ControllerService:
             latency = (clock.frame(hdr.stamp_ns, hdr.frame_time_s, time.time_ns())
                        + clock.rate * min(self.latency.compute_s + self.latency.transit_s + stale_s, clock.max_wall_s))
             res = self.multi.tick(pts, [f.height_m for f in self.feeds], heads, dt, motions, latency_s=latency,
-                                  fresh=[k == c for k in range(len(self.feeds))])
+                                  fresh=[k == c for k in range(len(self.feeds))],
+                                  untracked=[f.untracked if ok else None for f, ok in zip(self.feeds, young)])
             self._feed_health(young, res)
             # Batches are numbered here: the cameras' frame numbers are theirs and overlap.
             self._batch_seq += 1

@@ -236,7 +236,7 @@ def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = Non
             g = gate.filter(points, cam.height, since_tick, heading)
             motion = frame_motion(prev_cam, cam) if known_motion and prev_cam is not None else None
             res = ctl.tick(g.points, cam.height, g.heading, since_tick, motion, g.motion, latency_s=latency,
-                           view=view)
+                           view=view, untracked=g.untracked)
             tick_s += time.perf_counter() - c0
             ticks += 1
             if lag_steps:
@@ -405,7 +405,7 @@ def simulate_cameras(sc: Scenario, world: World, avoidance: bool | None, seed: i
         cams = [f.pose(t) for f in flights]
         since += dt
         since_tick += dt
-        points, heads, motions = [], [], []
+        points, heads, motions, untracked = [], [], [], []
         lost = []
         rejected = 0
         for c, (f, cam) in enumerate(zip(flights, cams)):
@@ -414,6 +414,7 @@ def simulate_cameras(sc: Scenario, world: World, avoidance: bool | None, seed: i
                 points.append(np.full((n, 2), np.nan))
                 heads.append(None)
                 motions.append(None)
+                untracked.append(None)
                 continue
             lost.append(False)
             p, h = detect(pose, cam, f.rig.intrinsics, world.noise, rng)
@@ -423,6 +424,7 @@ def simulate_cameras(sc: Scenario, world: World, avoidance: bool | None, seed: i
             points.append(g.points)
             heads.append(g.heading)
             motions.append(g.motion)
+            untracked.append(g.untracked)
         dropped = all(lost)
         if dropped:
             since_drop += 1
@@ -431,7 +433,7 @@ def simulate_cameras(sc: Scenario, world: World, avoidance: bool | None, seed: i
         else:
             c0 = time.perf_counter()
             res = mctl.tick(points, [cam.height for cam in cams], heads, since_tick, motions, latency_s=latency,
-                            fresh=[not x for x in lost])
+                            fresh=[not x for x in lost], untracked=untracked)
             tick_s += time.perf_counter() - c0
             ticks += 1
             since_tick = 0.0

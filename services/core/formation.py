@@ -249,6 +249,7 @@ class FormationController:
         self._noise_var = 0.0  # per-axis position noise, image units^2
         self._z_prev = np.full(self.n, np.nan, dtype=complex)
         self._still = np.zeros(self.n, dtype=bool)  # commanded exactly zero last frame
+        self._untracked: np.ndarray | None = None  # this frame's sightings of robots with no track (complex)
         self._cmd = None  # last frame's (v, omega, heading, height, idx, period): _commanded_motion
         self._frame_motion = None
         self._cmd_heading, self._cmd_height = np.zeros(self.n), 1.0
@@ -383,7 +384,8 @@ class FormationController:
     def tick(self, points: np.ndarray, height_m: float, heading_img: np.ndarray | None = None,
              dt: float = 0.0, frame_motion: tuple[complex, complex] | None = None,
              image_motion: tuple[complex, complex] | None = None, latency_s: float = 0.0,
-             view: tuple[float, float, float, float] | None = None) -> TickResult:
+             view: tuple[float, float, float, float] | None = None,
+             untracked: np.ndarray | None = None) -> TickResult:
         """One frame. ``points`` (N, 2) calibrated image points (NaN: not detected);
         ``heading_img`` (N,) image-frame headings (NaN: not measured) or None; ``height_m`` the
         camera height above the robots' plane; ``dt`` seconds since the previous tick (used to
@@ -400,13 +402,21 @@ class FormationController:
         can move meanwhile under the commands already sent. ``view`` ``(x0, x1, y0, y1)``: the
         image's extent in calibrated coordinates; with ``goals_in_view`` the placement of eq. (7)
         is translated (:func:`.homography.shift_into_box`) so that no goal lies outside it or
-        nearer its border than ``view_margin`` (``fits_view`` says whether the shape fits at all)."""
+        nearer its border than ``view_margin`` (``fits_view`` says whether the shape fits at all).
+        ``untracked`` (M, 2): calibrated points where robots not yet usable were detected (the
+        gate's :attr:`~.gating.GateResult.untracked`): the safety filter keeps clear of them as of
+        robots standing there."""
         n = self.n
         self._clock += max(dt, 0.0)
         if dt > 0:
             self._period_s = max(dt, 0.8 * self._period_s + 0.2 * dt) if self._period_s else dt
         self._latency_s = latency_s if latency_s > 0 and math.isfinite(latency_s) else 0.0
         self._frame_motion = frame_motion
+        self._untracked = None
+        if untracked is not None and len(untracked):
+            u = np.asarray(untracked, dtype=np.float64).reshape(-1, 2)
+            u = u[np.isfinite(u).all(axis=1)]
+            self._untracked = np.ascontiguousarray(u).view(np.complex128).reshape(-1) if u.size else None
         if frame_motion is not None:
             A_f, t_f = frame_motion
             self._anchor = A_f * self._anchor + t_f
@@ -636,11 +646,13 @@ class FormationController:
             stray = np.flatnonzero(np.isfinite(z_all) & ~self.in_target)
             others = np.setdiff1d(np.flatnonzero(np.isfinite(self._seen_at) & (self._seen_age <= p.obstacle_s)),
                                   np.concatenate([idx, stray]))
-            at = np.concatenate([self._seen_at[others], z_all[stray]])
+            # ...and where robots with no track yet were sighted (none of them was ever commanded)
+            new = self._untracked if self._untracked is not None else np.zeros(0, dtype=complex)
+            at = np.concatenate([self._seen_at[others], z_all[stray], new])
             if at.size:
-                rows = np.concatenate([others, np.full(stray.size, -1)])
+                rows = np.concatenate([others, np.full(stray.size + new.size, -1)])
                 obstacles = at * height_m
-                stood = np.concatenate([self._parked[others], np.ones(stray.size, dtype=bool)])
+                stood = np.concatenate([self._parked[others], np.ones(stray.size + new.size, dtype=bool)])
             self._seen_at[idx] = z
             self._seen_age[idx] = 0.0
         else:

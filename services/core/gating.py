@@ -24,13 +24,15 @@ from __future__ import annotations
 
 import cmath
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from .homography import fit_similarity_c
 
 _NAN_C: complex = complex(float("nan"), float("nan"))  # a missing point: both parts NaN
+_NO_POINTS: np.ndarray = np.zeros((0, 2))
+_NO_POINTS.flags.writeable = False
 
 
 @dataclass(frozen=True)
@@ -61,6 +63,9 @@ class GateResult:
     coasted: np.ndarray  # (N,) bool: not usable this frame, carried from the last one
     pending: np.ndarray  # (N,) bool: new, waiting for a second agreeing detection
     motion: tuple[complex, complex] | None  # the fitted frame-to-frame motion p_now = A p_prev + t
+    # (M, 2) calibrated points: where robots the gate has no track for were detected, this frame
+    # and (carried by the motion) the last -- not usable yet, but maybe robots all the same
+    untracked: np.ndarray = field(default_factory=lambda: _NO_POINTS)
 
 
 class DetectionGate:
@@ -129,6 +134,13 @@ class DetectionGate:
         use |= reseed
         rejected = detected & tracked & ~use
         pending = detected & ~tracked & ~use
+        # A robot with no track yet is still somewhere: at one of its last two sightings, unless
+        # both were misdetections. They go to the safety filter as obstacles (a robot whose
+        # sightings alternated with outliers never got a track, and one driven at it did not
+        # slow: 0.996 safety radii at 10 Hz).
+        before = ~tracked & ~use & np.isfinite(cand)
+        seen = np.concatenate([z[pending], cand[before]])
+        untracked = np.column_stack([seen.real, seen.imag]) if seen.size else _NO_POINTS
         # Tracks: accept, coast, or start a candidate.
         self._last[use] = z[use]
         self._age[use] = 0.0
@@ -157,7 +169,7 @@ class DetectionGate:
         self._all_fresh = bool(use.all())
         if self._all_fresh:
             self._last_sum = complex(self._last.sum())
-        return GateResult(pts, h_out, rejected, coast, pending, motion)
+        return GateResult(pts, h_out, rejected, coast, pending, motion, untracked)
 
     def _steady(self, z: np.ndarray, h: np.ndarray | None, height_m: float, dt: float) -> GateResult | None:
         """Almost every frame: every robot tracked and seen last frame, all seen now, all moved

@@ -44,7 +44,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .formation import ControllerParams, FormationController, Hold, TickResult
-from .homography import fit_similarity_c
+from .homography import as_complex, fit_similarity_c
 
 Box = tuple[float, float, float, float]  # x0, x1, y0, y1 in calibrated coordinates
 
@@ -373,11 +373,12 @@ class MultiCameraController:
 
     def tick(self, points: list[np.ndarray], heights: list[float], headings: list[np.ndarray | None] | None = None,
              dt: float = 0.0, image_motion: list | None = None, latency_s: float = 0.0,
-             fresh: list[bool] | None = None) -> MultiTick:
+             fresh: list[bool] | None = None, untracked: list[np.ndarray | None] | None = None) -> MultiTick:
         """One frame from every camera: ``points[c]`` (N, 2) calibrated (NaN: not seen),
         ``heights[c]``, ``headings[c]`` (N,) image headings or None; ``image_motion[c]`` the
         frame motion camera ``c``'s gate estimated (or None); ``fresh[c]``: camera ``c``
-        delivered a frame now (default: all did)."""
+        delivered a frame now (default: all did); ``untracked[c]`` (M, 2): where camera ``c``
+        sighted robots its gate has no track for (obstacles to the safety filter)."""
         n = self.n
         z = [np.ascontiguousarray(p, dtype=np.float64).view(np.complex128).reshape(n) for p in points]
         for ref in self._idle:
@@ -399,8 +400,16 @@ class MultiCameraController:
             view = self.views[comp.ref] if (self.cameras == 1 and self.views is not None) else None
             motion = image_motion[comp.ref] if image_motion is not None else None
             hd = mosaic.heading[i] if headings is not None else None
+            seen = None
+            if untracked is not None:
+                # each camera's sightings in the reference camera's image, as its points are
+                parts = [comp.maps[c][0] * as_complex(untracked[c]) + comp.maps[c][1]
+                         for c in comp.cameras if untracked[c] is not None and len(untracked[c])]
+                if parts:
+                    u = np.concatenate(parts)
+                    seen = np.column_stack([u.real, u.imag])
             res = ctl.tick(np.column_stack([zc.real, zc.imag]), heights[comp.ref], hd, dt, None, motion,
-                           latency_s=latency_s, view=view)
+                           latency_s=latency_s, view=view, untracked=seen)
             results[comp.ref] = res
             mine = mosaic.owner == i
             v[mine], omega[mine], status[mine] = res.v[mine], res.omega[mine], res.status[mine]

@@ -521,3 +521,42 @@ def test_a_driving_robot_missed_for_a_frame_is_not_passed_as_if_it_stood():
     pts[1], heading[1] = np.nan, np.nan
     res = ctl.tick(pts, cam.height, heading, 1 / 30)
     assert res.v[0] > 0.0 and abs(res.omega[0]) < 1e-6, res.omega
+
+
+def _drive_at_a_robot_never_confirmed(pass_sightings: bool) -> tuple[float, float]:
+    """Robot 0 drives from (-3, 0) to a goal past robot 1, which stands at the origin and whose
+    every other detection is a misdetection somewhere else, so the gate never confirms it.
+    Returns the closest the two come and where robot 0 is along x after 8 s (m)."""
+    from skyherd.services.core.gating import DetectionGate
+    from skyherd.sim.kinematics import step_unicycle
+
+    world = np.array([[3.0, 0.0], [0.0, 0.0], [0.0, 4.0], [0.0, -4.0]])
+    cam = CameraPose(0.0, 0.0, 0.0, 20.0)
+    ctl = FormationController(project(world, cam), cam.height, ControllerParams())
+    gate = DetectionGate(4)
+    pose = np.array([[-3.0, 0.0, -np.pi / 2], [0.0, 0.0, 0.0], [0.0, 4.0, 0.0], [0.0, -4.0, 0.0]])  # 0 faces +x
+    dt, closest = 1 / 30, np.inf
+    for k in range(240):
+        z, h = see(pose, cam)
+        if k % 2:
+            z[1] = (0.2 + 0.001 * k, -0.15)  # a misdetection, never twice at one place
+        g = gate.filter(z, cam.height, dt, h)
+        assert np.isnan(g.points[1]).all()  # robot 1 is never usable
+        res = ctl.tick(g.points, cam.height, g.heading, dt, untracked=g.untracked if pass_sightings else None)
+        pose = step_unicycle(pose, res.v, res.omega, dt)
+        closest = min(closest, float(np.hypot(*(pose[0, :2] - pose[1, :2]))))
+    return closest, float(pose[0, 0])
+
+
+def test_a_robot_the_gate_never_confirmed_is_kept_clear_of():
+    """Issue 10 (found at 10 Hz under detector faults): a robot whose sightings alternated with
+    misdetections never got a track, the controller never saw it, and a neighbour drove at it at
+    full speed (0.996 safety radii). The gate's sightings of robots with no track now reach the
+    safety filter as robots standing there."""
+    safety = ControllerParams().safety.safety_m
+    closest, _ = _drive_at_a_robot_never_confirmed(pass_sightings=False)
+    assert closest < safety  # the fault, without them: 0.17 m of 0.8
+    closest, x = _drive_at_a_robot_never_confirmed(pass_sightings=True)
+    assert closest >= safety
+    assert x > 0.0  # not frozen behind it: on its way round
+

@@ -42,6 +42,7 @@ def test_clean_frames_pass_untouched_after_one_confirming_frame(rng):
         assert_allclose(res.points, truth)
         assert_allclose(res.heading, heading)
         assert res.motion is not None
+        assert res.untracked.shape == (0, 2)  # everyone tracked
 
 
 @pytest.mark.parametrize("n", [1, 2, 4, 20])
@@ -170,3 +171,25 @@ def test_disabled_gate_is_the_identity(rng):
     z = rng.normal(size=(5, 2))
     res = DetectionGate(5, GateParams(enabled=False)).filter(z, HEIGHT, DT)
     assert_allclose(res.points, z)
+
+
+def test_where_robots_with_no_track_were_sighted_is_reported(rng):
+    """A robot whose sightings alternate with misdetections never gets a track (no two agree),
+    but it is somewhere: the gate reports its sightings of this frame and the last, carried by
+    the image motion, so the safety filter keeps clear of them. Tracked robots are not in it."""
+    pose = fleet(6, rng)
+    frames = list(cameras(10))
+    gate = DetectionGate(6)
+    for i, cam in enumerate(frames):
+        truth, h = ideal(pose, cam)
+        z = truth.copy()
+        if i % 2:
+            z[0] = (0.3 + 0.01 * i, -0.2)  # a misdetection, never twice at one place
+        res = gate.filter(z, cam.height, DT, h)
+        if i == 0:
+            assert_allclose(np.sort(res.untracked, axis=0), np.sort(truth, axis=0))  # all new
+            continue
+        assert np.isnan(res.points[0]).all()
+        assert np.hypot(*(res.untracked - truth[0]).T).min() < 1e-6  # its true place, every frame
+        assert len(res.untracked) == 2  # this frame's sighting and the last's
+        assert np.hypot(*(res.untracked[:, None] - truth[None, 1:]).transpose(2, 0, 1)).min() > 1e-3

@@ -159,3 +159,25 @@ def test_a_drone_keeps_its_own_robots_and_only_the_deepest_shared_ones():
     # Of the shared robots (2..7) the four deepest in its image tie the views: 2..5. The ones at its
     # edge (6, 7) would drag it towards the other camera.
     assert np.flatnonzero(kept).tolist() == [0, 1, 2, 3, 4, 5]
+
+
+def test_sightings_of_untracked_robots_reach_the_filter_in_the_reference_frame():
+    """A robot no gate has a track for yet, sighted by camera 2 beside robot 13: the virtual
+    camera's filter keeps clear of it where camera 2 saw it, mapped into the reference image."""
+    target = project(TARGET_GROUND, TARGET_CAM)
+    ground = ROW.copy()
+    ground[14] = [60.0, 0.0]  # out of every view: no track anywhere
+    z = [seen(ground, c) for c in CAMS]
+    pts = [np.column_stack([zc.real, zc.imag]) for zc in z]
+    sighting = project((ROW[13] + [0.9, 0.3])[None, :], CAMS[2])  # where camera 2 saw an untracked robot
+    untracked = [None, None, sighting]
+    out = MultiCameraController(target, 60.0, params(), 3, [BOX] * 3).tick(
+        pts, [c.height for c in CAMS], None, 1 / 30, untracked=untracked)
+    plain = MultiCameraController(target, 60.0, params(), 3, [BOX] * 3).tick(pts, [c.height for c in CAMS], None, 1 / 30)
+    assert not np.allclose(out.v, plain.v)  # the sighting is in some robot's way
+    A, t = out.mosaic.components[0].maps[2]
+    s = A * (sighting[0, 0] + 1j * sighting[0, 1]) + t
+    fused = out.mosaic.points[0]
+    ref = FormationController(target, 60.0, params()).tick(np.column_stack([fused.real, fused.imag]), CAMS[1].height,
+                                                          None, 1 / 30, untracked=np.array([[s.real, s.imag]]))
+    assert np.allclose(out.v, ref.v) and np.allclose(out.omega, ref.omega)
