@@ -97,7 +97,8 @@ class CameraFeed:
         self.arrived: float | None = None  # monotonic arrival of its last frame
         self.points = np.full((n, 2), np.nan)
         self.heading: np.ndarray | None = None
-        self.untracked: np.ndarray | None = None  # its gate's sightings of robots with no track
+        self.untracked: np.ndarray | None = None  # its gate's sightings of robots with no track...
+        self.untracked_ids: np.ndarray | None = None  # ...and whose each is
         self.height_m = 1.0
         self.lost_logged = False
         self.period_s = 0.0  # its frame interval, smoothed
@@ -277,7 +278,7 @@ class ControllerService:
                 self.rt.counters["coasted"] += int(g.coasted.sum())
             now = time.monotonic()
             feed.points, feed.heading, feed.height_m = g.points, g.heading, det.height_m
-            feed.untracked = g.untracked
+            feed.untracked, feed.untracked_ids = g.untracked, g.untracked_ids
             feed.arrive(now)
             young = [f.young(now, FEED_MAX_AGE_S) for f in self.feeds]
             n = len(self.ids)
@@ -298,7 +299,8 @@ class ControllerService:
                        + clock.rate * min(self.latency.compute_s + self.latency.transit_s + stale_s, clock.max_wall_s))
             res = self.multi.tick(pts, [f.height_m for f in self.feeds], heads, dt, motions, latency_s=latency,
                                   fresh=[k == c for k in range(len(self.feeds))],
-                                  untracked=[f.untracked if ok else None for f, ok in zip(self.feeds, young)])
+                                  untracked=[f.untracked if ok else None for f, ok in zip(self.feeds, young)],
+                                  untracked_ids=[f.untracked_ids if ok else None for f, ok in zip(self.feeds, young)])
             self._feed_health(young, res)
             # Batches are numbered here: the cameras' frame numbers are theirs and overlap.
             self._batch_seq += 1

@@ -405,7 +405,7 @@ def simulate_cameras(sc: Scenario, world: World, avoidance: bool | None, seed: i
         cams = [f.pose(t) for f in flights]
         since += dt
         since_tick += dt
-        points, heads, motions, untracked = [], [], [], []
+        points, heads, motions, untracked, untracked_ids = [], [], [], [], []
         lost = []
         rejected = 0
         for c, (f, cam) in enumerate(zip(flights, cams)):
@@ -415,6 +415,7 @@ def simulate_cameras(sc: Scenario, world: World, avoidance: bool | None, seed: i
                 heads.append(None)
                 motions.append(None)
                 untracked.append(None)
+                untracked_ids.append(None)
                 continue
             lost.append(False)
             p, h = detect(pose, cam, f.rig.intrinsics, world.noise, rng)
@@ -425,6 +426,7 @@ def simulate_cameras(sc: Scenario, world: World, avoidance: bool | None, seed: i
             heads.append(g.heading)
             motions.append(g.motion)
             untracked.append(g.untracked)
+            untracked_ids.append(g.untracked_ids)
         dropped = all(lost)
         if dropped:
             since_drop += 1
@@ -433,7 +435,7 @@ def simulate_cameras(sc: Scenario, world: World, avoidance: bool | None, seed: i
         else:
             c0 = time.perf_counter()
             res = mctl.tick(points, [cam.height for cam in cams], heads, since_tick, motions, latency_s=latency,
-                            fresh=[not x for x in lost], untracked=untracked)
+                            fresh=[not x for x in lost], untracked=untracked, untracked_ids=untracked_ids)
             tick_s += time.perf_counter() - c0
             ticks += 1
             since_tick = 0.0

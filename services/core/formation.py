@@ -646,8 +646,15 @@ class FormationController:
             stray = np.flatnonzero(np.isfinite(z_all) & ~self.in_target)
             others = np.setdiff1d(np.flatnonzero(np.isfinite(self._seen_at) & (self._seen_age <= p.obstacle_s)),
                                   np.concatenate([idx, stray]))
-            # ...and where robots with no track yet were sighted (none of them was ever commanded)
+            # ...and where robots with no track yet were sighted (none of them was ever commanded),
+            # but not on top of a robot in use: two robots cannot stand within half a safety
+            # radius of each other, and a misdetection there pushed that robot off at v_max
             new = self._untracked if self._untracked is not None else np.zeros(0, dtype=complex)
+            if new.size:
+                both = np.concatenate([z, new]) * height_m
+                b_i, _ = neighbours_of(both, np.arange(m, m + new.size), 0.5 * p.safety.safety_m,
+                                       np.arange(both.size) < m)
+                new = np.delete(new, np.unique(b_i))
             at = np.concatenate([self._seen_at[others], z_all[stray], new])
             if at.size:
                 rows = np.concatenate([others, np.full(stray.size + new.size, -1)])

@@ -33,6 +33,8 @@ from .homography import fit_similarity_c
 _NAN_C: complex = complex(float("nan"), float("nan"))  # a missing point: both parts NaN
 _NO_POINTS: np.ndarray = np.zeros((0, 2))
 _NO_POINTS.flags.writeable = False
+_NO_IDS: np.ndarray = np.zeros(0, dtype=np.int64)
+_NO_IDS.flags.writeable = False
 
 
 @dataclass(frozen=True)
@@ -66,6 +68,7 @@ class GateResult:
     # (M, 2) calibrated points: where robots the gate has no track for were detected, this frame
     # and (carried by the motion) the last -- not usable yet, but maybe robots all the same
     untracked: np.ndarray = field(default_factory=lambda: _NO_POINTS)
+    untracked_ids: np.ndarray = field(default_factory=lambda: _NO_IDS)  # (M,) the robot each sighting is of
 
 
 class DetectionGate:
@@ -141,6 +144,7 @@ class DetectionGate:
         before = ~tracked & ~use & np.isfinite(cand)
         seen = np.concatenate([z[pending], cand[before]])
         untracked = np.column_stack([seen.real, seen.imag]) if seen.size else _NO_POINTS
+        untracked_ids = np.concatenate([np.flatnonzero(pending), np.flatnonzero(before)]) if seen.size else _NO_IDS
         # Tracks: accept, coast, or start a candidate.
         self._last[use] = z[use]
         self._age[use] = 0.0
@@ -169,7 +173,7 @@ class DetectionGate:
         self._all_fresh = bool(use.all())
         if self._all_fresh:
             self._last_sum = complex(self._last.sum())
-        return GateResult(pts, h_out, rejected, coast, pending, motion, untracked)
+        return GateResult(pts, h_out, rejected, coast, pending, motion, untracked, untracked_ids)
 
     def _steady(self, z: np.ndarray, h: np.ndarray | None, height_m: float, dt: float) -> GateResult | None:
         """Almost every frame: every robot tracked and seen last frame, all seen now, all moved

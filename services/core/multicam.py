@@ -373,12 +373,15 @@ class MultiCameraController:
 
     def tick(self, points: list[np.ndarray], heights: list[float], headings: list[np.ndarray | None] | None = None,
              dt: float = 0.0, image_motion: list | None = None, latency_s: float = 0.0,
-             fresh: list[bool] | None = None, untracked: list[np.ndarray | None] | None = None) -> MultiTick:
+             fresh: list[bool] | None = None, untracked: list[np.ndarray | None] | None = None,
+             untracked_ids: list[np.ndarray | None] | None = None) -> MultiTick:
         """One frame from every camera: ``points[c]`` (N, 2) calibrated (NaN: not seen),
         ``heights[c]``, ``headings[c]`` (N,) image headings or None; ``image_motion[c]`` the
         frame motion camera ``c``'s gate estimated (or None); ``fresh[c]``: camera ``c``
         delivered a frame now (default: all did); ``untracked[c]`` (M, 2): where camera ``c``
-        sighted robots its gate has no track for (obstacles to the safety filter)."""
+        sighted robots its gate has no track for (obstacles to the safety filter), and
+        ``untracked_ids[c]`` (M,) which robot each sighting is of: one that another camera of
+        the component sees is no obstacle (it would be a robot standing in its own way)."""
         n = self.n
         z = [np.ascontiguousarray(p, dtype=np.float64).view(np.complex128).reshape(n) for p in points]
         for ref in self._idle:
@@ -403,8 +406,15 @@ class MultiCameraController:
             seen = None
             if untracked is not None:
                 # each camera's sightings in the reference camera's image, as its points are
-                parts = [comp.maps[c][0] * as_complex(untracked[c]) + comp.maps[c][1]
-                         for c in comp.cameras if untracked[c] is not None and len(untracked[c])]
+                parts = []
+                for c in comp.cameras:
+                    if untracked[c] is None or not len(untracked[c]):
+                        continue
+                    u = as_complex(untracked[c])
+                    if untracked_ids is not None and untracked_ids[c] is not None:
+                        u = u[~np.isfinite(zc[untracked_ids[c]])]  # not a robot in view elsewhere
+                    if u.size:
+                        parts.append(comp.maps[c][0] * u + comp.maps[c][1])
                 if parts:
                     u = np.concatenate(parts)
                     seen = np.column_stack([u.real, u.imag])

@@ -487,12 +487,14 @@ def barrier_filter(p: np.ndarray, heading: np.ndarray, v_nom: np.ndarray, omega_
     still in the image, so a robot near one must outrun it: ``n . (q' + drift) >= -gamma h``.
     ``neighbours``: a :class:`.barrier_kernel.NeighbourCache` the caller keeps from tick to
     tick (the compiled path then lists candidates once for many ticks; the same lists).
-    ``resting`` (N,) bool: robots standing at their goals, commanded zero; a pair of them inside
-    the radius is not pushed apart (``b = max(b, 0)``: neither may close, neither must part).
-    Measured, parked neighbours whose goals stand about ``D`` apart (the radius is fitted to a
-    tight target) read inside it on every other frame of noise, and the filter shoved them:
-    0.5-0.8 m driven in the last 10 s by robots at their goals. Standing still, they do not
-    approach each other; a robot that moves keeps its whole constraint. ``unit`` (N,) complex:
+    ``resting`` (N,) bool: robots at their goals as far as noise can tell (the controller
+    flags those parked and commanded zero, and those within the noise band of their goals); a
+    pair of them inside the radius is not pushed apart (``b = max(b, 0)``: neither may close,
+    neither must part). Measured, parked neighbours whose goals stand about ``D`` apart (the
+    radius is fitted to a tight target) read inside it on every other frame of noise, and the
+    filter shoved them: 0.5-0.8 m driven in the last 10 s by robots at their goals. Neither
+    closing, they do not approach each other; a pair with one robot not resting keeps its
+    whole constraint. ``unit`` (N,) complex:
     ``exp(i heading)`` where the caller has it already (any value where the heading is unknown).
     Returns commands inside ``limits``.
 

@@ -560,3 +560,21 @@ def test_a_robot_the_gate_never_confirmed_is_kept_clear_of():
     assert closest >= safety
     assert x > 0.0  # not frozen behind it: on its way round
 
+
+
+def test_a_sighting_on_top_of_a_robot_in_use_is_no_obstacle():
+    """A misdetection of a robot with no track that lands on one of ours in use: two robots
+    cannot stand within half a safety radius of each other, and as an obstacle it pushed that
+    robot off at v_max (found by the review of the untracked sightings)."""
+    world = np.array([[3.0, 0.0], [0.0, 0.0], [0.0, 4.0], [0.0, -4.0], [-3.0, 0.0]])
+    cam = CameraPose(0.0, 0.0, 0.0, 20.0)
+    target = project(world, cam)
+    pts = target + 1e-4
+    pts[4] = np.nan  # robot 4 has no track; 0-3 are near their goals
+    out = []
+    for sighting in (None, pts[[1]] + 1e-4, np.array([[0.0, 0.04]])):  # none, on robot 1, 0.8 m from it
+        ctl = FormationController(target, cam.height, ControllerParams())
+        out.append(ctl.tick(pts, cam.height, np.zeros(5), 1 / 30, untracked=sighting))
+    assert_allclose(out[1].v, out[0].v)
+    assert_allclose(out[1].omega, out[0].omega)
+    assert not np.allclose(out[2].v, out[0].v)  # a sighting beside it still counts

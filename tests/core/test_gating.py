@@ -187,9 +187,11 @@ def test_where_robots_with_no_track_were_sighted_is_reported(rng):
             z[0] = (0.3 + 0.01 * i, -0.2)  # a misdetection, never twice at one place
         res = gate.filter(z, cam.height, DT, h)
         if i == 0:
-            assert_allclose(np.sort(res.untracked, axis=0), np.sort(truth, axis=0))  # all new
+            assert_allclose(res.untracked, truth)  # all new, in id order
+            assert res.untracked_ids.tolist() == list(range(6))
             continue
         assert np.isnan(res.points[0]).all()
         assert np.hypot(*(res.untracked - truth[0]).T).min() < 1e-6  # its true place, every frame
         assert len(res.untracked) == 2  # this frame's sighting and the last's
+        assert res.untracked_ids.tolist() == [0, 0]
         assert np.hypot(*(res.untracked[:, None] - truth[None, 1:]).transpose(2, 0, 1)).min() > 1e-3

@@ -169,15 +169,43 @@ def test_sightings_of_untracked_robots_reach_the_filter_in_the_reference_frame()
     ground[14] = [60.0, 0.0]  # out of every view: no track anywhere
     z = [seen(ground, c) for c in CAMS]
     pts = [np.column_stack([zc.real, zc.imag]) for zc in z]
+    heads = [np.where(np.isfinite(zc), heading_to_image(np.zeros(15), c), np.nan) for zc, c in zip(z, CAMS)]
     sighting = project((ROW[13] + [0.9, 0.3])[None, :], CAMS[2])  # where camera 2 saw an untracked robot
     untracked = [None, None, sighting]
     out = MultiCameraController(target, 60.0, params(), 3, [BOX] * 3).tick(
-        pts, [c.height for c in CAMS], None, 1 / 30, untracked=untracked)
-    plain = MultiCameraController(target, 60.0, params(), 3, [BOX] * 3).tick(pts, [c.height for c in CAMS], None, 1 / 30)
+        pts, [c.height for c in CAMS], heads, 1 / 30, untracked=untracked)
+    plain = MultiCameraController(target, 60.0, params(), 3, [BOX] * 3).tick(pts, [c.height for c in CAMS], heads, 1 / 30)
     assert not np.allclose(out.v, plain.v)  # the sighting is in some robot's way
     A, t = out.mosaic.components[0].maps[2]
     s = A * (sighting[0, 0] + 1j * sighting[0, 1]) + t
     fused = out.mosaic.points[0]
     ref = FormationController(target, 60.0, params()).tick(np.column_stack([fused.real, fused.imag]), CAMS[1].height,
-                                                          None, 1 / 30, untracked=np.array([[s.real, s.imag]]))
+                                                          out.mosaic.heading[0], 1 / 30,
+                                                          untracked=np.array([[s.real, s.imag]]))
     assert np.allclose(out.v, ref.v) and np.allclose(out.omega, ref.omega)
+
+
+
+def test_a_robot_in_view_of_one_camera_is_no_obstacle_to_itself_untracked_in_another():
+    """Found by the review of the untracked sightings: camera 2 reporting robot 8 untracked
+    (seen there every other frame) while camera 1 tracks it made robot 8 an obstacle to itself,
+    pushed off at v_max frame after frame. A sighting of a robot the component sees is dropped;
+    one of a robot seen nowhere is kept."""
+    target = project(TARGET_GROUND, TARGET_CAM)
+    ground = ROW.copy()
+    ground[14] = [60.0, 0.0]  # out of every view
+    z = [seen(ground, c) for c in CAMS]
+    z[2][8] = np.nan  # not usable through camera 2 this frame
+    pts = [np.column_stack([zc.real, zc.imag]) for zc in z]
+    heads = [np.where(np.isfinite(zc), heading_to_image(np.zeros(15), c), np.nan) for zc, c in zip(z, CAMS)]
+    near_8 = project(ground[8:9] + [0.45, 0.3], CAMS[2])  # camera 2's view of it, its calibration a little off
+
+    def tick(ids):
+        mctl = MultiCameraController(target, 60.0, params(), 3, [BOX] * 3)
+        untracked = None if ids is None else [None, None, near_8]
+        return mctl.tick(pts, [c.height for c in CAMS], heads, 1 / 30, untracked=untracked,
+                         untracked_ids=None if ids is None else [None, None, np.array(ids)])
+
+    plain, itself, other = tick(None), tick([8]), tick([14])
+    assert np.allclose(itself.v, plain.v) and np.allclose(itself.omega, plain.omega)
+    assert not np.allclose(other.v, plain.v)  # robot 14 could be standing there: kept
