@@ -23,6 +23,41 @@ def process_age_s() -> float:
         return 0.0
 
 
+def _seconds(text: str) -> float:
+    """An argparse type: a finite number of seconds > 0 (``inf`` crashed a run, ``nan`` slipped by)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not (value > 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a finite number of seconds > 0, got {text!r}")
+    return value
+
+
+def _positive(text: str) -> float:
+    """An argparse type: a finite number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (value > 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return value
+
+
+def _count(least: int):
+    """An argparse type: an integer >= ``least`` (a seed of -1 was a numpy traceback)."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < least:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {least}, got {value}")
+        return value
+    return parse
+
+
 def _cmd_simulate(args: argparse.Namespace) -> int:
     # wall_s and speedup count the whole command, from the process's start (as `time` would)
     started = time.perf_counter() - process_age_s()
@@ -136,7 +171,7 @@ def with_faults(sc, args: argparse.Namespace):
     """The scenario with the fault flags applied (validated like the file would be)."""
     import msgspec
 
-    from skyherd.sim.scenario import ScenarioError, revalidate
+    from skyherd.sim.scenario import revalidate
 
     changes = {k: getattr(args, k) for k, _ in FAULTS if getattr(args, k, None) is not None}
     if not changes and not getattr(args, "keep_outliers", False):
@@ -144,10 +179,8 @@ def with_faults(sc, args: argparse.Namespace):
     noise = msgspec.structs.replace(sc.noise, **changes)
     ctl = msgspec.structs.replace(sc.controller, reject_outliers=not args.keep_outliers)
     sc = msgspec.structs.replace(sc, noise=noise, controller=ctl)
-    try:  # re-validate: a probability of 1.5 gets the same message a file would
-        return revalidate(sc, "command line")
-    except ScenarioError as exc:
-        raise SystemExit(f"skyherd: {exc}") from None
+    # re-validate: a probability of 1.5 gets the message (and exit status 2) a file would
+    return revalidate(sc, "command line")
 
 
 def _format_summary(s: dict) -> str:
@@ -762,8 +795,8 @@ def _add_simulate(sub) -> None:
     p.add_argument("scenario", help="a built-in scenario name (see `skyherd scenarios`), suite:LABEL, scale:N, "
                                     "or a .toml path")
     p.add_argument("--no-avoidance", action="store_true", help="switch the collision-avoidance term off")
-    p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
-    p.add_argument("--duration", type=float, default=None, metavar="S", help="simulate S seconds instead of the scenario's")
+    p.add_argument("--seed", type=_count(0), default=None, help="override the scenario's seed")
+    p.add_argument("--duration", type=_seconds, default=None, metavar="S", help="simulate S seconds instead of the scenario's")
     p.add_argument("--method", choices=["cbf", "gyroscopic"], default=None,
                    help="the avoidance method instead of the scenario's")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
@@ -803,7 +836,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     g.add_argument("--scales", help="lab,paper (default: both)")
     g.add_argument("--cameras", help="static,circle,spiral (default: all)")
     g.add_argument("--faults", choices=["both", "on", "off"], default="both", help="detector faults (default: both)")
-    g.add_argument("--seeds", type=int, default=1, help="seeds 0..N-1 per case (default 1)")
+    g.add_argument("--seeds", type=_count(1), default=1, help="seeds 0..N-1 per case (default 1)")
     g.add_argument("--methods", help="cbf,gyroscopic (formation default: both; scale default: cbf)")
     g.add_argument("--assignment", action="store_true", help="also run cbf with [target] assignment = optimal")
     p.set_defaults(func=_cmd_bench)
@@ -911,7 +944,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     stack_args(p)
     p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"router port on 127.0.0.1 (default {DEFAULT_PORT})")
     p.add_argument("--fleet", default="default", help="fleet name (key prefix)")
-    p.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
+    p.add_argument("--speed", type=_positive, default=1.0, help="simulated seconds per wall second")
     p.add_argument("--foreground", action="store_true", help="keep supervisord in the foreground (Ctrl-C stops all)")
     drone_args(p)
     vision_args(p)
@@ -934,8 +967,8 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", help="run the multi-process stack for a while and report")
     p.add_argument("scenario", help="built-in name or .toml path")
-    p.add_argument("--duration", type=float, default=30.0, metavar="S", help="wall seconds (default 30)")
-    p.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second (default 1)")
+    p.add_argument("--duration", type=_seconds, default=30.0, metavar="S", help="wall seconds (default 30)")
+    p.add_argument("--speed", type=_positive, default=1.0, help="simulated seconds per wall second (default 1)")
     p.add_argument("--fleet", default="run", help="fleet name (key prefix)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     drone_args(p)
@@ -964,7 +997,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--scenario", default=None, help="what the formation error is measured against "
                    "(default: the run dir's scenario, else fig5)")
     p.add_argument("--target", default=None, metavar="FILE.json", help="...or this target file")
-    p.add_argument("--duration", type=float, default=10.0, metavar="S", help="seconds to watch (default 10)")
+    p.add_argument("--duration", type=_seconds, default=10.0, metavar="S", help="seconds to watch (default 10)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     link_args(p, "watch")
     p.set_defaults(func=_cmd_watch)

@@ -193,7 +193,7 @@ class Scenario(_Spec, kw_only=True):
     name: str
     description: str = ""
     duration_s: Pos = 40.0
-    seed: int = 0
+    seed: Annotated[int, msgspec.Meta(ge=0)] = 0
     camera: CameraSpec = msgspec.field(default_factory=CameraSpec)
     trajectory: TrajectorySpec = msgspec.field(default_factory=TrajectorySpec)
     # Several cameras: a [[cameras]] array instead of [camera] + [trajectory]; [camera] +
@@ -265,6 +265,7 @@ def parse(data: bytes, source: str) -> Scenario:
         raise ScenarioError(f"{source}: {_explain(str(exc))}") from None
     except msgspec.DecodeError as exc:
         raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
+    _check_finite(sc, source)
     sc = derive_defaults(sc)
     _check(sc, source)
     return sc
@@ -387,6 +388,7 @@ def from_dict(data: dict, source: str) -> Scenario:
         sc = msgspec.convert(data, type=Scenario)
     except msgspec.ValidationError as exc:
         raise ScenarioError(f"{source}: {_explain(str(exc))}") from None
+    _check_finite(sc, source)
     sc = derive_defaults(sc)
     _check(sc, source)
     return sc
@@ -394,6 +396,7 @@ def from_dict(data: dict, source: str) -> Scenario:
 
 def revalidate(sc: Scenario, source: str) -> Scenario:
     """Validate a scenario changed in code (command-line overrides) exactly as a file would be."""
+    _check_finite(sc, source)  # before JSON, which would turn a NaN into null
     try:
         sc = msgspec.json.decode(msgspec.json.encode(sc), type=Scenario)
     except msgspec.ValidationError as exc:
@@ -401,6 +404,21 @@ def revalidate(sc: Scenario, source: str) -> Scenario:
     sc = derive_defaults(sc)
     _check(sc, source)
     return sc
+
+
+def _check_finite(value, source: str, path: str = "") -> None:
+    """Every number a scenario gives is finite: TOML spells ``nan`` and ``inf``, and a NaN
+    start heading ran with NaN distances in its report (no breach could show), an infinite
+    duration crashed the run, infinite pixel noise ran for ever without converging."""
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            raise ScenarioError(f"{source}: key `{path}`: expected a finite number, got {value}")
+    elif isinstance(value, msgspec.Struct):
+        for f in value.__struct_fields__:
+            _check_finite(getattr(value, f), source, f"{path}.{f}" if path else f)
+    elif isinstance(value, (list, tuple)):
+        for i, v in enumerate(value):
+            _check_finite(v, source, f"{path}[{i}]")
 
 
 def _explain(msg: str) -> str:

@@ -75,6 +75,17 @@ def test_bad_scenario_gets_a_clear_error_and_exit_2(tmp_path):
     assert "Traceback" not in proc.stderr
 
 
+@pytest.mark.parametrize("flags, words", [
+    (["--seed", "-1"], "argument --seed: expected an integer >= 0"),  # a numpy traceback
+    (["--duration", "inf"], "argument --duration: expected a finite number of seconds > 0"),  # a traceback
+    (["--duration", "nan"], "argument --duration: expected a finite number of seconds > 0"),
+    (["--pixel-std", "nan"], "key `noise.pixel_std`: expected a finite number, got nan"),  # "got `null`"
+])
+def test_bad_numbers_on_the_command_line_get_one_clear_line(flags, words):
+    proc = run("simulate", "fig5", "--json", *flags, check=False)
+    assert proc.returncode == 2 and words in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+
+
 def test_bench_controller_json_rows():
     rows = json.loads(run("bench", "controller", "--json").stdout)
     assert [r["robots"] for r in rows] == [4, 20, 100, 1000]

@@ -54,6 +54,24 @@ def test_errors_name_file_key_and_expectation(edit, key, words):
     assert msg.startswith("my.toml:") and key in msg and words in msg, msg
 
 
+@pytest.mark.parametrize("old, new, key", [
+    ("[2.0, 0.0, 90.0]", "[2.0, 0.0, nan]", "robots.poses[1][2]"),  # ran, with NaN distances reported
+    ("[0.0, 1.0], [3.0", "[nan, 1.0], [3.0", "target.world_points[0][0]"),
+    ('name = "t"', 'name = "t"\nduration_s = inf', "duration_s"),  # a traceback
+    ('name = "t"', 'name = "t"\n[noise]\npixel_std = inf', "noise.pixel_std"),  # ran, never converged
+    ('name = "t"', 'name = "t"\n[trajectory]\nkind = "static"\nyaw_rate_dps = -inf', "trajectory.yaw_rate_dps"),
+])
+def test_numbers_that_are_not_finite_are_refused_by_key(old, new, key):
+    with pytest.raises(ScenarioError) as err:
+        parse(GOOD.replace(old, new, 1).encode(), "my.toml")
+    assert str(err.value).startswith(f"my.toml: key `{key}`: expected a finite number"), err.value
+
+
+def test_a_negative_seed_is_refused():
+    with pytest.raises(ScenarioError, match=r"key `seed`: expected `int` >= 0"):
+        parse(GOOD.replace('name = "t"', 'name = "t"\nseed = -1').encode(), "my.toml")
+
+
 def test_unknown_key_lists_the_allowed_ones():
     with pytest.raises(ScenarioError, match=r"expected one of: .*height_m"):
         parse((GOOD + "[camera]\nheigth_m = 3.0\n").encode(), "my.toml")
