@@ -58,6 +58,9 @@ def controller_params(sc: Scenario, avoidance: bool | None = None, method: str |
                                                     anticipate_s=a.anticipate_s, pass_standing=a.pass_standing,
                                                     pass_horizon_s=a.pass_horizon_s),
                             limits=limits, noise_band=c.noise_band,
+                            # the paper's 5 cm and 0.1 m/s at 0.8 m and 1 m/s: a lab robot 0.225 m
+                            # from its neighbours never had the room to probe 5 cm
+                            motion_min_step_m=a.safety_radius_m / 16.0, probe_speed=0.1 * c.v_max_mps,
                             assignment=sc.target.assignment, goals_in_view=c.goals_in_view, view_margin=c.view_margin)
 
 

@@ -178,6 +178,11 @@ REVERSE_HYSTERESIS: float = math.radians(15.0)
 FIT_TURNS: int = 720
 # Parked robots it takes to fit the image's own motion on them rather than on everyone.
 MOTION_MIN_STILL: int = 3
+MOTION_MIN_FIT: int = 5  # robots seen in two frames for the image's motion and the sighting noise
+NOISE_TRACK_S: float = 1.0  # the sighting noise is averaged over about this long
+HEADING_STEP_SIGMAS: float = 10.0  # a heading from motion needs a step of this many sighting sigmas (~8 deg)...
+NOISE_KNOWN_FITS: int = 10  # frame pairs before the sighting noise is trusted
+ROUGH_STEP_SIGMAS: float = 4.0  # ...a first, rough one this many (~20 deg): the robot drives at probe speed till then
 # A spread target contracts with its outermost goal at this share of v_max: the robots follow
 # their goals near full speed, and the rest leaves room to steer (at 0.5 crowd50_grid spent
 # 6 s of its 33 contracting; 3.4 s at 0.9).
@@ -238,6 +243,12 @@ class FormationController:
         self._turn: tuple | None = None
         self._parked = np.zeros(self.n, dtype=bool)  # stopped at the goal last tick
         self._anchor = np.full(self.n, np.nan, dtype=complex)
+        # The motion commanded since each anchor, turned to the robot's present heading: the
+        # displacement since the anchor is exp(i heading) times this (image units).
+        self._arc = np.zeros(self.n, dtype=complex)
+        self._rough = np.zeros(self.n, dtype=bool)  # heading from a short (rough) step: drive at probe speed
+        self._arc_dt = 0.0  # this frame's dt, for _motion_update...
+        self._arc_scale = 1.0  # ...and the image's zoom since the last frame
         self._scaled_for: float | None = None
         self._target_scaled = self._target_c
         self._target_mean: complex | None = None
@@ -248,6 +259,11 @@ class FormationController:
         self._err_filt = np.full(self.n, np.nan, dtype=complex)
         self._noise_var = 0.0  # per-axis position noise, image units^2
         self._z_prev = np.full(self.n, np.nan, dtype=complex)
+        self._z_last = np.full(self.n, np.nan, dtype=complex)  # every robot's point last frame (NaN: not seen)
+        self._carry_rate: tuple[complex, complex] | None = None  # the image's motion per second, low-passed...
+        self._carry_at = 0.0  # ...as of this frame clock
+        self._sighting_fits = 0
+        self._sighting_var = 0.0  # per-axis variance of one sighting, from frame-to-frame residuals (image units^2)
         self._still = np.zeros(self.n, dtype=bool)  # commanded exactly zero last frame
         self._untracked: np.ndarray | None = None  # this frame's sightings of robots with no track (complex)
         self._cmd = None  # last frame's (v, omega, heading, height, idx, period): _commanded_motion
@@ -417,16 +433,26 @@ class FormationController:
             u = np.asarray(untracked, dtype=np.float64).reshape(-1, 2)
             u = u[np.isfinite(u).all(axis=1)]
             self._untracked = np.ascontiguousarray(u).view(np.complex128).reshape(-1) if u.size else None
-        if frame_motion is not None:
-            A_f, t_f = frame_motion
-            self._anchor = A_f * self._anchor + t_f
-            self._heading = self._heading + np.angle(A_f)  # image headings turn with the image
         p = np.ascontiguousarray(points, dtype=np.float64)
         if p.shape != (n, 2):
             raise ValueError(f"points must have shape ({n}, 2), got {p.shape}")
         if not height_m > 0:
             raise ValueError(f"height_m must be > 0, got {height_m}")
         z_all = p.view(np.complex128).reshape(n)
+        # Headings from motion need the image's own motion taken out: the drone's when it
+        # reports it, else what the robots' sightings show less what they were commanded. A
+        # camera turning the image at 0.5 rad/s read as robots' motion gave headings that
+        # drove two robots into each other. (Marker headings need neither: not computed.)
+        from_motion = self.params.heading == "motion" or heading_img is None
+        seen_motion = self._seen_motion(z_all, dt) if from_motion else None
+        self._z_last = z_all.copy()
+        carry = frame_motion if frame_motion is not None else seen_motion
+        self._arc_dt, self._arc_scale = max(dt, 0.0), 1.0
+        if carry is not None:
+            A_f, t_f = carry
+            self._arc_scale = abs(A_f)
+            self._anchor = A_f * self._anchor + t_f
+            self._heading = self._heading + np.angle(A_f)  # image headings turn with the image
         if self._assign:
             self._reassign(z_all, height_m)
         target = self.target_at(height_m)
@@ -621,6 +647,10 @@ class FormationController:
         v, omega, parked = aligned_law(rho, travel, height_m, gains, was_parked, bands, judged)
         moving = ~parked
         speed = np.minimum((gains.k_v * height_m) * rho, gains.v_max)
+        rough = self._rough[sel]
+        if rough.any():  # a heading from motion still rough: probe speed until a fine one
+            speed = np.where(rough, np.minimum(speed, p.probe_speed), speed)
+            v = np.clip(v, -speed, speed)
         code = parked.astype(np.int8)  # Hold.ACTIVE = 0, Hold.AT_GOAL = 1
         unknown = None if all_known else np.isnan(heading)
         if unknown is not None:
@@ -629,6 +659,15 @@ class FormationController:
             omega = np.where(unknown, 0.0, omega)
             sign = np.where(unknown, 1.0, sign)
             heading_t = np.where(unknown, heading, heading_t)
+            probing = np.flatnonzero(unknown & (v > 0.0))
+            short = MOTION_MIN_FIT - (m - probing.size)
+            if short > 0 and m > MOTION_MIN_FIT and self._frame_motion is None and probing.size > 1:
+                # Probes in waves: the image's own motion (taken out of every heading from
+                # motion) is fitted on robots whose motion is known -- standing or of known
+                # heading -- and a probe's is not. All probing at once under a turning camera,
+                # they read its turn as their own motion, and two drove into each other. (A
+                # team too small for the fit probes at once, as before.)
+                v[probing[:min(short, probing.size - 1)]] = 0.0
             code[unknown & (v > 0.0)] = Hold.PROBING
         lim = p.limits or Limits(gains.v_max, gains.omega_max)
         if not p.avoidance.enabled:
@@ -810,7 +849,7 @@ class FormationController:
             # unless a neighbour is closer than that step beyond the safety distance and margin.
             k = np.flatnonzero(unknown)
             clear = np.ones(k.size, dtype=bool)
-            gap = p.safety.safety_m + p.safety.margin_m + 2.0 * p.motion_min_step_m
+            gap = p.safety.safety_m + p.safety.margin_m + 2.0 * self._heading_step(height_m, ROUGH_STEP_SIGMAS)
             clear[neighbours_of(q, k, float(np.nextafter(gap, np.inf)))[0]] = False  # a neighbour at <= gap blocks
             v_f[k], w_f[k] = np.where(clear, v[k], 0.0), 0.0
         if dl.enabled and dt > 0:
@@ -976,12 +1015,49 @@ class FormationController:
                     return A, t
         return image_motion
 
+    def _seen_motion(self, z_all: np.ndarray, dt: float) -> tuple[complex, complex] | None:
+        """The image's own motion since the last frame as the robots seen in both show it, less
+        the motion each was commanded (``z = A (z_last + v dt) + t``, fitted), or None; and, from
+        the same fit's residuals, the noise of one sighting (robust: a median, the fit's four
+        degrees of freedom counted)."""
+        last = self._z_last
+        if not dt > 0 or self._cmd is None:
+            return None
+        vel = self._commanded_motion()
+        moved = last + vel * dt
+        ok = np.isfinite(moved) & np.isfinite(z_all)
+        standing = ok & (vel == 0.0)
+        if np.count_nonzero(standing) >= MOTION_MIN_FIT:
+            ok = standing  # their motion is the image's alone, whatever their headings' errors
+        m = int(np.count_nonzero(ok))
+        if m < MOTION_MIN_FIT:
+            return None
+        A, t, _ = fit_similarity_c(moved[ok], z_all[ok])
+        if A != A:
+            return None
+        r = np.abs(z_all[ok] - (A * moved[ok] + t))
+        # |r| of a 2-D Gaussian residual has median 1.1774 sigma; a residual is two sightings' noise
+        var = (float(np.median(r)) / 1.1774) ** 2 * (2 * m) / (2 * m - 4) / 2.0
+        self._sighting_fits += 1  # a plain mean at first: the first headings need the noise already
+        self._sighting_var += max(min(1.0, dt / NOISE_TRACK_S), 1.0 / self._sighting_fits) * (var - self._sighting_var)
+        # One frame pair's fit is noise over dt; the drone's motion changes slowly by comparison
+        # (as for the walls' drift below): carried by it raw, a static camera's anchors and
+        # stored headings random-walked.
+        rate = ((A - 1.0) / dt, t / dt)
+        k = min(1.0, dt / DRIFT_WINDOW_S)
+        fresh = self._carry_rate is None or self._clock - self._carry_at > DRIFT_WINDOW_S
+        A_r, t_r = rate if fresh else self._carry_rate
+        self._carry_rate = (A_r + k * (rate[0] - A_r), t_r + k * (rate[1] - t_r))
+        self._carry_at = self._clock
+        return 1.0 + self._carry_rate[0] * dt, self._carry_rate[1] * dt
+
     def _commanded_motion(self) -> np.ndarray:
         """(n,) image velocity (image units a second) each robot was commanded last frame, along
         the chord of the frame's arc (the image turns the other way to the world: its heading
         changes by -omega dt); NaN: heading unknown or not commanded."""
         v, omega, heading, height_m, idx, period_s = self._cmd
         vel = v * np.exp(1j * (heading - 0.5 * omega * period_s)) / height_m
+        vel[v == 0.0] = 0.0  # standing: known to stay put, heading or not
         if idx is None:
             return vel
         full = np.full(self.n, np.nan, dtype=complex)
@@ -1040,23 +1116,73 @@ class FormationController:
             self._anchor[sel] = anchor
         return h, bool(np.isfinite(h).all())
 
+    def _heading_step(self, height_m: float, sigmas: float = HEADING_STEP_SIGMAS) -> float:
+        """Ground distance (m) a robot must cover for its motion to give a heading: the
+        configured step, or ``HEADING_STEP_SIGMAS`` sighting sigmas where noise needs more -- 1 px
+        is 2.8 cm at 25 m, and a 5 cm step read through it gave headings off by up to 90 degrees
+        (the filter then steered the wrong way: 0.91-0.98 safety radii)."""
+        return max(self.params.motion_min_step_m, sigmas * math.sqrt(self._sighting_var) * height_m)
+
     def _motion_update(self, z: np.ndarray, sel, height_m: float) -> np.ndarray:
-        """Heading from the displacement since a per-robot anchor (``heading_from_motion``),
-        refreshed once it exceeds the minimum step: slow robots still accumulate a measurable
-        step, and between fixes the last estimate is dead-reckoned by the commanded turn rate.
-        The image motion includes the camera's; it matters little while the robot drives
-        faster than the image drifts, and marker headings (``heading = "measured"``) avoid it."""
+        """Heading from the displacement since a per-robot anchor, against the motion it was
+        commanded since (:meth:`_advance_arc`), refreshed once a step of ``_heading_step`` has been
+        both commanded and seen: slow robots still accumulate a measurable step, and between
+        fixes the last estimate is dead-reckoned by the commanded turn rate. Anchors move with
+        the image's own motion (the drone's, else :meth:`_seen_motion`'s). Marker headings
+        (``heading = "measured"``) need none of it, and are the safer choice: under pixel noise
+        headings from motion are still off by tens of degrees at times (see the README)."""
+        self._advance_arc()
         anchor = self._anchor[sel]
-        fix = heading_from_motion(anchor, z, self.params.motion_min_step_m / height_m)
-        back = self._backwards[sel]
-        fix = np.where(back, wrap_angle(fix + np.pi), fix)  # driven backwards: moved against its heading
+        arc = self._arc[sel]
+        fine = self._heading_step(height_m) / height_m
+        rough_step = self._heading_step(height_m, ROUGH_STEP_SIGMAS) / height_m
+        # No heading yet: a rough one from a short step, and probe speed until a step long enough
+        # for a fine one (a probe needs room for its whole step, and noise makes that long).
+        was_rough = self._rough[sel]
+        unknown = np.isnan(self._heading[sel])
+        step = np.where(unknown, rough_step, fine)
+        # The chord of a turning robot's path points between its old heading and its new one (up
+        # to 1.5 rad off at 3 rad/s over a step): the commanded motion since the anchor, turned
+        # as the robot turned, says by how much, and which way it drove (backwards too).
+        # A step is one commanded as long (noise alone moves a sighting 4 sigma now and then: a
+        # probe 2 cm along took a heading 129 degrees off from it) and seen about as long (a
+        # swapped or misplaced sighting is not); a robot that moved uncommanded (pushed) by the
+        # step and 6 sigma more.
+        chord = heading_from_motion(anchor, z, 0.0)
+        seen = np.abs(z - anchor)
+        sigma = math.sqrt(self._sighting_var)
+        driven = (np.abs(arc) >= step) & (np.abs(seen - np.abs(arc)) <= 0.5 * np.abs(arc) + 6.0 * sigma)
+        pushed = (np.abs(arc) < 0.5 * step) & (seen >= step + 6.0 * sigma) & (self._sighting_fits >= NOISE_KNOWN_FITS)
+        fix = np.where(driven, wrap_angle(chord - np.angle(arc)),
+                       np.where(pushed, np.where(self._backwards[sel], wrap_angle(chord + np.pi), chord), np.nan))
         moved = ~np.isnan(fix)
+        stuck = (np.abs(arc) >= 3.0 * step) & ~moved  # commanded far and not seen to go: start again
+        anchor[stuck] = z[stuck]
+        arc[stuck] = 0.0
         h = self._heading[sel]
         h = np.where(moved, fix, h)
         renew = moved | np.isnan(anchor)
         anchor[renew] = z[renew]
+        arc[renew] = 0.0
         self._anchor[sel] = anchor
+        self._arc[sel] = arc
+        self._rough[sel] = np.where(moved, unknown & (fine > rough_step), was_rough & ~unknown)
         return h
+
+    def _advance_arc(self) -> None:
+        """Add last frame's command to every robot's commanded motion since its anchor (once a
+        frame): ``S <- |A| (S exp(i w dt) + v dt / H exp(i w dt / 2))``, the image heading turning
+        by ``-w dt`` (mirrored) and the image zooming by ``|A|``."""
+        dt, self._arc_dt = self._arc_dt, 0.0
+        if not dt > 0 or self._cmd is None:
+            return
+        v, omega, _, height_m, idx, _ = self._cmd
+        turn = np.exp(1j * omega * dt)
+        step = (v * dt / height_m) * np.exp(0.5j * omega * dt)
+        if idx is None:
+            self._arc = self._arc_scale * (self._arc * turn + step)
+        else:
+            self._arc[idx] = self._arc_scale * (self._arc[idx] * turn + step)
 
     def _apply_turn(self) -> None:
         """Dead-reckon the stored headings by the last commanded turn rate (lazily, only when a

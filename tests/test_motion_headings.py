@@ -1,0 +1,74 @@
+"""Headings from image motion (``[controller] heading = "motion"``: markers without an
+orientation), headless: what a fourth round of cases the suite never saw broke."""
+
+import pytest
+
+from skyherd.services.simulation import simulate
+from skyherd.sim.scenario import parse
+
+COLUMN = [[0.0, -4.0 + k, 0.0] for k in range(9)]  # nine robots in a column, all facing +y...
+WEDGE = [[-abs(k - 4) * 1.25, (k - 4) * 1.25] for k in range(9)]  # ...to a wedge opening to -x
+
+
+def _scenario(name: str, scale: float, extra: str = "", trajectory: str = 'kind = "static"',
+              robots: str | None = None, target=None) -> str:
+    """A paper-scale case (safety 0.75 m, 1 m/s, camera 25 m) shrunk by ``scale``."""
+    poses = robots or f"poses = {[[x * scale, y * scale, h] for x, y, h in COLUMN]}"
+    pts = target or [[x * scale, y * scale] for x, y in WEDGE]
+    h = 25.0 * scale
+    return f"""
+name = "{name}"
+duration_s = 30.0
+[camera]
+height_m = {h}
+[trajectory]
+{trajectory}
+[robots]
+{poses}
+footprint_radius_m = {0.275 * scale}
+[target]
+world_points = {pts}
+camera = {{ x = 0.0, y = 0.0, height_m = {h} }}
+[controller]
+v_max_mps = {1.0 * scale}
+omega_max_rps = 3.0
+heading = "motion"
+[avoidance]
+safety_radius_m = {0.75 * scale}
+{extra}
+"""
+
+
+def _run(text: str):
+    sc = parse(text.encode(), "test.toml")
+    r = simulate(sc)
+    return r, r.min_distance_m / sc.avoidance.safety_radius_m
+
+
+def test_a_turning_camera_is_taken_out_of_headings_from_motion():
+    # The image turns at 0.5 rad/s and the drone does not say so: its turn read as the robots'
+    # own motion gave headings that drove two of them into each other (0.49 safety radii, one
+    # collision, never formed). The robots' sightings less their commanded motion show the turn.
+    r, closest = _run(_scenario("turning", 1.0, trajectory='kind = "circle"\nradius_m = 0.5\nspeed_mps = 0.25\n'
+                                                         'yaw_follows_path = true'))
+    assert r.collisions == 0 and closest >= 1.0, closest
+    assert r.converged_s is not None and r.settled_path_m < 0.05
+
+
+def test_robots_closer_than_the_old_fixed_probe_clearance_still_probe():
+    # At lab scale (0.15 m safety radius) robots 0.225 m apart: a probe needed 0.1 m clear beyond
+    # the safety distance (twice the fixed 5 cm step), nobody probed and nothing ever moved.
+    r, closest = _run(_scenario("lab", 0.2))
+    assert r.converged_s is not None and closest >= 1.0, (r.converged_s, closest)
+
+
+def test_headings_from_motion_under_pixel_noise_keep_the_safety_radius():
+    # 1 px is 2.8 cm at 25 m: a heading from a 5 cm step was off by up to 90 degrees and the
+    # filter steered by it (0.977 safety radii, never formed, 5.9 m driven in the last 10 s).
+    grid = [[x, y] for y in (-2.25, -0.75, 0.75, 2.25) for x in (-2.25, -0.75, 0.75, 2.25)]
+    r, closest = _run(_scenario(
+        "noisy", 1.0, extra="[noise]\npixel_std = 1.0",
+        robots="random = { count = 16, center = [0.0, 0.0], size_m = [15.0, 1.5], min_separation_m = 1.125 }",
+        target=grid).replace("duration_s = 30.0", "duration_s = 40.0"))
+    assert closest >= 1.0 and r.collisions == 0, closest
+    assert r.converged_s is not None and r.settled_path_m < 0.05, (r.converged_s, r.settled_path_m)
