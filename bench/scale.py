@@ -47,6 +47,12 @@ def bench_scale(sizes: tuple[int, ...] = SIZES, duration_s: float | None = None,
                 progress: bool = False) -> list[dict]:
     """Rows per size; ``growth`` on each row after the first: the exponent p of cost ~ N^p
     from the previous size (N log N between 1000 and 3000 is p ~ 1.13)."""
+    # A short untimed run first: on a fresh checkout the first process compiles the numba
+    # kernels into their cache (seconds), and the first row counted it (12.8x at 100 robots on
+    # a fresh venv against 29x warm, and a negative growth to 300).
+    if progress:
+        print("bench scale: warming the compiled kernels' cache ...", file=sys.stderr, flush=True)
+    _run(min(sizes), 1.0, method)
     rows = []
     for n in sizes:
         if progress:

@@ -7,6 +7,9 @@ the ground truth is used to move the robots and to score the run.
 
 from __future__ import annotations
 
+import contextlib
+import sys
+import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -179,6 +182,23 @@ def frame_motion(prev: CameraPose, now: CameraPose) -> tuple[complex, complex]:
     return A, t
 
 
+@contextlib.contextmanager
+def _compile_notice(progress: bool, after_s: float = 1.5):
+    """On a terminal, say so when loading the compiled kernels takes long: the first run on a
+    machine compiles them into numba's cache (10-20 s on 2 cores) before the progress bar."""
+    done = threading.Event()
+    if progress:
+        def notice() -> None:
+            if not done.wait(after_s):
+                print("simulate: compiling the filter's kernels for this machine (once: they are cached) ...",
+                      file=sys.stderr, flush=True)
+        threading.Thread(target=notice, daemon=True).start()
+    try:
+        yield
+    finally:
+        done.set()
+
+
 def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = None,
              progress: bool = False, record_pairwise: bool = True, method: str | None = None,
              started: float | None = None) -> SimResult:
@@ -188,10 +208,11 @@ def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = Non
     call's start) to the last metric; ``loop_wall_s`` the closed loop alone."""
     t_start = time.perf_counter() if started is None else started
     world = World.from_scenario(sc, seed)
-    if world.n >= KERNEL_MIN_ROBOTS and (kernel := compiled_kernel()) is not None:
-        kernel.warm()  # compiled or loaded before the loop, so tick_ms is the tick's
-    if world.n >= COMPILED_FROM and (sim_kernels := compiled_sim()) is not None:
-        sim_kernels.warm()  # (the progress bar's first steps are then the loop's)
+    with _compile_notice(progress):
+        if world.n >= KERNEL_MIN_ROBOTS and (kernel := compiled_kernel()) is not None:
+            kernel.warm()  # compiled or loaded before the loop, so tick_ms is the tick's
+        if world.n >= COMPILED_FROM and (sim_kernels := compiled_sim()) is not None:
+            sim_kernels.warm()  # (the progress bar's first steps are then the loop's)
     if len(world.cameras) > 1 or world.cameras[0].spec.trajectory.keep_in_view:
         return simulate_cameras(sc, world, avoidance, seed, progress, method, t_start)
     run_seed = sc.seed if seed is None else seed

@@ -219,3 +219,19 @@ dictionary = "none"
     r = simulate(load(path))
     assert r.converged_s is not None and r.collisions == 0 and r.min_distance_m >= r.safety_radius_m
     assert r.settled_path_m < 0.05
+
+
+def test_a_long_kernel_load_is_announced_on_a_terminal_and_a_quick_one_is_not(capsys):
+    import time
+
+    from skyherd.services.simulation import _compile_notice
+
+    with _compile_notice(True, after_s=0.05):
+        time.sleep(0.3)  # as a cold numba cache compiles for 10-20 s before the progress bar
+    assert "compiling the filter's kernels" in capsys.readouterr().err
+    with _compile_notice(True, after_s=0.5):
+        pass
+    with _compile_notice(False, after_s=0.0):
+        time.sleep(0.1)
+    time.sleep(0.6)
+    assert capsys.readouterr().err == ""
