@@ -23,39 +23,26 @@ def process_age_s() -> float:
         return 0.0
 
 
-def _seconds(text: str) -> float:
-    """An argparse type: a finite number of seconds > 0 (``inf`` crashed a run, ``nan`` slipped by)."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
-    if not (value > 0 and value != float("inf")):
-        raise argparse.ArgumentTypeError(f"expected a finite number of seconds > 0, got {text!r}")
-    return value
+def _number(convert, ok, expected: str):
+    """An argparse type: ``convert(text)`` that ``ok`` accepts, else "expected EXPECTED" (an
+    infinite duration crashed a run, a NaN one slipped by, a seed of -1 was a numpy traceback)."""
+    def parse(text: str):
+        try:
+            value = convert(text)
+        except ValueError:
+            value = None
+        if value is None or not ok(value):
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
+        return value
+    return parse
 
 
-def _positive(text: str) -> float:
-    """An argparse type: a finite number > 0."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (value > 0 and value != float("inf")):
-        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
-    return value
+_seconds = _number(float, lambda x: 0 < x < float("inf"), "a finite number of seconds > 0")
+_positive = _number(float, lambda x: 0 < x < float("inf"), "a finite number > 0")
 
 
 def _count(least: int):
-    """An argparse type: an integer >= ``least`` (a seed of -1 was a numpy traceback)."""
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-        if value < least:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {least}, got {value}")
-        return value
-    return parse
+    return _number(int, lambda n: n >= least, f"an integer >= {least}")
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
