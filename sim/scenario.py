@@ -419,6 +419,9 @@ def _check_finite(value, source: str, path: str = "") -> None:
     elif isinstance(value, (list, tuple)):
         for i, v in enumerate(value):
             _check_finite(v, source, f"{path}[{i}]")
+    elif isinstance(value, dict):
+        for k, v in value.items():
+            _check_finite(v, source, f"{path}.{k}" if path else str(k))
 
 
 def _explain(msg: str) -> str:

@@ -72,3 +72,21 @@ def test_headings_from_motion_under_pixel_noise_keep_the_safety_radius():
         target=grid).replace("duration_s = 30.0", "duration_s = 40.0"))
     assert closest >= 1.0 and r.collisions == 0, closest
     assert r.converged_s is not None and r.settled_path_m < 0.05, (r.converged_s, r.settled_path_m)
+
+
+def test_a_team_too_small_to_fit_the_image_motion_still_finds_its_headings():
+    # fig5: four robots, a circling and turning camera that does not report its motion. The image's
+    # own motion cannot be fitted on four, and a step that had to match its commanded length was
+    # never taken (the camera moved the sightings): every robot probed at 0.1 m/s for good.
+    import msgspec
+    import numpy as np
+
+    from skyherd.sim.scenario import load, revalidate
+
+    sc = load("fig5")
+    sc = revalidate(msgspec.structs.replace(sc, duration_s=15.0, controller=msgspec.structs.replace(
+        sc.controller, heading="motion")), "fig5 with headings from motion")
+    r = simulate(sc)
+    fastest = np.abs(np.array(r.trace.v)).max(axis=0)
+    assert (fastest > 2.0 * 0.1 * sc.controller.v_max_mps).all(), fastest  # each drove on a heading
+    assert r.collisions == 0

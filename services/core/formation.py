@@ -248,7 +248,8 @@ class FormationController:
         self._arc = np.zeros(self.n, dtype=complex)
         self._rough = np.zeros(self.n, dtype=bool)  # heading from a short (rough) step: drive at probe speed
         self._arc_dt = 0.0  # this frame's dt, for _motion_update...
-        self._arc_scale = 1.0  # ...and the image's zoom since the last frame
+        self._arc_scale = 1.0  # ...and the image's zoom since the last frame...
+        self._carried = False  # ...and whether the image's own motion was known (taken out of the anchors)
         self._scaled_for: float | None = None
         self._target_scaled = self._target_c
         self._target_mean: complex | None = None
@@ -447,7 +448,7 @@ class FormationController:
         seen_motion = self._seen_motion(z_all, dt) if from_motion else None
         self._z_last = z_all.copy()
         carry = frame_motion if frame_motion is not None else seen_motion
-        self._arc_dt, self._arc_scale = max(dt, 0.0), 1.0
+        self._arc_dt, self._arc_scale, self._carried = max(dt, 0.0), 1.0, carry is not None
         if carry is not None:
             A_f, t_f = carry
             self._arc_scale = abs(A_f)
@@ -1096,10 +1097,12 @@ class FormationController:
                 if idx is None:
                     self._heading = h.copy()
                     self._anchor = z.copy()
+                    self._arc[:] = 0.0  # the commanded motion since the anchor: none yet
                 else:
                     self._apply_turn()  # robots not seen now keep their dead-reckoned heading
                     self._heading[idx] = h
                     self._anchor[idx] = z
+                    self._arc[idx] = 0.0
                 self._turn = None
                 return h, True
             seen = np.isfinite(h)
@@ -1111,9 +1114,10 @@ class FormationController:
         h = np.where(seen, h, est)
         self._heading[sel] = h
         if seen.any():
-            anchor = self._anchor[sel]
+            anchor, arc = self._anchor[sel], self._arc[sel]
             anchor[seen] = z[seen]
-            self._anchor[sel] = anchor
+            arc[seen] = 0.0
+            self._anchor[sel], self._arc[sel] = anchor, arc
         return h, bool(np.isfinite(h).all())
 
     def _heading_step(self, height_m: float, sigmas: float = HEADING_STEP_SIGMAS) -> float:
@@ -1151,7 +1155,9 @@ class FormationController:
         chord = heading_from_motion(anchor, z, 0.0)
         seen = np.abs(z - anchor)
         sigma = math.sqrt(self._sighting_var)
-        driven = (np.abs(arc) >= step) & (np.abs(seen - np.abs(arc)) <= 0.5 * np.abs(arc) + 6.0 * sigma)
+        # (Without the image's own motion -- a team too small to fit it, a drone that does not
+        # report it -- the sighting moves with the camera too: then the commanded step alone.)
+        driven = (np.abs(arc) >= step) & (~self._carried | (np.abs(seen - np.abs(arc)) <= 0.5 * np.abs(arc) + 6.0 * sigma))
         pushed = (np.abs(arc) < 0.5 * step) & (seen >= step + 6.0 * sigma) & (self._sighting_fits >= NOISE_KNOWN_FITS)
         fix = np.where(driven, wrap_angle(chord - np.angle(arc)),
                        np.where(pushed, np.where(self._backwards[sel], wrap_angle(chord + np.pi), chord), np.nan))

@@ -60,6 +60,7 @@ def test_errors_name_file_key_and_expectation(edit, key, words):
     ('name = "t"', 'name = "t"\nduration_s = inf', "duration_s"),  # a traceback
     ('name = "t"', 'name = "t"\n[noise]\npixel_std = inf', "noise.pixel_std"),  # ran, never converged
     ('name = "t"', 'name = "t"\n[trajectory]\nkind = "static"\nyaw_rate_dps = -inf', "trajectory.yaw_rate_dps"),
+    ('name = "t"', 'name = "t"\n[ros2]\nqos_depth = nan', "ros2.qos_depth"),  # a free-form table: walked too
 ])
 def test_numbers_that_are_not_finite_are_refused_by_key(old, new, key):
     with pytest.raises(ScenarioError) as err:
