@@ -397,6 +397,10 @@ class MultiCameraController:
             zc = mosaic.points[i]
             if not np.isfinite(zc).any():
                 continue
+            # A controller idle for some frames (under stale_s) is told how long: its timers, its
+            # filters and its fit of the image's motion on the last frame all count from its own
+            # last tick, not this frame's.
+            elapsed = self._idle.get(comp.ref, dt)
             ctl = self.controller(comp.ref)
             # Goals are kept inside the image only when there is one: with several, the whole
             # placement never fits one view, and a robot sent beyond every view is held there.
@@ -418,7 +422,7 @@ class MultiCameraController:
                 if parts:
                     u = np.concatenate(parts)
                     seen = np.column_stack([u.real, u.imag])
-            res = ctl.tick(np.column_stack([zc.real, zc.imag]), heights[comp.ref], hd, dt, None, motion,
+            res = ctl.tick(np.column_stack([zc.real, zc.imag]), heights[comp.ref], hd, elapsed, None, motion,
                            latency_s=latency_s, view=view, untracked=seen)
             results[comp.ref] = res
             mine = mosaic.owner == i

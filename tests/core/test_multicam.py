@@ -209,3 +209,22 @@ def test_a_robot_in_view_of_one_camera_is_no_obstacle_to_itself_untracked_in_ano
     plain, itself, other = tick(None), tick([8]), tick([14])
     assert np.allclose(itself.v, plain.v) and np.allclose(itself.omega, plain.omega)
     assert not np.allclose(other.v, plain.v)  # robot 14 could be standing there: kept
+
+
+def test_a_controller_idle_for_some_frames_is_told_how_long_it_was():
+    """Found by a review: a component's controller unused for a few frames (under stale_s) was
+    reused with one frame's dt, its clock, timers and its last frame 0.2 s older than it knew."""
+    target = project(TARGET_GROUND, TARGET_CAM)
+    z = [seen(ROW, c) for c in CAMS]
+    pts = [np.column_stack([zc.real, zc.imag]) for zc in z]
+    none = [np.full_like(p, np.nan) for p in pts]
+    heads = [np.where(np.isfinite(zc), heading_to_image(np.zeros(15), c), np.nan) for zc, c in zip(z, CAMS)]
+    mctl = MultiCameraController(target, 60.0, params(), 3, [BOX] * 3)
+    hs = [c.height for c in CAMS]
+    mctl.tick(pts, hs, heads, 1 / 30)
+    ref = next(iter(mctl._ctl))  # the one component's reference camera
+    start = mctl._ctl[ref]._clock
+    for _ in range(6):  # nothing seen for 0.2 s
+        mctl.tick(none, hs, [np.full(15, np.nan)] * 3, 1 / 30)
+    mctl.tick(pts, hs, heads, 1 / 30)
+    assert mctl._ctl[ref]._clock - start == pytest.approx(7 / 30)
