@@ -22,12 +22,13 @@ def run_case(args: tuple) -> dict:
     """One suite run -> its row (module level: runs in a worker process)."""
     from skyherd.services.simulation import simulate
 
-    case, method, assignment = args
-    sc = suite.build(case, method=method, assignment=assignment)
+    case, method, assignment, heading = args
+    sc = suite.build(case, method=method, assignment=assignment, heading=heading)
     r = simulate(sc, record_pairwise=False)
     return {
         "case": case.name, "scale": case.scale, "camera": case.camera, "faults": case.faults, "seed": case.seed,
-        "method": method + ("+assign" if assignment == "optimal" else ""), "robots": r.robots,
+        "method": method + ("+assign" if assignment == "optimal" else "") + ("+motion" if heading == "motion" else ""),
+        "robots": r.robots,
         "converged_s": r.converged_s, "limit_s": round(r.limit_s, 3) if r.limit_s else r.limit_s,
         "limit_ratio": None if r.limit_ratio is None else round(r.limit_ratio, 3),
         "min_distance_m": round(r.min_distance_m, 4), "safety_radius_m": r.safety_radius_m,
@@ -40,11 +41,12 @@ def run_case(args: tuple) -> dict:
 
 
 def bench_formation(cases: list[suite.Case], methods=METHODS, assignment: bool = False, workers: int | None = None,
-                    progress: bool = True) -> list[dict]:
-    """Rows for every case x method (x assignment on, when asked), in the order given."""
-    jobs = [(c, m, "fixed") for c in cases for m in methods]
+                    progress: bool = True, heading: str = "measured") -> list[dict]:
+    """Rows for every case x method (x assignment on, when asked), in the order given;
+    ``heading = "motion"``: every robot's heading from its image motion instead of its marker."""
+    jobs = [(c, m, "fixed", heading) for c in cases for m in methods]
     if assignment:
-        jobs += [(c, "cbf", "optimal") for c in cases]
+        jobs += [(c, "cbf", "optimal", heading) for c in cases]
     workers = workers or min(len(jobs), os.cpu_count() or 1)
     bar = None
     if progress:

@@ -221,7 +221,8 @@ def _cmd_bench_formation(args: argparse.Namespace) -> int:
                         cameras=pick(args.cameras, suite.CAMERAS, "camera"), faults=faults, seeds=seeds)
     cases += suite.multi_cases([x for x in names if x in suite.MULTI_CASES], faults=faults, seeds=seeds)
     methods = pick(args.methods, ("cbf", "gyroscopic"), "method")
-    rows = bench_formation(cases, methods, assignment=args.assignment, progress=not args.json and sys.stderr.isatty())
+    rows = bench_formation(cases, methods, assignment=args.assignment, progress=not args.json and sys.stderr.isatty(),
+                           heading=args.heading)
     summary = summarise(rows)
     if args.json:
         print(json.dumps({"rows": rows, "summary": summary}))
@@ -826,6 +827,8 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     g.add_argument("--seeds", type=_count(1), default=1, help="seeds 0..N-1 per case (default 1)")
     g.add_argument("--methods", help="cbf,gyroscopic (formation default: both; scale default: cbf)")
     g.add_argument("--assignment", action="store_true", help="also run cbf with [target] assignment = optimal")
+    g.add_argument("--heading", choices=["measured", "motion"], default="measured",
+                   help="robots' headings from their markers (default) or from image motion")
     p.set_defaults(func=_cmd_bench)
 
     from . import target

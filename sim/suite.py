@@ -155,11 +155,11 @@ def _geometry(name: str, rng: np.random.Generator) -> tuple[dict, np.ndarray]:
 
 
 def build(case: Case, method: str = "cbf", assignment: str = "fixed", duration_s: float | None = None,
-          camera_m: float | None = None) -> Scenario:
+          camera_m: float | None = None, heading: str = "measured") -> Scenario:
     """The scenario of one case, validated like a file; ``camera_m`` overrides its camera's height
-    (lab scale)."""
+    (lab scale); ``heading`` the robots' headings: from their markers or from image motion."""
     if case.name in MULTI_CASES:
-        return _multi(case, method, assignment, duration_s)
+        return _multi(case, method, assignment, duration_s, heading)
     k = SCALES[case.scale]
     rng = np.random.default_rng(1000 + case.seed)
     robots, target = _geometry(case.name, rng)
@@ -188,7 +188,8 @@ def build(case: Case, method: str = "cbf", assignment: str = "fixed", duration_s
                    "assignment": assignment},
         # the paper's robots turn at 3 rad/s (fig5.toml), below what these wheels allow (3.64): a
         # second robot, not the GRITSBot scaled
-        "controller": {"v_max_mps": LAB["v_max"] * k, **({} if case.scale == "lab" else {"omega_max_rps": 3.0})},
+        "controller": {"v_max_mps": LAB["v_max"] * k, **({} if case.scale == "lab" else {"omega_max_rps": 3.0}),
+                       **({} if heading == "measured" else {"heading": heading})},
         "avoidance": {"method": method, "safety_radius_m": LAB["safety"] * k},
         "vision": {"dictionary": "DICT_4X4_100"},
     }
@@ -197,7 +198,7 @@ def build(case: Case, method: str = "cbf", assignment: str = "fixed", duration_s
     return from_dict(d, f"suite case {case.label}")
 
 
-def _multi(case: Case, method: str, assignment: str, duration_s: float | None) -> Scenario:
+def _multi(case: Case, method: str, assignment: str, duration_s: float | None, heading: str = "measured") -> Scenario:
     """A several-camera case: the built-in scenario, with the suite's faults, method, assignment."""
     import msgspec
 
@@ -207,7 +208,8 @@ def _multi(case: Case, method: str, assignment: str, duration_s: float | None) -
     rep = msgspec.structs.replace
     sc = rep(sc, name=case.label, seed=case.seed, duration_s=duration_s or sc.duration_s,
              target=rep(sc.target, assignment=assignment), avoidance=rep(sc.avoidance, method=method),
-             noise=rep(sc.noise, **FAULTS) if case.faults else sc.noise)
+             noise=rep(sc.noise, **FAULTS) if case.faults else sc.noise,
+             controller=rep(sc.controller, heading=heading))
     return revalidate(sc, f"suite case {case.label}")
 
 

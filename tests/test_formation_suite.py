@@ -198,6 +198,16 @@ def test_bench_formation_prints_rows_and_a_summary(capsys):
     assert cbf["converged"] == 1 and cbf["breaches"] == 0
 
 
+def test_bench_formation_runs_the_suite_with_headings_from_motion(capsys):
+    assert main(["bench", "formation", "--cases", "away10,relay", "--scales", "lab", "--cameras", "static",
+                 "--faults", "off", "--methods", "cbf", "--heading", "motion", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)["rows"]
+    assert [r["method"] for r in rows] == ["cbf+motion", "cbf+motion"]
+    assert suite.build(suite.Case("away10", "lab", "static", False, 0), heading="motion").controller.heading == "motion"
+    assert suite.build(suite.Case("relay", "paper", "multi", False, 0), heading="motion").controller.heading == "motion"
+    assert suite.build(suite.Case("away10", "lab", "static", False, 0)).controller.heading == "measured"
+
+
 def test_bench_formation_refuses_an_unknown_case():
     with pytest.raises(SystemExit, match="unknown case"):
         main(["bench", "formation", "--cases", "crowd99"])
