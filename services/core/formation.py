@@ -214,6 +214,20 @@ def _inside_hull(corners: np.ndarray, z: np.ndarray, depth: float) -> np.ndarray
     return out
 
 
+def _low_passed_rate(motion: tuple[complex, complex], dt: float, last: tuple[complex, complex] | None,
+                     age_s: float) -> tuple[complex, complex] | None:
+    """A frame's image motion ``(A, t)`` over ``dt`` as a rate ``((A - 1) / dt, t / dt)`` (image
+    units a second, at unit lever), low-passed over DRIFT_WINDOW_S into ``last`` (``age_s`` old;
+    started again after a gap); None when the rate is not finite."""
+    A, t = motion
+    rate = ((A - 1.0) / dt, t / dt)
+    if not (cmath.isfinite(rate[0]) and cmath.isfinite(rate[1])):
+        return None
+    k = min(1.0, dt / DRIFT_WINDOW_S)
+    A_r, t_r = rate if last is None or age_s > DRIFT_WINDOW_S else last
+    return A_r + k * (rate[0] - A_r), t_r + k * (rate[1] - t_r)
+
+
 class FormationController:
     """Holds the target image and the parameters; :meth:`tick` runs one frame.
 
@@ -812,14 +826,9 @@ class FormationController:
                 # a 3.6 m line's end robot (its lever the fit's rotation noise) read 1.1-1.9 m/s
                 # of drift, and its wall drove it, parked, at up to v_max for a frame at a time
                 # (24 cm in the last 10 s). A drone's motion changes slowly by comparison.
-                A_m, t_m = camera_motion
-                rate = ((A_m - 1.0) / dt, t_m / dt)  # image units per second, at unit lever
-                if cmath.isfinite(rate[0]) and cmath.isfinite(rate[1]):
-                    k = min(1.0, dt / DRIFT_WINDOW_S)
-                    fresh = self._drift_rate is None or self._clock - self._drift_at > DRIFT_WINDOW_S
-                    A_r, t_r = rate if fresh else self._drift_rate  # after a gap: start again
-                    self._drift_rate = (A_r + k * (rate[0] - A_r), t_r + k * (rate[1] - t_r))
-                    self._drift_at = self._clock
+                rate = _low_passed_rate(camera_motion, dt, self._drift_rate, self._clock - self._drift_at)
+                if rate is not None:
+                    self._drift_rate, self._drift_at = rate, self._clock
                 A_r, t_r = self._drift_rate if self._drift_rate is not None else (0j, 0j)
                 drift = (A_r * q / height_m + t_r) * height_m  # a still point's image velocity (m/s)
                 if not np.isfinite(drift).all():
@@ -1044,13 +1053,11 @@ class FormationController:
         # One frame pair's fit is noise over dt; the drone's motion changes slowly by comparison
         # (as for the walls' drift below): carried by it raw, a static camera's anchors and
         # stored headings random-walked.
-        rate = ((A - 1.0) / dt, t / dt)
-        k = min(1.0, dt / DRIFT_WINDOW_S)
-        fresh = self._carry_rate is None or self._clock - self._carry_at > DRIFT_WINDOW_S
-        A_r, t_r = rate if fresh else self._carry_rate
-        self._carry_rate = (A_r + k * (rate[0] - A_r), t_r + k * (rate[1] - t_r))
-        self._carry_at = self._clock
-        return 1.0 + self._carry_rate[0] * dt, self._carry_rate[1] * dt
+        rate = _low_passed_rate((A, t), dt, self._carry_rate, self._clock - self._carry_at)
+        if rate is None:
+            return None
+        self._carry_rate, self._carry_at = rate, self._clock
+        return 1.0 + rate[0] * dt, rate[1] * dt
 
     def _commanded_motion(self) -> np.ndarray:
         """(n,) image velocity (image units a second) each robot was commanded last frame, along
