@@ -315,11 +315,15 @@ class MultiCameraController:
             return np.arange(self.n)
         return self._ctl[self._main].perm
 
-    def controller(self, ref: int) -> FormationController:
-        if ref not in self._ctl or self._idle.get(ref, 0.0) > self.stale_s:
+    def controller(self, ref: int, dt: float) -> tuple[FormationController, float]:
+        """The controller of the component whose reference camera is ``ref``, and the time since
+        its last tick (``dt`` for a new one): a new one after ``stale_s`` unused."""
+        idle = self._idle.get(ref)
+        if ref not in self._ctl or idle is None or idle > self.stale_s:
             self._ctl[ref] = FormationController(self.target, self.target_height_m, self.params)
+            idle = dt
         self._idle[ref] = 0.0
-        return self._ctl[ref]
+        return self._ctl[ref], idle
 
     def track_links(self, z: list[np.ndarray], heights: list[float], image_motion: list | None, dt: float,
                     fresh: list[bool] | None = None) -> list[Link]:
@@ -400,8 +404,7 @@ class MultiCameraController:
             # A controller idle for some frames (under stale_s) is told how long: its timers, its
             # filters and its fit of the image's motion on the last frame all count from its own
             # last tick, not this frame's.
-            elapsed = self._idle.get(comp.ref, dt)
-            ctl = self.controller(comp.ref)
+            ctl, elapsed = self.controller(comp.ref, dt)
             # Goals are kept inside the image only when there is one: with several, the whole
             # placement never fits one view, and a robot sent beyond every view is held there.
             view = self.views[comp.ref] if (self.cameras == 1 and self.views is not None) else None

@@ -228,3 +228,7 @@ def test_a_controller_idle_for_some_frames_is_told_how_long_it_was():
         mctl.tick(none, hs, [np.full(15, np.nan)] * 3, 1 / 30)
     mctl.tick(pts, hs, heads, 1 / 30)
     assert mctl._ctl[ref]._clock - start == pytest.approx(7 / 30)
+    for _ in range(40):  # unused past stale_s (1 s): a new controller, whose first frame is one frame
+        mctl.tick(none, hs, [np.full(15, np.nan)] * 3, 1 / 30)
+    mctl.tick(pts, hs, heads, 1 / 30)
+    assert mctl._ctl[ref]._clock == pytest.approx(1 / 30)
