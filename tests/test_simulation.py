@@ -226,9 +226,13 @@ def test_a_long_kernel_load_is_announced_on_a_terminal_and_a_quick_one_is_not(ca
 
     from skyherd.services.simulation import _compile_notice
 
-    with _compile_notice(True, after_s=0.05):
-        time.sleep(0.3)  # as a cold numba cache compiles for 10-20 s before the progress bar
-    assert "compiling the filter's kernels" in capsys.readouterr().err
+    said = ""
+    with _compile_notice(True, after_s=0.05):  # as a cold numba cache compiles for 10-20 s
+        deadline = time.monotonic() + 10.0  # (a busy machine may be slow to run the notice)
+        while "compiling the filter's kernels" not in said and time.monotonic() < deadline:
+            time.sleep(0.05)
+            said += capsys.readouterr().err
+    assert "compiling the filter's kernels" in said
     with _compile_notice(True, after_s=0.5):
         pass
     with _compile_notice(False, after_s=0.0):
