@@ -86,6 +86,52 @@ def fit_similarity_c(z: np.ndarray, w: np.ndarray, z_mean: complex | None = None
     return A, complex(t), float(spread)
 
 
+def fit_similarity_known_steps(z: np.ndarray, w: np.ndarray, step: np.ndarray, A0: complex, t0: complex,
+                               direction: np.ndarray | None = None,
+                               iterations: int = 3) -> tuple[complex, complex, np.ndarray]:
+    """``w ~ A z + t + step_i e^(i theta_i)``: the similarity that moved points ``z`` to ``w``
+    while each point also made a step of known length ``step_i >= 0`` (a robot's commanded
+    speed is known, its heading maybe not), by Gauss-Newton from ``(A0, t0)``. Where
+    ``direction`` (unit complex) is given and finite, the step is taken along it (both
+    components of the residual ``w - A z - t - step direction``, as for a standing point);
+    elsewhere its direction is not assumed (the residual ``|w - A z - t| - step``), so a wrong
+    heading cannot bias the fit. Unassumed directions need steps in varied directions or some
+    points standing (otherwise the update is the least-norm one, and the start is kept along
+    what the data does not tell), and steps well above the noise (the length of a noisy
+    displacement is biased up). Returns ``(A, t, e)``, ``e`` the final residuals, one real
+    value per row: both rows of every directed or standing point, then one per other point.
+    Starts within a step of the answer converge in two or three iterations (0: the residuals
+    of the start)."""
+    c = complex(z.sum()) / z.shape[0] if z.shape[0] else 0j
+    zc = z - c
+    A, tc = complex(A0), complex(t0) + complex(A0) * c  # about the centroid: better conditioned
+    directed = step <= 0.0
+    if direction is not None:
+        directed = directed | np.isfinite(direction)
+    off = step * (0.0 if direction is None else np.where(np.isfinite(direction), direction, 0.0))
+    free = ~directed
+    x, y = zc.real, zc.imag
+    one, zero = np.ones_like(x), np.zeros_like(x)
+    re_rows = np.stack([x, -y, one, zero], axis=1)  # d(Re m)/d(Re A, Im A, Re t, Im t)
+    im_rows = np.stack([y, x, zero, one], axis=1)
+
+    def residuals(r: np.ndarray) -> np.ndarray:
+        rd = r[directed] - off[directed]
+        return np.concatenate([rd.real, rd.imag, np.abs(r[free]) - step[free]])
+
+    for _ in range(iterations):
+        r = w - (A * zc + tc)
+        mag = np.abs(r[free])
+        u = np.where(mag > 0.0, r[free] / np.where(mag > 0.0, mag, 1.0), 0.0)
+        radial = u.real[:, None] * re_rows[free] + u.imag[:, None] * im_rows[free]
+        rows = np.concatenate([re_rows[directed], im_rows[directed], radial])
+        if rows.shape[0] == 0:
+            break
+        d = np.linalg.lstsq(rows, residuals(r), rcond=None)[0]
+        A, tc = A + complex(d[0], d[1]), tc + complex(d[2], d[3])
+    return A, tc - A * c, residuals(w - (A * zc + tc))
+
+
 def fit_similarity(p: np.ndarray, p_target: np.ndarray) -> np.ndarray | None:
     """Least-squares 4-DOF homography H (eqs. 3-4, h33 = 1) with ``p_target ~ H p``, from
     N >= 2 correspondences (N, 2); None when undefined (fewer than two, or coincident points).

@@ -108,3 +108,30 @@ def test_rigid_alignment_ignores_rotation_and_translation_not_scale(rng):
     assert rigid_alignment_rms(a, 1.1 * b) > 0.1
     # A mirrored copy is not a rigid motion.
     assert rigid_alignment_rms(a, a * [1, -1]) > 0.1
+
+
+def test_known_steps_fit_recovers_the_motion_whatever_the_directions(rng):
+    # 40 robots, a quarter standing, the rest stepping 0.5-2 % of the view in random directions:
+    # the image's similarity comes back exactly from the step lengths alone, where a fit along
+    # headings that are wrong for a third of them is off.
+    from skyherd.services.core.homography import fit_similarity_c, fit_similarity_known_steps
+
+    z = rng.uniform(-0.4, 0.4, 40) + 1j * rng.uniform(-0.25, 0.25, 40)
+    step = rng.uniform(0.005, 0.02, 40)
+    step[:10] = 0.0
+    theta = rng.uniform(-np.pi, np.pi, 40)
+    A, t = 0.999 * np.exp(0.004j), 0.003 - 0.002j  # the camera turned, moved and climbed a little
+    w = A * z + t + step * np.exp(1j * theta)
+    A_fit, t_fit, e = fit_similarity_known_steps(z, w, step, 1.0, 0.0)  # started from "no motion"
+    assert abs(A_fit - A) < 1e-9 and abs(t_fit - t) < 1e-9
+    assert e.shape == (2 * 10 + 30,) and np.abs(e).max() < 1e-9
+    known = np.where(np.arange(40) < 25, np.exp(1j * theta), np.nan)  # some directions known
+    A_k, t_k, e_k = fit_similarity_known_steps(z, w, step, 1.0, 0.0, known)
+    assert abs(A_k - A) < 1e-9 and abs(t_k - t) < 1e-9 and e_k.shape == (2 * 25 + 15,)
+    wrong = theta.copy()
+    wrong[10:20] += np.pi / 2  # what a fit along estimated headings assumes
+    A_h, t_h, _ = fit_similarity_c(z + step * np.exp(1j * wrong), w)
+    assert abs(t_h - t) > 1e-3
+    # residuals of a given motion, not fitted (0 iterations)
+    _, _, e0 = fit_similarity_known_steps(z, w, step, 1.0, 0.0, iterations=0)
+    assert np.abs(e0).max() > 1e-3
