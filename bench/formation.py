@@ -37,6 +37,7 @@ def run_case(args: tuple) -> dict:
         "settled_path_m": round(r.settled_path_m, 4), "omega_flips_per_min": round(r.omega_flips_per_min, 1),
         "infeasible_fraction": r.infeasible_fraction, "tick_ms": round(r.tick_ms, 3),
         "cameras": r.cameras, "robots_ever_unseen": r.robots_ever_unseen, "handovers": r.handovers,
+        "heading_error_deg": r.heading_error_deg,
     }
 
 
@@ -89,6 +90,8 @@ def summarise(rows: list[dict]) -> list[dict]:
             "worst_settled_path_m": max((r["settled_path_m"] for r in conv), default=None),
             "worst_tick_ms": max(r["tick_ms"] for r in rs),
             "robots_ever_unseen": sum(r.get("robots_ever_unseen", 0) for r in rs),
+            "worst_heading_error_deg": max((r["heading_error_deg"] for r in rs if r.get("heading_error_deg") is not None),
+                                           default=None),
         })
     return out
 
@@ -114,11 +117,12 @@ def format_rows(rows: list[dict]) -> str:
 
 def format_summary(summary: list[dict]) -> str:
     lines = [f"{'method':21s} {'runs':>4s} {'conv':>4s} {'median':>6s} {'worst':>6s} {'breach':>6s} {'coll':>4s} "
-             f"{'dead':>4s} {'min/safe':>8s} {'settled':>7s} {'tick ms':>7s} {'unseen':>6s}"]
+             f"{'dead':>4s} {'min/safe':>8s} {'settled':>7s} {'tick ms':>7s} {'unseen':>6s} {'heading':>7s}"]
     for s in summary:
         settled = "-" if s["worst_settled_path_m"] is None else f"{s['worst_settled_path_m']:.3f}"
+        heading = "-" if s.get("worst_heading_error_deg") is None else f"{s['worst_heading_error_deg']:.0f} deg"
         lines.append(f"{s['method']:21s} {s['runs']:>4d} {s['converged']:>4d} {s['median_ratio']:>6.2f} "
                      f"{s['worst_ratio']:>6.2f} {s['breaches']:>6d} {s['collisions']:>4d} {s['deadlocked']:>4d} "
                      f"{s['min_distance_over_safety']:>8.3f} {settled:>7s} {s['worst_tick_ms']:>7.3f} "
-                     f"{s.get('robots_ever_unseen', 0):>6d}")
+                     f"{s.get('robots_ever_unseen', 0):>6d} {heading:>7s}")
     return "\n".join(lines)

@@ -193,6 +193,9 @@ def _format_summary(s: dict) -> str:
         lines.append(f"cameras           {s['cameras']}: {s['handovers']} handovers between views, "
                      f"{s['robots_ever_unseen']} robots ever outside every view "
                      f"(held {s['held_unseen_s']:.1f} robot-seconds)")
+    if s.get("heading_error_deg") is not None:
+        lines.append(f"headings          95 % of the moving robots' headings from motion within "
+                     f"{s['heading_error_deg']:.0f} degrees of the truth")
     lines += [
         f"time              {s['sim_s']:.1f} s simulated in {s['wall_s']:.2f} s wall "
         f"({s['speedup']:.0f}x real time)",

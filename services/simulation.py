@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from skyherd.sim.camera import CameraPose, project
+from skyherd.sim.camera import CameraPose, heading_to_image, project
 from skyherd.sim.detection import detect, frame_dropped
 from skyherd.sim.kinematics import COMPILED_FROM, compiled_sim, step_unicycle
 from skyherd.sim.metrics import (Contacts, formation_error_m, omega_sign_flips_per_min, path_lengths_m,
@@ -123,6 +123,7 @@ class SimResult:
     robots_ever_unseen: int = 0  # robots that were, at some frame, outside every camera's view
     handovers: int = 0  # times a robot passed from one camera's answer to another's
     held_unseen_s: float = 0.0  # robot-seconds held because no camera saw them
+    heading_error_deg: float | None = None  # headings from motion: 95th percentile off the truth (moving robots)
 
     @property
     def limit_ratio(self) -> float | None:
@@ -147,7 +148,7 @@ class SimResult:
             "omega_flips_per_min": self.omega_flips_per_min, "infeasible_fraction": self.infeasible_fraction,
             "deadlocked": self.deadlocked, "tick_ms": self.tick_ms, "at_goal": self.at_goal,
             "cameras": self.cameras, "robots_ever_unseen": self.robots_ever_unseen, "handovers": self.handovers,
-            "held_unseen_s": self.held_unseen_s,
+            "held_unseen_s": self.held_unseen_s, "heading_error_deg": self.heading_error_deg,
         }
 
 
@@ -244,6 +245,7 @@ def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = Non
     shape = world.target_shape_m
     contacts = Contacts(n, sc.robots.footprint_radius_m)
     view = world.intrinsics.view_box()
+    heading_errors = HeadingErrors() if params.heading == "motion" else None
     for k in range(steps):
         t = k * dt
         cam: CameraPose = world.camera_pose(t)
@@ -263,6 +265,8 @@ def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = Non
                            view=view, untracked=g.untracked)
             tick_s += time.perf_counter() - c0
             ticks += 1
+            if heading_errors is not None:
+                heading_errors.add(ctl.heading_estimates, heading_to_image(pose[:, 2], cam), res.v != 0.0)
             if lag_steps:
                 in_flight.append((k + lag_steps, res.v, res.omega))
             else:
@@ -299,7 +303,28 @@ def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = Non
     if bar is not None:
         bar.close()
     return _scored(sc, world, params, tr, pose, ctl.perm, contacts, steps * dt, t_start, loop_wall,
-                   tick_s, ticks, run_seed)
+                   tick_s, ticks, run_seed,
+                   heading_error_deg=None if heading_errors is None else heading_errors.percentile(95.0))
+
+
+class HeadingErrors:
+    """How far a controller's heading estimates (headings from motion) are off the true image
+    headings, over the moving robots of every frame: a histogram in whole degrees, so a long or
+    large run costs no memory."""
+
+    def __init__(self):
+        self.counts = np.zeros(181, dtype=np.int64)
+
+    def add(self, estimate: np.ndarray, truth: np.ndarray, moving: np.ndarray) -> None:
+        err = np.abs(np.angle(np.exp(1j * (estimate - truth))))[moving & np.isfinite(estimate) & np.isfinite(truth)]
+        self.counts += np.bincount(np.rint(np.degrees(err)).astype(np.int64), minlength=181)[:181]
+
+    def percentile(self, q: float) -> float | None:
+        """The smallest whole degree at or under which ``q`` % of the errors lie; None: none seen."""
+        total = int(self.counts.sum())
+        if total == 0:
+            return None
+        return float(np.searchsorted(np.cumsum(self.counts), q / 100.0 * total))
 
 
 def _scored(sc: Scenario, world: World, params: ControllerParams, tr: Trace, pose: np.ndarray, perm: np.ndarray,

@@ -90,3 +90,26 @@ def test_a_team_too_small_to_fit_the_image_motion_still_finds_its_headings():
     fastest = np.abs(np.array(r.trace.v)).max(axis=0)
     assert (fastest > 2.0 * 0.1 * sc.controller.v_max_mps).all(), fastest  # each drove on a heading
     assert r.collisions == 0
+
+
+def test_a_spiralling_camera_leaves_headings_from_motion_exact_without_noise():
+    # 30 robots from random starts to a ring under the suite's spiralling, yawing camera, which
+    # does not report its motion; no noise. The image's motion was fitted along the estimated
+    # headings, and the wrong ones biased it, which carried the anchors off, which made more of
+    # them wrong -- and a fixed low-pass lagged the turning motion: a fifth of the headings
+    # reversed, 95 % of moving robots' within 150 degrees. Fitted on step lengths alone and
+    # low-passed as the noise needs, they are exact.
+    from skyherd.sim import suite
+
+    sc = suite.build(suite.Case("crowd30_circle", "lab", "spiral", False, 0), heading="motion", duration_s=20.0)
+    r = simulate(sc, record_pairwise=False)
+    assert r.heading_error_deg is not None and r.heading_error_deg <= 2.0, r.heading_error_deg
+    assert r.collisions == 0 and r.min_distance_m >= sc.avoidance.safety_radius_m
+
+
+def test_heading_errors_are_reported_only_for_headings_from_motion():
+    from skyherd.sim import suite
+
+    sc = suite.build(suite.Case("fig5", "lab", "static", False, 0), duration_s=2.0)
+    assert simulate(sc, record_pairwise=False).heading_error_deg is None
+    assert simulate(sc, record_pairwise=False).summary()["heading_error_deg"] is None

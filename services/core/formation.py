@@ -23,8 +23,8 @@ from .control import Gains, aligned_law, alignment, control_law, goal_offset, he
 from .safety import (KERNEL_MIN_ROBOTS, Limits, SafetyParams, barrier_filter, compiled_kernel, frame_gamma,
                      neighbours_of, oncoming_turns, saturate, turns_around_standing)
 from .frames import wrap_angle
-from .homography import (as_complex, as_real, desired_similarity_c, fit_similarity_c, goal_points_c, shift_into_box,
-                         similarity_matrix)
+from .homography import (as_complex, as_real, desired_similarity_c, fit_similarity_c, fit_similarity_known_steps,
+                         goal_points_c, shift_into_box, similarity_matrix)
 
 
 class Hold(IntEnum):
@@ -193,6 +193,9 @@ HULL_SPREAD_BELOW: float = 1.15
 HULL_SPREAD_TO: float = 1.25
 # The image's own velocity the view's walls are given is low-passed over this long (s).
 DRIFT_WINDOW_S: float = 0.3
+HEADING_PAD_SIGMAS: float = 2.0  # headings from motion: the filter's radius allows this many sigmas of error
+PUSH_WINDOW_S: float = 1.0  # a robot moved uncommanded (pushed) is one seen to move within this
+CARRY_TURN_RPS: float = 1.0  # the image's own motion is assumed to turn by up to this (its low-pass)
 
 _NAN_PAIR: tuple[complex, complex] = (complex("nan"), complex("nan"))
 
@@ -214,17 +217,22 @@ def _inside_hull(corners: np.ndarray, z: np.ndarray, depth: float) -> np.ndarray
     return out
 
 
+def _summed(a: np.ndarray | None, b: np.ndarray | None) -> np.ndarray | None:
+    """``a + b`` where either may be None (absent)."""
+    return b if a is None else (a if b is None else a + b)
+
+
 def _low_passed_rate(motion: tuple[complex, complex], dt: float, last: tuple[complex, complex] | None,
-                     age_s: float) -> tuple[complex, complex] | None:
+                     age_s: float, window_s: float = DRIFT_WINDOW_S) -> tuple[complex, complex] | None:
     """A frame's image motion ``(A, t)`` over ``dt`` as a rate ``((A - 1) / dt, t / dt)`` (image
-    units a second, at unit lever), low-passed over DRIFT_WINDOW_S into ``last`` (``age_s`` old;
-    started again after a gap); None when the rate is not finite."""
+    units a second, at unit lever), low-passed over ``window_s`` into ``last`` (``age_s`` old;
+    started again after a gap of DRIFT_WINDOW_S or the window); None when the rate is not finite."""
     A, t = motion
     rate = ((A - 1.0) / dt, t / dt)
     if not (cmath.isfinite(rate[0]) and cmath.isfinite(rate[1])):
         return None
-    k = min(1.0, dt / DRIFT_WINDOW_S)
-    A_r, t_r = rate if last is None or age_s > DRIFT_WINDOW_S else last
+    k = min(1.0, dt / window_s) if window_s > 0 else 1.0
+    A_r, t_r = rate if last is None or age_s > max(window_s, DRIFT_WINDOW_S) else last
     return A_r + k * (rate[0] - A_r), t_r + k * (rate[1] - t_r)
 
 
@@ -260,6 +268,8 @@ class FormationController:
         # The motion commanded since each anchor, turned to the robot's present heading: the
         # displacement since the anchor is exp(i heading) times this (image units).
         self._arc = np.zeros(self.n, dtype=complex)
+        self._anchored_at = np.zeros(self.n)  # frame clock when each anchor was set
+        self._from_motion = False  # this frame's headings come from image motion
         self._rough = np.zeros(self.n, dtype=bool)  # heading from a short (rough) step: drive at probe speed
         self._arc_dt = 0.0  # this frame's dt, for _motion_update...
         self._arc_scale = 1.0  # ...and the image's zoom since the last frame...
@@ -302,7 +312,6 @@ class FormationController:
         self._room_dir = np.zeros(self.n, dtype=complex)  # ...in this image direction
         self._best_m = np.full(self.n, np.inf)  # the closest each robot has come to its goal (m)...
         self._stall_s = np.zeros(self.n)  # ...and how long it has been constrained since
-        self._backwards = np.zeros(self.n, dtype=bool)  # commanded v < 0 last tick
         # Commands sent, as look-ahead point speeds (m/s) stamped on the frame clock: while a
         # frame travels to the robots they keep moving under these (see ``latency_s``).
         self._clock = 0.0
@@ -412,6 +421,12 @@ class FormationController:
         return TickResult(np.zeros(n), np.zeros(n), status, np.full(n, np.nan, dtype=complex), np.zeros(n),
                           np.full(n, np.nan), _NAN_PAIR, _NAN_PAIR, float("nan"), used, height_m)
 
+    @property
+    def heading_estimates(self) -> np.ndarray:
+        """(N,) the image headings the last tick used or kept (rad; NaN: not known yet): the
+        markers' with ``heading = "measured"``, else the estimates from image motion."""
+        return self._heading.copy()
+
     def tick(self, points: np.ndarray, height_m: float, heading_img: np.ndarray | None = None,
              dt: float = 0.0, frame_motion: tuple[complex, complex] | None = None,
              image_motion: tuple[complex, complex] | None = None, latency_s: float = 0.0,
@@ -458,7 +473,7 @@ class FormationController:
         # reports it, else what the robots' sightings show less what they were commanded. A
         # camera turning the image at 0.5 rad/s read as robots' motion gave headings that
         # drove two robots into each other. (Marker headings need neither: not computed.)
-        from_motion = self.params.heading == "motion" or heading_img is None
+        from_motion = self._from_motion = self.params.heading == "motion" or heading_img is None
         seen_motion = self._seen_motion(z_all, dt) if from_motion else None
         self._z_last = z_all.copy()
         carry = frame_motion if frame_motion is not None else seen_motion
@@ -848,7 +863,8 @@ class FormationController:
             # other frame, was pushed to and fro at up to 0.3 m/s: 5 cm in the last 10 s.
             resting[:m] |= ~parked & (np.abs(ef) * height_m < band_m)
         res = barrier_filter(q, heading_all, v_nom, omega_nom, movable, p.safety, lim, priority=prio,
-                             inflate_m=self._unseen_travel(sel, dt, rows),
+                             inflate_m=_summed(self._unseen_travel(sel, dt, rows),
+                                               self._heading_pad(sel, rows, frame_gamma(p.safety, self._period_s))),
                              gamma=frame_gamma(p.safety, self._period_s), walls=walls, drift=drift,
                              neighbours=self._neighbour_cache(q.shape[0]), resting=resting, unit=unit)
         v_f, w_f = res.v[:m], res.omega[:m]
@@ -937,6 +953,30 @@ class FormationController:
             self._neighbours = kernel.NeighbourCache()
         return self._neighbours
 
+    def _heading_pad(self, sel, rows: np.ndarray | None, gamma: float) -> np.ndarray | None:
+        """Metres each row's radius grows by for its heading's uncertainty, headings from motion
+        only: the filter steers by ``u``, and a robot whose heading is ``delta`` off closes at up
+        to ``|v| delta`` more than it knows, which the barrier lets sink the pair's distance by
+        that over ``gamma`` (under 1 px, headings 13-15 degrees off drove two robots to 0.98
+        safety radii). ``delta`` is HEADING_PAD_SIGMAS sighting sigmas across the heading's step
+        (fine or rough); ``|v|`` last frame's speed. None: no headings from motion, or no noise."""
+        if not self._from_motion or self._sighting_var <= 0.0 or self._cmd is None or not gamma > 0:
+            return None
+        v, _, _, height_m, idx, _ = self._cmd
+        speed = np.zeros(self.n)
+        if idx is None:
+            speed[:] = np.abs(v)
+        else:
+            speed[idx] = np.abs(v)
+        sigma = math.sqrt(self._sighting_var) * height_m
+        step = np.where(self._rough, self._heading_step(height_m, ROUGH_STEP_SIGMAS), self._heading_step(height_m))
+        delta = np.minimum(HEADING_PAD_SIGMAS * math.sqrt(2.0) * sigma / step, math.pi / 2)
+        pad = speed * delta / gamma
+        pad[np.isnan(self._heading)] = 0.0  # no heading: no look-ahead point steered by it
+        if rows is None:
+            return pad[sel]
+        return np.concatenate([pad[sel], np.zeros(len(rows))])
+
     def _unseen_travel(self, sel, dt: float, rows: np.ndarray | None) -> np.ndarray | None:
         """Metres each row's look-ahead point may travel between this frame's exposure and its
         command's arrival, under the commands sent over that time: the robots ``sel``, then the
@@ -965,12 +1005,9 @@ class FormationController:
         self._cmd = (v.copy(), omega.copy(), self._cmd_heading, self._cmd_height, idx, self._period_s)
         if idx is None:
             self._still = still
-            self._backwards = v < 0.0
         else:
             self._still[:] = False
             self._still[idx] = still
-            self._backwards[:] = False
-            self._backwards[idx] = v < 0.0
         self._store_parked(parked, idx)
         return v, omega, code, (omega - omega_law) if omega_law is not None else np.zeros(v.shape[0])
 
@@ -1027,37 +1064,75 @@ class FormationController:
 
     def _seen_motion(self, z_all: np.ndarray, dt: float) -> tuple[complex, complex] | None:
         """The image's own motion since the last frame as the robots seen in both show it, less
-        the motion each was commanded (``z = A (z_last + v dt) + t``, fitted), or None; and, from
-        the same fit's residuals, the noise of one sighting (robust: a median, the fit's four
-        degrees of freedom counted)."""
+        the motion each was commanded (:func:`.homography.fit_similarity_known_steps`), or None;
+        and, from the same fit's residuals, the noise of one sighting (robust: a median, the
+        fit's four degrees of freedom counted).
+
+        A step long next to the noise is taken at its commanded length in no assumed direction:
+        fitted along the estimated headings (``z = A (z_last + v dt) + t``) as short steps still
+        are, wrong headings biased the motion, which carried the anchors off, which made more
+        headings wrong (a spiralling camera, no noise: 20 % of a crowd's headings reversed;
+        exact with the drone's motion given). Five standing robots or more are fitted alone."""
         last = self._z_last
         if not dt > 0 or self._cmd is None:
             return None
-        vel = self._commanded_motion()
-        moved = last + vel * dt
-        ok = np.isfinite(moved) & np.isfinite(z_all)
-        standing = ok & (vel == 0.0)
+        step = self._commanded_step(dt)
+        # A step short next to the noise (or while the noise is not known yet) is taken along the
+        # estimated heading, and not at all without one: its length alone is biased up by the noise.
+        short = (step < 3.0 * math.sqrt(2.0 * self._sighting_var)) | (self._sighting_fits < NOISE_KNOWN_FITS)
+        direction = np.where(short, self._commanded_motion() / np.where(step > 0.0, step / dt, 1.0), np.nan)
+        ok = np.isfinite(step) & np.isfinite(last) & np.isfinite(z_all) & ~(short & np.isnan(direction))
+        standing = ok & (step == 0.0)
         if np.count_nonzero(standing) >= MOTION_MIN_FIT:
-            ok = standing  # their motion is the image's alone, whatever their headings' errors
+            ok = standing  # their motion is the image's alone, exactly
         m = int(np.count_nonzero(ok))
         if m < MOTION_MIN_FIT:
             return None
-        A, t, _ = fit_similarity_c(moved[ok], z_all[ok])
-        if A != A:
+        z0, z1, s, d = last[ok], z_all[ok], step[ok], direction[ok]
+        fresh = self._carry_rate is not None and self._clock - self._carry_at <= DRIFT_WINDOW_S
+        if fresh:
+            A0, t0 = 1.0 + self._carry_rate[0] * dt, self._carry_rate[1] * dt
+        else:  # the plain fit is within a step of it
+            A0, t0, _ = fit_similarity_c(z0, z1)
+            if A0 != A0:
+                return None
+        A, t, e = fit_similarity_known_steps(z0, z1, s, A0, t0, d)
+        if not (cmath.isfinite(A) and cmath.isfinite(t)):
             return None
-        r = np.abs(z_all[ok] - (A * moved[ok] + t))
-        # |r| of a 2-D Gaussian residual has median 1.1774 sigma; a residual is two sightings' noise
-        var = (float(np.median(r)) / 1.1774) ** 2 * (2 * m) / (2 * m - 4) / 2.0
+        # Each residual row is one component of two sightings' noise: 2 sigma^2 (median 0.6745 sd).
+        rows = e.size
+        var = (float(np.median(np.abs(e))) / 0.6745) ** 2 / 2.0 * rows / max(rows - 4, 1)
         self._sighting_fits += 1  # a plain mean at first: the first headings need the noise already
         self._sighting_var += max(min(1.0, dt / NOISE_TRACK_S), 1.0 / self._sighting_fits) * (var - self._sighting_var)
         # One frame pair's fit is noise over dt; the drone's motion changes slowly by comparison
         # (as for the walls' drift below): carried by it raw, a static camera's anchors and
-        # stored headings random-walked.
-        rate = _low_passed_rate((A, t), dt, self._carry_rate, self._clock - self._carry_at)
+        # stored headings random-walked. But a fixed low-pass lags a turning motion (a
+        # spiralling camera, no noise: 0.007 m/s off, which reversed 16 % of a crowd's
+        # headings): the gain is a Kalman filter's, in steady state, for the fit's noise against
+        # a motion turning by up to CARRY_TURN_RPS, and never below the fixed one.
+        window = DRIFT_WINDOW_S
+        if self._carry_rate is not None:
+            noise = 2.0 * self._sighting_var / max(rows / 2.0, 1.0) / (dt * dt)  # the rate's, per frame
+            change = (abs(self._carry_rate[1]) * CARRY_TURN_RPS * dt) ** 2
+            # K = (sqrt(l^2 + 4 l) - l) / 2 for l = change / noise, written without cancellation
+            gain = 2.0 / (1.0 + math.sqrt(1.0 + 4.0 * noise / change)) if change > 0.0 else 0.0
+            window = min(DRIFT_WINDOW_S, dt / gain) if gain > 0.0 else DRIFT_WINDOW_S
+        rate = _low_passed_rate((A, t), dt, self._carry_rate, self._clock - self._carry_at, window)
         if rate is None:
             return None
         self._carry_rate, self._carry_at = rate, self._clock
         return 1.0 + rate[0] * dt, rate[1] * dt
+
+    def _commanded_step(self, dt: float) -> np.ndarray:
+        """(n,) image distance each robot was commanded to cover in ``dt`` (0 standing), NaN
+        where it was not commanded last frame."""
+        v, _, _, height_m, idx, _ = self._cmd
+        step = np.abs(v) * (dt / height_m)
+        if idx is None:
+            return step
+        full = np.full(self.n, np.nan)
+        full[idx] = step
+        return full
 
     def _commanded_motion(self) -> np.ndarray:
         """(n,) image velocity (image units a second) each robot was commanded last frame, along
@@ -1157,8 +1232,8 @@ class FormationController:
         # as the robot turned, says by how much, and which way it drove (backwards too).
         # A step is one commanded as long (noise alone moves a sighting 4 sigma now and then: a
         # probe 2 cm along took a heading 129 degrees off from it) and seen about as long (a
-        # swapped or misplaced sighting is not); a robot that moved uncommanded (pushed) by the
-        # step and 6 sigma more.
+        # swapped or misplaced sighting is not); a robot moved uncommanded (pushed) is one seen
+        # the step and 6 sigma off.
         chord = heading_from_motion(anchor, z, 0.0)
         seen = np.abs(z - anchor)
         sigma = math.sqrt(self._sighting_var)
@@ -1166,19 +1241,29 @@ class FormationController:
         # report it -- the sighting moves with the camera too: then the commanded step alone.)
         driven = (np.abs(arc) >= step) & (~self._carried | (np.abs(seen - np.abs(arc)) <= 0.5 * np.abs(arc) + 6.0 * sigma))
         pushed = (np.abs(arc) < 0.5 * step) & (seen >= step + 6.0 * sigma) & (self._sighting_fits >= NOISE_KNOWN_FITS)
-        fix = np.where(driven, wrap_angle(chord - np.angle(arc)),
-                       np.where(pushed, np.where(self._backwards[sel], wrap_angle(chord + np.pi), chord), np.nan))
+        # A push says where a robot went, not which way it faces (taking its chord for the
+        # heading, half of those headings were reversed under 1 px: fit error, swapped ids): it
+        # is only anchored afresh, for the next commanded step.
+        fix = np.where(driven, wrap_angle(chord - np.angle(arc)), np.nan)
         moved = ~np.isnan(fix)
         stuck = (np.abs(arc) >= 3.0 * step) & ~moved  # commanded far and not seen to go: start again
         anchor[stuck] = z[stuck]
         arc[stuck] = 0.0
         h = self._heading[sel]
         h = np.where(moved, fix, h)
-        renew = moved | np.isnan(anchor)
+        # A standing robot's anchor drifts off its sighting by the image-motion fit's error,
+        # which adds up (under 1 px and a spiralling camera half the headings taken as pushes
+        # were reversed): a push is one seen within PUSH_WINDOW_S, and a robot standing longer
+        # is anchored afresh.
+        anchored_at = self._anchored_at[sel]
+        stale = (np.abs(arc) < 0.1 * step) & (self._clock - anchored_at > PUSH_WINDOW_S)
+        renew = moved | pushed | np.isnan(anchor) | stale
         anchor[renew] = z[renew]
         arc[renew] = 0.0
+        anchored_at[renew | stuck] = self._clock
         self._anchor[sel] = anchor
         self._arc[sel] = arc
+        self._anchored_at[sel] = anchored_at
         self._rough[sel] = np.where(moved, unknown & (fine > rough_step), was_rough & ~unknown)
         return h
 

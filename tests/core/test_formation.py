@@ -578,3 +578,22 @@ def test_a_sighting_on_top_of_a_robot_in_use_is_no_obstacle():
     assert_allclose(out[1].v, out[0].v)
     assert_allclose(out[1].omega, out[0].omega)
     assert not np.allclose(out[2].v, out[0].v)  # a sighting beside it still counts
+
+
+def test_a_sighting_that_jumps_while_the_robot_stands_gives_it_no_heading(rng):
+    # Headings from motion: a robot moved uncommanded (pushed) took the direction it was seen to
+    # go as its heading. Its displacement says nothing about which way it faces, and in the
+    # simulator, where nothing pushes, half of the headings so taken were reversed (swapped ids,
+    # the image-motion fit's error adding up). Now such a robot is only anchored afresh.
+    ctl = controller(heading="motion")
+    pose = np.column_stack([TARGET_WORLD, np.full(5, 0.4)])  # in formation: nothing to drive
+    cam = TARGET_CAM
+    for _ in range(15):  # the sighting noise becomes known (ten fits and more)
+        z, _ = see(pose, cam)
+        res = ctl.tick(z + rng.normal(0.0, 2e-4, z.shape), cam.height, None, 1 / 30)
+    assert (res.v == 0).all() and np.isnan(ctl.heading_estimates).all()
+    z, _ = see(pose, cam)
+    z[0] += 0.05  # a metre off at 20 m, for a frame
+    ctl.tick(z, cam.height, None, 1 / 30)
+    ctl.tick(see(pose, cam)[0], cam.height, None, 1 / 30)
+    assert np.isnan(ctl.heading_estimates[0])
