@@ -309,8 +309,8 @@ def simulate(sc: Scenario, avoidance: bool | None = None, seed: int | None = Non
 
 class HeadingErrors:
     """How far a controller's heading estimates (headings from motion) are off the true image
-    headings, over the moving robots of every frame: a histogram in whole degrees, so a long or
-    large run costs no memory."""
+    headings, over the moving robots of every frame: a histogram in whole degrees (each error
+    rounded, so a figure reads up to half a degree low), so a long or large run costs no memory."""
 
     def __init__(self):
         self.counts = np.zeros(181, dtype=np.int64)

@@ -113,3 +113,34 @@ def test_heading_errors_are_reported_only_for_headings_from_motion():
     sc = suite.build(suite.Case("fig5", "lab", "static", False, 0), duration_s=2.0)
     assert simulate(sc, record_pairwise=False).heading_error_deg is None
     assert simulate(sc, record_pairwise=False).summary()["heading_error_deg"] is None
+
+
+def test_the_heading_error_percentile_counts_whole_degrees_over_moving_robots():
+    import numpy as np
+
+    from skyherd.services.simulation import HeadingErrors
+
+    h = HeadingErrors()
+    assert h.percentile(95.0) is None
+    truth = np.zeros(10)
+    est = np.radians([0, 0, 0, 0, 0, 0, 0, 0, 10, 170.0])
+    h.add(est, truth, np.ones(10, dtype=bool))
+    assert h.percentile(80.0) == 0.0 and h.percentile(90.0) == 10.0 and h.percentile(100.0) == 170.0
+    h.add(np.radians(np.full(10, 179.6)) - 2 * np.pi, truth, np.arange(10) < 5)  # wraps; 5 moving
+    h.add(np.full(10, np.nan), truth, np.ones(10, dtype=bool))  # unknown headings: not counted
+    assert h.counts.sum() == 15 and h.counts[180] == 5
+
+
+def test_with_the_drones_motion_given_robots_probe_in_waves_until_the_noise_is_known():
+    # Nine robots in a column 1.125 m apart, the drone's motion given (`camera_motion = "known"`),
+    # the suite's faults. Without waves all nine probed at once, no robot stood for the
+    # sighting noise to be fitted on, and every heading came from a 5 cm step under 2.8 cm of
+    # noise: two robots met at 0.87 safety radii within the first second and a half.
+    rows = [[0.0, -4.5 + 1.125 * k, 0.0] for k in range(9)]
+    text = _scenario("waves", 1.0, extra="[noise]\npixel_std = 1.0\ndropout = 0.1\noutlier = 0.05\nswap = 0.01\n"
+                                        "frame_drop = 0.1", robots=f"poses = {rows}\nwheel_base_m = 0.55\n"
+                                                                    "wheel_max_mps = 1.0")
+    text = text.replace('heading = "motion"', 'heading = "motion"\ncamera_motion = "known"')
+    text = text.replace("duration_s = 30.0", "duration_s = 4.0\nseed = 1")
+    r, closest = _run(text)
+    assert closest >= 1.0 and r.collisions == 0, closest

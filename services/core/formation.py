@@ -179,6 +179,7 @@ FIT_TURNS: int = 720
 # Parked robots it takes to fit the image's own motion on them rather than on everyone.
 MOTION_MIN_STILL: int = 3
 MOTION_MIN_FIT: int = 5  # robots seen in two frames for the image's motion and the sighting noise
+NOISE_SPARE_ROWS: int = 6  # the sighting noise only from image-motion fits with this many rows beyond the four unknowns
 NOISE_TRACK_S: float = 1.0  # the sighting noise is averaged over about this long
 HEADING_STEP_SIGMAS: float = 10.0  # a heading from motion needs a step of this many sighting sigmas (~8 deg)...
 NOISE_KNOWN_FITS: int = 10  # frame pairs before the sighting noise is trusted
@@ -691,12 +692,16 @@ class FormationController:
             heading_t = np.where(unknown, heading, heading_t)
             probing = np.flatnonzero(unknown & (v > 0.0))
             short = MOTION_MIN_FIT - (m - probing.size)
-            if short > 0 and m > MOTION_MIN_FIT and self._frame_motion is None and probing.size > 1:
+            waves = self._frame_motion is None or self._sighting_fits < NOISE_KNOWN_FITS
+            if short > 0 and m > MOTION_MIN_FIT and waves and probing.size > 1:
                 # Probes in waves: the image's own motion (taken out of every heading from
                 # motion) is fitted on robots whose motion is known -- standing or of known
                 # heading -- and a probe's is not. All probing at once under a turning camera,
-                # they read its turn as their own motion, and two drove into each other. (A
-                # team too small for the fit probes at once, as before.)
+                # they read its turn as their own motion, and two drove into each other. With
+                # the drone's motion given, still until the sighting noise is known: a heading
+                # step is ten of its sigmas, and nine robots probing at once under 1 px took
+                # theirs from 5 cm steps (0.87 safety radii). (A team too small for the fit
+                # probes at once, as before.)
                 v[probing[:min(short, probing.size - 1)]] = 0.0
             code[unknown & (v > 0.0)] = Hold.PROBING
         lim = p.limits or Limits(gains.v_max, gains.omega_max)
@@ -956,18 +961,20 @@ class FormationController:
     def _heading_pad(self, sel, rows: np.ndarray | None, gamma: float) -> np.ndarray | None:
         """Metres each row's radius grows by for its heading's uncertainty, headings from motion
         only: the filter steers by ``u``, and a robot whose heading is ``delta`` off closes at up
-        to ``|v| delta`` more than it knows, which the barrier lets sink the pair's distance by
+        to ``|q'| delta`` more than it knows (``q' = v u + omega l n``, all of it turned), which the
+        barrier lets sink the pair's distance by
         that over ``gamma`` (under 1 px, headings 13-15 degrees off drove two robots to 0.98
         safety radii). ``delta`` is HEADING_PAD_SIGMAS sighting sigmas across the heading's step
-        (fine or rough); ``|v|`` last frame's speed. None: no headings from motion, or no noise."""
+        (fine or rough); ``|q'|`` last frame's. None: no headings from motion, or no noise."""
         if not self._from_motion or self._sighting_var <= 0.0 or self._cmd is None or not gamma > 0:
             return None
-        v, _, _, height_m, idx, _ = self._cmd
-        speed = np.zeros(self.n)
+        v, omega, _, height_m, idx, _ = self._cmd
+        speed = np.zeros(self.n)  # of the look-ahead point, which a wrong heading turns whole
+        point = np.hypot(v, self.params.safety.lookahead_m * omega)
         if idx is None:
-            speed[:] = np.abs(v)
+            speed[:] = point
         else:
-            speed[idx] = np.abs(v)
+            speed[idx] = point
         sigma = math.sqrt(self._sighting_var) * height_m
         step = np.where(self._rough, self._heading_step(height_m, ROUGH_STEP_SIGMAS), self._heading_step(height_m))
         delta = np.minimum(HEADING_PAD_SIGMAS * math.sqrt(2.0) * sigma / step, math.pi / 2)
@@ -1100,20 +1107,27 @@ class FormationController:
         if not (cmath.isfinite(A) and cmath.isfinite(t)):
             return None
         # Each residual row is one component of two sightings' noise: 2 sigma^2 (median 0.6745 sd).
+        # Not from a fit with few rows to spare: five moving robots give five rows for four
+        # unknowns, and their median, scaled by 5, read the noise up to 8 times too high.
         rows = e.size
-        var = (float(np.median(np.abs(e))) / 0.6745) ** 2 / 2.0 * rows / max(rows - 4, 1)
-        self._sighting_fits += 1  # a plain mean at first: the first headings need the noise already
-        self._sighting_var += max(min(1.0, dt / NOISE_TRACK_S), 1.0 / self._sighting_fits) * (var - self._sighting_var)
+        if rows >= 4 + NOISE_SPARE_ROWS:
+            var = (float(np.median(np.abs(e))) / 0.6745) ** 2 / 2.0 * rows / (rows - 4)
+            self._sighting_fits += 1  # a plain mean at first: the first headings need the noise already
+            self._sighting_var += max(min(1.0, dt / NOISE_TRACK_S), 1.0 / self._sighting_fits) * (var - self._sighting_var)
         # One frame pair's fit is noise over dt; the drone's motion changes slowly by comparison
         # (as for the walls' drift below): carried by it raw, a static camera's anchors and
         # stored headings random-walked. But a fixed low-pass lags a turning motion (a
         # spiralling camera, no noise: 0.007 m/s off, which reversed 16 % of a crowd's
         # headings): the gain is a Kalman filter's, in steady state, for the fit's noise against
         # a motion turning by up to CARRY_TURN_RPS, and never below the fixed one.
+        # Both per component, over the robots fitted: the image velocity the motion gives them
+        # (the rate's two parts together: a yaw about the image centre moves no origin) against
+        # the fit's own error there (the trace of its hat matrix: 4 of the rows' variance).
         window = DRIFT_WINDOW_S
         if self._carry_rate is not None:
-            noise = 2.0 * self._sighting_var / max(rows / 2.0, 1.0) / (dt * dt)  # the rate's, per frame
-            change = (abs(self._carry_rate[1]) * CARRY_TURN_RPS * dt) ** 2
+            noise = 2.0 * self._sighting_var * 4.0 / rows / (dt * dt)
+            field = self._carry_rate[0] * z0 + self._carry_rate[1]
+            change = float(np.mean(np.abs(field) ** 2)) / 2.0 * (CARRY_TURN_RPS * dt) ** 2
             # K = (sqrt(l^2 + 4 l) - l) / 2 for l = change / noise, written without cancellation
             gain = 2.0 / (1.0 + math.sqrt(1.0 + 4.0 * noise / change)) if change > 0.0 else 0.0
             window = min(DRIFT_WINDOW_S, dt / gain) if gain > 0.0 else DRIFT_WINDOW_S
@@ -1180,11 +1194,13 @@ class FormationController:
                     self._heading = h.copy()
                     self._anchor = z.copy()
                     self._arc[:] = 0.0  # the commanded motion since the anchor: none yet
+                    self._anchored_at[:] = self._clock
                 else:
                     self._apply_turn()  # robots not seen now keep their dead-reckoned heading
                     self._heading[idx] = h
                     self._anchor[idx] = z
                     self._arc[idx] = 0.0
+                    self._anchored_at[idx] = self._clock
                 self._turn = None
                 return h, True
             seen = np.isfinite(h)
@@ -1196,10 +1212,11 @@ class FormationController:
         h = np.where(seen, h, est)
         self._heading[sel] = h
         if seen.any():
-            anchor, arc = self._anchor[sel], self._arc[sel]
+            anchor, arc, at = self._anchor[sel], self._arc[sel], self._anchored_at[sel]
             anchor[seen] = z[seen]
             arc[seen] = 0.0
-            self._anchor[sel], self._arc[sel] = anchor, arc
+            at[seen] = self._clock
+            self._anchor[sel], self._arc[sel], self._anchored_at[sel] = anchor, arc, at
         return h, bool(np.isfinite(h).all())
 
     def _heading_step(self, height_m: float, sigmas: float = HEADING_STEP_SIGMAS) -> float:
@@ -1256,7 +1273,9 @@ class FormationController:
         # were reversed): a push is one seen within PUSH_WINDOW_S, and a robot standing longer
         # is anchored afresh.
         anchored_at = self._anchored_at[sel]
-        stale = (np.abs(arc) < 0.1 * step) & (self._clock - anchored_at > PUSH_WINDOW_S)
+        # (Commanded nothing since its anchor: the arc is exactly zero. A slow robot keeps its anchor
+        # until its step is made.)
+        stale = (arc == 0.0) & (self._clock - anchored_at > PUSH_WINDOW_S)
         renew = moved | pushed | np.isnan(anchor) | stale
         anchor[renew] = z[renew]
         arc[renew] = 0.0
