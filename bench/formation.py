@@ -99,19 +99,20 @@ def summarise(rows: list[dict]) -> list[dict]:
 def format_rows(rows: list[dict]) -> str:
     head = (f"{'case':16s} {'scale':5s} {'camera':6s} {'faults':6s} {'seed':>4s} {'method':15s} {'N':>3s} "
             f"{'conv s':>7s} {'limit s':>7s} {'ratio':>6s} {'min/safe':>8s} {'coll':>4s} {'dead':>4s} {'at goal':>7s} "
-            f"{'settled':>7s} {'infeas':>6s} {'tick ms':>7s} {'cams':>4s} {'unseen':>6s} {'handover':>8s}")
+            f"{'settled':>7s} {'infeas':>6s} {'tick ms':>7s} {'cams':>4s} {'unseen':>6s} {'handover':>8s} {'heading':>7s}")
     lines = [head]
     for r in rows:
         conv = "never" if r["converged_s"] is None else f"{r['converged_s']:.1f}"
         ratio = "-" if r["limit_ratio"] is None else f"{r['limit_ratio']:.2f}"
         inf = "-" if r["infeasible_fraction"] is None else f"{100 * r['infeasible_fraction']:.0f}%"
+        heading = "-" if r.get("heading_error_deg") is None else f"{r['heading_error_deg']:.0f} deg"
         lines.append(f"{r['case']:16s} {r['scale']:5s} {r['camera']:6s} {'yes' if r['faults'] else 'no':6s} "
                      f"{r['seed']:>4d} {r['method']:15s} {r['robots']:>3d} {conv:>7s} {r['limit_s']:>7.2f} {ratio:>6s} "
                      f"{r['min_distance_m'] / r['safety_radius_m']:>8.3f} {r['collisions']:>4d} "
                      f"{'yes' if r['deadlocked'] else 'no':>4s} {r['at_goal']:>3d}/{r['robots']:<3d} "
                      f"{r['settled_path_m']:>7.3f} {inf:>6s} "
                      f"{r['tick_ms']:>7.3f} {r.get('cameras', 1):>4d} {r.get('robots_ever_unseen', 0):>6d} "
-                     f"{r.get('handovers', 0):>8d}")
+                     f"{r.get('handovers', 0):>8d} {heading:>7s}")
     return "\n".join(lines)
 
 

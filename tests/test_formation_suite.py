@@ -203,6 +203,9 @@ def test_bench_formation_runs_the_suite_with_headings_from_motion(capsys):
                  "--faults", "off", "--methods", "cbf", "--heading", "motion", "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)["rows"]
     assert [r["method"] for r in rows] == ["cbf+motion", "cbf+motion"]
+    # how far the headings from motion were off: one camera reports it (none here: no noise), several not yet
+    assert rows[0]["heading_error_deg"] is not None and rows[0]["heading_error_deg"] <= 2.0
+    assert rows[1]["heading_error_deg"] is None
     assert suite.build(suite.Case("away10", "lab", "static", False, 0), heading="motion").controller.heading == "motion"
     assert suite.build(suite.Case("relay", "paper", "multi", False, 0), heading="motion").controller.heading == "motion"
     assert suite.build(suite.Case("away10", "lab", "static", False, 0)).controller.heading == "measured"
