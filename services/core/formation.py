@@ -867,10 +867,11 @@ class FormationController:
             # robot, 5 cm from its goal between parked neighbours read inside the radius every
             # other frame, was pushed to and fro at up to 0.3 m/s: 5 cm in the last 10 s.
             resting[:m] |= ~parked & (np.abs(ef) * height_m < band_m)
+        gamma = frame_gamma(p.safety, self._period_s)
         res = barrier_filter(q, heading_all, v_nom, omega_nom, movable, p.safety, lim, priority=prio,
-                             inflate_m=_summed(self._unseen_travel(sel, dt, rows),
-                                               self._heading_pad(sel, rows, frame_gamma(p.safety, self._period_s))),
-                             gamma=frame_gamma(p.safety, self._period_s), walls=walls, drift=drift,
+                             inflate_m=_summed(self._unseen_travel(sel, dt, rows), self._heading_pad(sel, rows, gamma,
+                                                                                                  height_m)),
+                             gamma=gamma, walls=walls, drift=drift,
                              neighbours=self._neighbour_cache(q.shape[0]), resting=resting, unit=unit)
         v_f, w_f = res.v[:m], res.omega[:m]
         v_nom = v_nom[:m]
@@ -958,23 +959,17 @@ class FormationController:
             self._neighbours = kernel.NeighbourCache()
         return self._neighbours
 
-    def _heading_pad(self, sel, rows: np.ndarray | None, gamma: float) -> np.ndarray | None:
+    def _heading_pad(self, sel, rows: np.ndarray | None, gamma: float, height_m: float) -> np.ndarray | None:
         """Metres each row's radius grows by for its heading's uncertainty, headings from motion
         only: the filter steers by ``u``, and a robot whose heading is ``delta`` off closes at up
         to ``|q'| delta`` more than it knows (``q' = v u + omega l n``, all of it turned), which the
-        barrier lets sink the pair's distance by
-        that over ``gamma`` (under 1 px, headings 13-15 degrees off drove two robots to 0.98
-        safety radii). ``delta`` is HEADING_PAD_SIGMAS sighting sigmas across the heading's step
-        (fine or rough); ``|q'|`` last frame's. None: no headings from motion, or no noise."""
-        if not self._from_motion or self._sighting_var <= 0.0 or self._cmd is None or not gamma > 0:
+        barrier lets sink the pair's distance by that over ``gamma`` (under 1 px, headings 13-15
+        degrees off drove two robots to 0.98 safety radii). ``delta`` is HEADING_PAD_SIGMAS
+        sighting sigmas across the heading's step (fine or rough); ``|q'|`` last frame's, as sent.
+        None: no headings from motion, or no noise."""
+        if not self._from_motion or self._sighting_var <= 0.0 or not self._sent or not gamma > 0:
             return None
-        v, omega, _, height_m, idx, _ = self._cmd
-        speed = np.zeros(self.n)  # of the look-ahead point, which a wrong heading turns whole
-        point = np.hypot(v, self.params.safety.lookahead_m * omega)
-        if idx is None:
-            speed[:] = point
-        else:
-            speed[idx] = point
+        speed = self._sent[-1][1]  # every robot's look-ahead point speed, last frame
         sigma = math.sqrt(self._sighting_var) * height_m
         step = np.where(self._rough, self._heading_step(height_m, ROUGH_STEP_SIGMAS), self._heading_step(height_m))
         delta = np.minimum(HEADING_PAD_SIGMAS * math.sqrt(2.0) * sigma / step, math.pi / 2)
@@ -1270,11 +1265,10 @@ class FormationController:
         h = np.where(moved, fix, h)
         # A standing robot's anchor drifts off its sighting by the image-motion fit's error,
         # which adds up (under 1 px and a spiralling camera half the headings taken as pushes
-        # were reversed): a push is one seen within PUSH_WINDOW_S, and a robot standing longer
-        # is anchored afresh.
+        # were reversed): a push is one seen within PUSH_WINDOW_S, and a robot commanded nothing
+        # for longer since its anchor (its arc exactly zero) is anchored afresh; a slow one keeps
+        # its anchor until its step is made.
         anchored_at = self._anchored_at[sel]
-        # (Commanded nothing since its anchor: the arc is exactly zero. A slow robot keeps its anchor
-        # until its step is made.)
         stale = (arc == 0.0) & (self._clock - anchored_at > PUSH_WINDOW_S)
         renew = moved | pushed | np.isnan(anchor) | stale
         anchor[renew] = z[renew]
